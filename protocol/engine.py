@@ -26,6 +26,7 @@ interrupted and resumed session produces the same episodes as an uninterrupted o
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import tempfile
 from collections.abc import Callable
@@ -45,7 +46,13 @@ from controller.policy_file import (
     policy_bytes,
     to_numpy_policy,
 )
-from controller.training import CalibrationStopped, RLController, TrainConfig, calibrate_x
+from controller.training import (
+    CalibrationStopped,
+    RLController,
+    TrainConfig,
+    calibrate_x,
+    feature_statistics,
+)
 from protocol.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -77,6 +84,7 @@ if tuple(EPISODE_SAMPLE_COLUMNS) != tuple(SAMPLE_VALUE_COLUMNS):  # the store ta
                       "map the columns in protocol.engine before storing samples")
 
 ENGINE_FORMAT = "tahsc-engine/1"
+_TASK_KEYS = itertools.count(1)
 OUTCOMES = ("successful", "unsuccessful", "failed")
 Labeller = Callable[[EpisodeResult], str]
 
@@ -113,6 +121,9 @@ class _InFlight:
     info: dict[str, Any]
     rig_rng_before: dict[str, Any] | None
     noise_before: dict[str, Any] | None
+    frame: np.ndarray | None = None
+    """The camera task source: the episode's task image (its first camera frame)."""
+    features: np.ndarray | None = None
 
 
 class SubjectEngine:
@@ -145,6 +156,9 @@ class SubjectEngine:
         self._policies: dict[str, Callable[[np.ndarray], np.ndarray]] = {}
         self._inflight: _InFlight | None = None
         self._code_version = code_version()
+        self.task_source: str = self.protocol.task.source
+        self._camera: Any = None  # protocol.camera.CameraSource of a camera study
+        self._task_frame: tuple[np.ndarray, np.ndarray] | None = None
 
     # ---- where we are ------------------------------------------------------------------------
     @property
@@ -212,6 +226,7 @@ class SubjectEngine:
                 return self.status
         if active is None:
             plan = subject_plan(self.protocol, self.role, self.index, self.study_seed)
+            self._open_camera(None)
             self._preflight(plan)
             state = self._initial_state(plan)
             sid = self.store.open_session(self.subject, rig=self.participant.rig_name,
@@ -226,6 +241,7 @@ class SubjectEngine:
             if state.get("protocol_sha256") != protocol_sha256(self.protocol_text):
                 raise EngineError(f"session {sid} of {self.subject} was started with another "
                                   "protocol than the study's; it cannot be resumed by this engine")
+            self._open_camera(state.get("camera"))
             self._preflight(state["plan"])
             self.store.resume_session(sid)
         self.session_id, self.state = sid, state
@@ -270,9 +286,12 @@ class SubjectEngine:
         info = dict(self.participant.before_episode(self._rig, self.state["episodes_done"]))
         config = self._episode_config()
         started = datetime.now(UTC)
+        self._task_frame = None
         result = run_episode(self._rig, slot.direction, policy, config, noise=noise,
-                             should_stop=should_stop, on_step=on_step)
-        self._inflight = _InFlight(slot, result, policy_id, started, info, rig_before, noise_before)
+                                          task=self._task(), should_stop=should_stop, on_step=on_step)
+        frame, feats = self._task_frame or (None, None)
+        self._inflight = _InFlight(slot, result, policy_id, started, info, rig_before, noise_before,
+                                   frame, feats)
         self.status = "awaiting_label"
         if result.outcome == "failed":
             self.submit_label("failed")
@@ -345,6 +364,10 @@ class SubjectEngine:
             "cursor": 0, "next": None, "repeats": 0, "episodes_done": 0, "commits": 0,
             "x_mm_s": None, "demos": None, "rig_rng": None, "pending": None,
             "policy_zero_id": None, "own_policy_id": None, "finished": False,
+            **({"camera": {"detector": self._camera.identity,
+                           "conv_backend": self._camera.conv_backend,
+                           "calibration": None, "examples": []}}
+               if self._camera is not None else {}),
         }
 
     def _with_next(self, state: dict[str, Any]) -> dict[str, Any]:
@@ -397,9 +420,13 @@ class SubjectEngine:
         limit = max(1, self.base_config.max_repeats)
         for attempt in range(1, limit + 1):
             seen = len(faults) if faults is not None else 0
+            examples: list[dict[str, Any]] = []
             try:
                 # the participant's hooks (the app's pause and live view), where it has them
                 x = calibrate_x(self._rig, self.base_config, seed=self.state["calibration_seed"],
+                                task=self._task(),
+                                on_episode=(lambda r: self._calibration_example(r, attempt, examples))
+                                if self._camera is not None else None,
                                 should_stop=getattr(self.participant, "should_stop", None),
                                 on_step=getattr(self.participant, "on_step", None))
             except CalibrationStopped as e:
@@ -421,7 +448,135 @@ class SubjectEngine:
                               "the rig, then continue the session to calibrate again")
         self.state.update(x_mm_s=float(x), rig_rng=self.participant.rng_state(self._rig),
                           calibration_attempts=attempt)
+        if self._camera is not None:
+            self.state["camera"] = dict(self.state["camera"], calibration=examples)
         self.store.set_engine_state(self.session_id, self._with_next(self.state))
+
+    # ---- the camera task source ----------------------------------------------------------------
+    def _open_camera(self, recorded: dict[str, Any] | None) -> None:
+        """A camera study: the frozen task detector (the one the session started with, when
+        resuming: same weights, same kernels), refused if it is not the detector the session
+        recorded, or if the participant's rig has no camera. Nothing is written before."""
+        if self.task_source != "camera":
+            return
+        if not getattr(self.participant, "has_camera", False):
+            raise EngineError(
+                f"the study {self.study!r} takes its task code from the camera ([task] source = "
+                f"\"camera\") but {self.subject}'s {self.participant.rig_name} rig has no camera "
+                "(the real rig: set $TAHSC_CAMERA to the scene camera)")
+        from protocol.camera import CameraSource, describe_identity, same_features
+
+        if self._camera is None:
+            backend = (recorded or {}).get("conv_backend")
+            try:
+                self._camera = CameraSource(self.protocol.task.detector_seed, backend)
+            except (RuntimeError, ValueError):  # that kernel is not available on this computer
+                self._camera = CameraSource(self.protocol.task.detector_seed)
+        if recorded is not None and not same_features(recorded.get("detector"), self._camera.identity):
+            raise EngineError(
+                f"the running session of {self.subject} started with the task detector on {describe_identity(recorded.get('detector'))}; this computer's "
+                f"detector runs on {describe_identity(self._camera.identity)}. Its policy and "
+                "feature statistics fit the first only: set $TAHSC_VGG16_WEIGHTS as when the "
+                "session started, or abort the session and start over")
+
+    def _task(self) -> Callable[[dict], np.ndarray] | None:
+        """The camera task source for `run_episode`: the episode's first frame (the real rig's
+        `setup.info["first_frame"]`, else the rig camera's frame) through the detector, once;
+        the frame and features are kept for the episode's record. None: the given task code."""
+        if self._camera is None:
+            return None
+        self._task_frame = None
+        key = ("engine-episode", next(_TASK_KEYS))  # the detector is shared by the process
+
+        def task(info: dict) -> np.ndarray:
+            frame = info.get("first_frame")
+            if frame is None:
+                frame = self._rig.camera.frame()
+            feats = self._camera.episode_features(key, frame)
+            self._task_frame = (np.asarray(frame), feats)
+            return np.asarray(feats, dtype=np.float64)
+
+        return task
+
+    def _save_task_image(self, name: str, frame: np.ndarray | None,
+                         features: np.ndarray | None) -> str | None:
+        """Store a task image under the data dir (PNG, atomic); returns its path relative to
+        the data dir, as the episodes table's `first_frame_path` holds it."""
+        if frame is None:
+            return None
+        from rig.camera import save_task_image
+
+        rel = f"frames/{self.subject}/session-{self.session_id:05d}/{name}.png"
+        save_task_image(frame, self.store.data_dir / rel)
+        if features is not None:
+            self._camera.remember(rel, features)
+        return rel
+
+    def _calibration_example(self, r: EpisodeResult, attempt: int,
+                             examples: list[dict[str, Any]]) -> None:
+        """A calibration episode of a camera study: its task image is stored, and (if it ran)
+        it becomes an example for the feature statistics and the task head's auxiliary loss."""
+        frame, feats = self._task_frame or (None, None)
+        self._task_frame = None
+        n = getattr(self, "_calibration_episodes", 0) + 1
+        self._calibration_episodes = n
+        rel = self._save_task_image(f"calibration-{attempt:02d}-{n:03d}", frame, feats)
+        if rel is not None and r.outcome != "failed" and r.steps > 1:
+            examples.append(_task_example(self.store.data_dir, rel, r, "calibration"))
+
+    def _task_examples(self) -> list[dict[str, Any]]:
+        """The unassisted episodes before training that fix the feature statistics and are the
+        auxiliary loss's first examples: the calibration of x, then familiarization."""
+        cam = self.state.get("camera") or {}
+        return list(cam.get("calibration") or []) + list(cam.get("examples") or [])
+
+    def _example_features(self, examples: list[dict[str, Any]]) -> np.ndarray:
+        rows = []
+        for e in examples:
+            path = self.store.data_dir / e["image"]
+            data = path.read_bytes() if path.exists() else b""
+            if hashlib.sha256(data).hexdigest() != e["sha256"]:
+                raise EngineError(f"task image {path} of {self.subject} is missing or does not "
+                                  "match its recorded sha256; restore it from a backup")
+            rows.append(self._camera.image_features(self.store.data_dir, e["image"]))
+        return np.array(rows, dtype=np.float64)
+
+    def _prepare_camera_controller(self, ctrl: RLController, from_policy_zero: bool) -> None:
+        """Before training (no checkpoint yet): fix the feature statistics from the unassisted
+        episodes' first frames (a fine-tuned policy-zero keeps its own, which its actor was
+        trained on), add those episodes as the task head's auxiliary examples, and prefit the
+        head on them, as `controller.training.train_run` does with its calibration and baseline
+        episodes."""
+        examples = self._task_examples()
+        feats = self._example_features(examples)
+        agent, config = ctrl.agent, ctrl.config
+        if from_policy_zero:
+            ti = agent.actor.task_input
+            agent.set_feature_statistics(ti.feat_mean.numpy(), ti.feat_std.numpy())
+            for net in (agent.critic, agent.critic_target):
+                net.task_input.head.load_state_dict(ti.head.state_dict())
+        else:
+            if len(feats) < 2:
+                raise EngineError(f"{self.subject}: the camera task source needs the first frames "
+                                  f"of at least 2 unassisted episodes before training, got {len(feats)}")
+            agent.set_feature_statistics(*feature_statistics(feats, config.task_feature_norm))
+        omega = config.episode.omega_mm
+        for f, e in zip(feats, examples):
+            agent.add_task_example(f, np.asarray(e["displacement_mm"], dtype=np.float64) / omega)
+        agent.fit_task_head(config.task_head_prefit_steps)
+
+    def _camera_metadata(self) -> dict[str, Any]:
+        cam = self._camera
+        return {
+            "task_detector": cam.identity,
+            "feature_statistics": {
+                "tensors": ["task_input.feat_mean", "task_input.feat_std"],
+                "mode": self.base_config.task_feature_norm,
+                "frames": len(self._task_examples()),
+                "from": "the first frames of the calibration and familiarization episodes",
+            },
+            "random_vgg_weights": cam.random_weights,
+        }
 
     # ---- policies ----------------------------------------------------------------------------
     def _preflight(self, plan: list[dict[str, Any]]) -> None:
@@ -447,16 +602,43 @@ class SubjectEngine:
             loaded = load_policy(data)
         except PolicyFileError as e:
             raise PolicyFileError(f"policy {policy_id} of study {self.study!r}: {e}") from e
-        arch = loaded.metadata.get("architecture", {})
-        if int(arch.get("obs_dim", -1)) != 7:
-            raise EngineError(f"policy {policy_id} takes {arch.get('obs_dim')} observations; the "
-                              "engine gives 7 (positions + the given task code)")
+        self._check_policy_fits(policy_id, loaded.metadata)
         omega = loaded.metadata.get("omega_mm")
         if omega is not None and float(omega) != self.base_config.episode.omega_mm:
             raise EngineError(f"policy {policy_id} was trained with omega {omega} mm, this "
                               f"protocol uses {self.base_config.episode.omega_mm} mm")
         self._policies[policy_id] = to_numpy_policy(loaded)
         return self._policies[policy_id]
+
+    def _check_policy_fits(self, policy_id: str, meta: dict[str, Any]) -> None:
+        """A policy acts only through the task source it was trained with: the given task code,
+        or the camera features of the same task detector (same VGG16 weights, same mode)."""
+        arch = meta.get("architecture", {})
+        feature_dim = int(arch.get("feature_dim", 0) or 0)
+        source = arch.get("task_source") or ("camera" if feature_dim > 0 else "given")
+        if source != self.task_source:
+            raise EngineError(
+                f"policy {policy_id} was trained with the {source} task source, but study "
+                f"{self.study!r} uses the {self.task_source} one ([task] source in its protocol): "
+                f"a policy that takes {'camera features' if source == 'camera' else 'the given direction'} "
+                f"cannot act on {'camera features' if self.task_source == 'camera' else 'the given direction'}")
+        if self.task_source == "given":
+            if int(arch.get("obs_dim", -1)) != 7:
+                raise EngineError(f"policy {policy_id} takes {arch.get('obs_dim')} observations; the "
+                                  "engine gives 7 (positions + the given task code)")
+            return
+        from protocol.camera import describe_identity, same_features
+
+        want = 6 + self._camera.feature_dim
+        if int(arch.get("obs_dim", -1)) != want or feature_dim != self._camera.feature_dim:
+            raise EngineError(f"policy {policy_id} takes {arch.get('obs_dim')} observations "
+                              f"({feature_dim} camera features); this study's detector gives {want}")
+        if not same_features(meta.get("task_detector"), self._camera.identity):
+            raise EngineError(
+                f"policy {policy_id} was trained on the features of the task detector on "
+                f"{describe_identity(meta.get('task_detector'))}; this study's detector runs on "
+                f"{describe_identity(self._camera.identity)}. Its task head would read other "
+                "features: set $TAHSC_VGG16_WEIGHTS to the weights it was trained with")
 
     def _policy_for(self, slot: Slot) -> tuple[Any, str | None, Any]:
         """(policy callable or None, stored policy id or None, AR-p noise or None)."""
@@ -488,7 +670,12 @@ class SubjectEngine:
         if self._ctrl is not None:
             return self._ctrl
         block = next(b for s in self.state["plan"] for b in s["blocks"] if b["train"])
-        ctrl = RLController(self._train_config(block), seed=self.state["controller_seed"])
+        config = self._train_config(block)
+        if self._camera is not None:
+            fd = self._camera.feature_dim
+            ctrl = RLController(config, seed=self.state["controller_seed"], obs_dim=6 + fd, feature_dim=fd)
+        else:
+            ctrl = RLController(config, seed=self.state["controller_seed"])
         data = self.store.load_checkpoint(self.session_id)
         if data is not None:
             ck = load_checkpoint_bytes(data, f"checkpoint of session {self.session_id}")
@@ -506,6 +693,7 @@ class SubjectEngine:
         elif block["init"] == "policy-zero":
             pz = self.store.policy_zero(self.study)
             loaded = load_policy(self.store.load_policy_bytes(pz))
+            self._check_policy_fits(pz, loaded.metadata)
             try:
                 ctrl.agent.actor.load_state_dict(loaded.actor.state_dict())
                 ctrl.agent.actor_target.load_state_dict(loaded.actor.state_dict())
@@ -514,13 +702,19 @@ class SubjectEngine:
                                   f"protocol's networks ({e})") from e
             ctrl.agent.refresh_snapshot()
             self.state["policy_zero_id"] = pz
+            if self._camera is not None:
+                self._prepare_camera_controller(ctrl, from_policy_zero=True)
+        elif self._camera is not None:
+            self._prepare_camera_controller(ctrl, from_policy_zero=False)
         self._ctrl = ctrl
         return ctrl
 
     # ---- commits -----------------------------------------------------------------------------
     def _meta(self, f: _InFlight) -> dict[str, Any]:
         r, s = f.result, f.slot
+        image = self._save_task_image(f"episode-{self.state['commits'] + 1:06d}", f.frame, f.features)
         return {
+            "first_frame_path": image,
             "session_id": self.session_id, "stage": s.stage, "block": s.block,
             "condition": s.condition, "epoch": s.epoch, "phase": s.phase, "episode": s.episode,
             "direction": s.direction, "outcome": r.outcome, "timeout": bool(r.timeout),
@@ -559,6 +753,11 @@ class SubjectEngine:
                    episodes_done=self.state["episodes_done"] + 1,
                    commits=self.state["commits"] + 1,
                    rig_rng=self.participant.rng_state(self._rig), pending=None)
+        if (self._camera is not None and f.slot.stage == "familiarization"
+                and meta["first_frame_path"] is not None and f.result.steps > 1):
+            cam = new["camera"]
+            new["camera"] = dict(cam, examples=list(cam["examples"]) + [
+                _task_example(self.store.data_dir, meta["first_frame_path"], f.result, "familiarization")])
         new = self._with_next(new)
         if f.slot.phase == "train":
             ctrl = self._controller()
@@ -635,7 +834,10 @@ class SubjectEngine:
             meta = {
                 "omega_mm": config.episode.omega_mm, "f_max_n": config.episode.f_max_n,
                 "x_mm_s": float(self.state["x_mm_s"]), "hyperparameters": config.to_dict(),
-                "architecture": {"task_source": "given", "task_dim": 1},
+                "architecture": ({"task_source": "camera", "task_dim": config.task_dim}
+                                 if self._camera is not None else
+                                 {"task_source": "given", "task_dim": 1}),
+                **(self._camera_metadata() if self._camera is not None else {}),
                 "seed": self.state["controller_seed"], "trained_on": self.participant.rig_name,
                 "study": self.study, "subject": self.subject, "session_id": self.session_id,
                 "init": block["init"], "updates": ctrl.agent.updates,
@@ -647,6 +849,15 @@ class SubjectEngine:
             self.store.mark_policy_zero(pid)
         self.state = dict(self.state, own_policy_id=pid)
         self.store.set_engine_state(self.session_id, self.state)
+
+
+def _task_example(data_dir: Path, image: str, r: EpisodeResult, source: str) -> dict[str, Any]:
+    """An unassisted episode for the camera task source: its stored task image (relative path,
+    sha256) and the user's net displacement over it (where the stylus went, mm)."""
+    p_h = r.samples[:, 1:4]
+    digest = hashlib.sha256((Path(data_dir) / image).read_bytes()).hexdigest()
+    return {"image": image, "sha256": digest, "source": source,
+            "displacement_mm": [float(v) for v in p_h[-1] - p_h[0]]}
 
 
 def _jsonable_info(info: dict[str, Any]) -> dict[str, Any]:

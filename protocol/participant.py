@@ -61,30 +61,64 @@ class SimulatedParticipant:
 
     rig_name = "sim"
 
-    def __init__(self, subject: SimulatedSubject, rig_seed: int):
+    def __init__(self, subject: SimulatedSubject, rig_seed: int, camera_seed: int | None = None):
+        """camera_seed: the simulator gets a `SyntheticCamera(camera_seed)` (the camera task
+        source); None: no camera."""
         self.subject = subject
         self.rig_seed = int(rig_seed)
+        self.camera_seed = None if camera_seed is None else int(camera_seed)
+
+    @property
+    def has_camera(self) -> bool:
+        return self.camera_seed is not None
 
     def record_demonstrations(self, n_per_direction: int) -> DemoSet:
         return self.subject.demonstrations(n_per_direction)
 
     def make_rig(self, demos: DemoSet) -> PracticedSimRig:
-        return self.subject.make_rig(demos, seed=self.rig_seed)
+        camera = None
+        if self.camera_seed is not None:
+            from rig.synthetic_camera import SyntheticCamera
+
+            camera = SyntheticCamera(self.camera_seed)
+        return self.subject.make_rig(demos, seed=self.rig_seed, camera=camera)
 
     def before_episode(self, rig: Rig, episodes_done: int) -> dict[str, Any]:
         return {"k_u": self.subject.practise(rig, episodes_done)}  # type: ignore[arg-type]
 
     def rng_state(self, rig: Rig) -> dict[str, Any] | None:
-        return rig.rng.bit_generator.state  # type: ignore[attr-defined]
+        return _rig_rng_state(rig)
 
     def set_rng_state(self, rig: Rig, state: dict[str, Any] | None) -> None:
-        if state is not None:
-            rig.rng.bit_generator.state = state  # type: ignore[attr-defined]
+        _set_rig_rng_state(rig, state)
 
     def describe(self) -> dict[str, Any]:
-        return {"simulated": True, "traits": self.subject.traits.to_dict(),
-                "demo_seed": self.subject.seed, "rig_seed": self.rig_seed,
-                "duration_scale": self.subject.duration_scale}
+        out = {"simulated": True, "traits": self.subject.traits.to_dict(),
+               "demo_seed": self.subject.seed, "rig_seed": self.rig_seed,
+               "duration_scale": self.subject.duration_scale}
+        if self.camera_seed is not None:
+            out["camera"] = {"kind": "synthetic", "seed": self.camera_seed}
+        return out
+
+
+def _rig_rng_state(rig: Any) -> dict[str, Any]:
+    """The rig's RNG state; with a synthetic camera, `{"rig": ..., "camera": ...}` (the camera's
+    appearance and noise generators too, so a repeated episode sees the same task image)."""
+    state = rig.rng.bit_generator.state
+    get = getattr(getattr(rig, "camera", None), "get_state", None)
+    return {"rig": state, "camera": get()} if callable(get) else state
+
+
+def _set_rig_rng_state(rig: Any, state: dict[str, Any] | None) -> None:
+    if state is None:
+        return
+    if "camera" in state and "rig" in state:
+        rig.rng.bit_generator.state = state["rig"]
+        set_camera = getattr(getattr(rig, "camera", None), "set_state", None)
+        if callable(set_camera):
+            set_camera(state["camera"])
+    else:
+        rig.rng.bit_generator.state = state
 
 
 # ---- a subject at the real-time rig (real or emulated) ------------------------------------------
@@ -298,15 +332,20 @@ class RigParticipant:
 
     def __init__(self, config: RigConfig, *, episode: EpisodeConfig | None = None,
                  subject: SimulatedSubject | None = None, rig_seed: int = 0,
-                 n_intended: int = 10):
+                 n_intended: int = 10, synthetic_camera_seed: int | None = None):
         """episode: the protocol's episode settings (time limit, teleoperation map) for the
         recording episodes; subject: the simulated user of the emulated rig (its traits and
         demonstrations); rig_seed: the emulated rig's RNG (demo draws, tremor); n_intended: how
-        many of the subject's own demonstrations per direction the simulated user follows."""
+        many of the subject's own demonstrations per direction the simulated user follows;
+        synthetic_camera_seed: the emulated rig's scene camera, a `SyntheticCamera` with this seed
+        (the camera task source); None: no camera. The real rig's camera is `config.camera`."""
         if config.kind == "real" and subject is not None:
             raise ValueError("a simulated subject drives the emulated rig, not the real one")
         if config.kind == "emulated" and config.master == "simulated" and subject is None:
             raise ValueError("the emulated rig's simulated master needs a SimulatedSubject")
+        if config.kind == "real" and synthetic_camera_seed is not None:
+            raise ValueError("the real rig's camera is the webcam (RigConfig.camera), not a synthetic one")
+        self.synthetic_camera_seed = None if synthetic_camera_seed is None else int(synthetic_camera_seed)
         self.config = config
         self.episode = episode or EpisodeConfig()
         self.subject = subject
@@ -330,6 +369,12 @@ class RigParticipant:
     @property
     def simulated(self) -> bool:
         return self.subject is not None
+
+    @property
+    def has_camera(self) -> bool:
+        """The rig has a scene camera (the real rig's webcam, the emulated rig's synthetic one)."""
+        return (self.config.camera is not None if self.config.kind == "real"
+                else self.synthetic_camera_seed is not None)
 
     def observe(self, *, should_stop: Callable[[], bool] | None = None,
                 on_step: Callable[[int, np.ndarray], None] | None = None) -> None:
@@ -356,10 +401,15 @@ class RigParticipant:
             if self.subject is not None:
                 demos = self.subject.demonstrations(self.n_intended)
                 sim = replace(self.subject.sim, dt_s=c.period_s)
+            camera = None
+            if self.synthetic_camera_seed is not None:
+                from rig.synthetic_camera import SyntheticCamera
+
+                camera = SyntheticCamera(self.synthetic_camera_seed)
             return EmulatedRig(c.master, demos=demos, sim_config=sim, seed=self.rig_seed,
                                period_s=c.period_s, xi=teleop.xi,
                                offset_mm=tuple(teleop.offset_mm), libhd=c.libhd,
-                               move_speed_mm_s=c.move_speed())
+                               move_speed_mm_s=c.move_speed(), camera=camera)
         from rig.demos import default_demos
         from rig.dobot import DobotConfig, DobotSlave, WorkspaceBox
         from rig.real import RealRig, RigGeometry, task_workspace
@@ -481,11 +531,11 @@ class RigParticipant:
     def rng_state(self, rig: Any) -> dict[str, Any] | None:
         if self.subject is None or rig is None:
             return None  # a person has no random state to restore
-        return rig.rng.bit_generator.state
+        return _rig_rng_state(rig)
 
     def set_rng_state(self, rig: Any, state: dict[str, Any] | None) -> None:
-        if state is not None and self.subject is not None and rig is not None:
-            rig.rng.bit_generator.state = state
+        if self.subject is not None and rig is not None:
+            _set_rig_rng_state(rig, state)
 
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"simulated": self.subject is not None, **self.config.describe()}
@@ -493,6 +543,8 @@ class RigParticipant:
             out.update(traits=self.subject.traits.to_dict(), demo_seed=self.subject.seed,
                        rig_seed=self.rig_seed, duration_scale=self.subject.duration_scale,
                        intended_demos_per_direction=self.n_intended)
+        if self.synthetic_camera_seed is not None:
+            out["camera"] = {"kind": "synthetic", "seed": self.synthetic_camera_seed}
         return out
 
 

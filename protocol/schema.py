@@ -29,8 +29,10 @@ TEST_STAGES = ("pre", "post")
 STAGE_ORDER = ("pre", "training", "post")
 TRAIT_FIELDS = ("k_u", "k_s", "tremor_mm_s")
 """SimConfig fields that are simulated subjects' traits (rig.simulated_subject), not settings."""
-PROTOCOL_OWNED = ("epochs", "test_every", "calibration_episodes")
-"""TrainConfig fields the protocol sets from its blocks and familiarization, never as overrides."""
+PROTOCOL_OWNED = ("epochs", "test_every", "calibration_episodes", "task_source")
+"""TrainConfig fields the protocol sets from its blocks, familiarization and [task] table, never as
+overrides."""
+TASK_SOURCES = ("given", "camera")
 
 
 class ProtocolError(ValueError):
@@ -93,6 +95,19 @@ class Simulation(_Strict):
     """Overrides of rig.sim.SimConfig (not the subject traits k_u, k_s, tremor_mm_s)."""
 
 
+class Task(_Strict):
+    """Where the controller's task code comes from (SPEC section 5)."""
+
+    source: Literal["given", "camera"] = "given"
+    """`given`: the direction itself (+1 / -1), the paper's simulator; `camera`: decoded from each
+    episode's first camera frame by the frozen VGG16 task detector and the dense task head trained
+    with the DDPG networks (the rig needs a camera; the simulator gets a synthetic one)."""
+    detector_seed: int = Field(default=0, ge=0)
+    """Camera only: seed of the VGG16's random weights when no weights file is configured
+    ($TAHSC_VGG16_WEIGHTS). The same for every subject of the study, so policy-zero's features
+    are the other subjects' features."""
+
+
 class Protocol(_Strict):
     """A whole study protocol; see protocol/protocols/paper.toml for a commented example."""
 
@@ -105,6 +120,7 @@ class Protocol(_Strict):
     familiarization: Familiarization = Field(default_factory=Familiarization)
     policy_zero: PolicyZero = Field(default_factory=PolicyZero)
     simulation: Simulation = Field(default_factory=Simulation)
+    task: Task = Field(default_factory=Task)
     hyperparameters: dict[str, Any] = Field(default_factory=dict)
     """Overrides of controller.training.TrainConfig: top-level fields, and [hyperparameters.ddpg],
     [hyperparameters.episode] (and [hyperparameters.episode.teleop]) tables."""
@@ -116,7 +132,8 @@ class Protocol(_Strict):
     def train_config(self) -> TrainConfig:
         """TrainConfig defaults with this protocol's overrides applied (validated at load)."""
         config = _apply_overrides(TrainConfig(), self.hyperparameters, "hyperparameters")
-        return _replace(config, calibration_episodes=self.familiarization.calibration_episodes)
+        return _replace(config, calibration_episodes=self.familiarization.calibration_episodes,
+                        task_source=self.task.source)
 
     def sim_config(self) -> SimConfig:
         return _apply_overrides(SimConfig(), self.simulation.sim, "simulation.sim")
@@ -242,6 +259,12 @@ def _semantic_problems(p: Protocol) -> list[tuple[str, str]]:
             if trains == 0:
                 out.append((f"stages[{i}].blocks", "the training stage needs a block with "
                             "train = true"))
+    if p.task.source == "camera":
+        frames = p.familiarization.calibration_episodes + 2 * p.familiarization.epochs
+        if frames < 2:
+            out.append(("familiarization", "the camera task source fixes its feature statistics "
+                        "from the unassisted episodes before training (calibration episodes + 2 "
+                        f"per familiarization epoch): needs at least 2, this protocol has {frames}"))
     for where, what in _override_problems(TrainConfig(), p.hyperparameters, "hyperparameters"):
         out.append((where, what))
     for where, what in _override_problems(SimConfig(), p.simulation.sim, "simulation.sim"):
@@ -261,8 +284,8 @@ def _override_problems(default: Any, overrides: dict[str, Any], prefix: str) -> 
                         f"{', '.join(sorted(known - set(PROTOCOL_OWNED)))})"))
             continue
         if prefix == "hyperparameters" and key in PROTOCOL_OWNED:
-            owner = "familiarization.calibration_episodes" if key == "calibration_episodes" \
-                else f"the training block's {key}"
+            owner = {"calibration_episodes": "familiarization.calibration_episodes",
+                     "task_source": "the [task] table's source"}.get(key, f"the training block's {key}")
             out.append((where, f"set by the protocol itself ({owner}), not as an override"))
             continue
         if prefix == "simulation.sim" and key in TRAIT_FIELDS:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-PURPOSES = ("controller", "rig", "demos", "calibration")
+PURPOSES = ("controller", "rig", "demos", "calibration", "camera")
 
 
 def derive_seed(study_seed: int, index: int, purpose: str) -> int:

@@ -62,7 +62,15 @@ def simulated_subject(protocol: Protocol, study_seed: int, code: str) -> Simulat
 def make_participant(protocol: Protocol, study_seed: int, code: str) -> SimulatedParticipant:
     """The simulated subject behind `code` on the simulator."""
     return SimulatedParticipant(simulated_subject(protocol, study_seed, code),
-                                rig_seed=derive_seed(study_seed, subject_index(code), "rig"))
+                                rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
+                                camera_seed=_camera_seed(protocol, study_seed, code))
+
+
+def _camera_seed(protocol: Protocol, study_seed: int, code: str) -> int | None:
+    """The synthetic scene camera's seed (the camera task source), or None (no camera)."""
+    if protocol.task.source != "camera":
+        return None
+    return derive_seed(study_seed, subject_index(code), "camera")
 
 
 def make_rig_participant(protocol: Protocol, study_seed: int, code: str,
@@ -79,7 +87,11 @@ def make_rig_participant(protocol: Protocol, study_seed: int, code: str,
         return RigParticipant(config, episode=episode,
                               subject=simulated_subject(protocol, study_seed, code),
                               rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
-                              n_intended=protocol.familiarization.demos_per_direction)
+                              n_intended=protocol.familiarization.demos_per_direction,
+                              synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
+    if config.kind == "emulated":
+        return RigParticipant(config, episode=episode,
+                              synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
     return RigParticipant(config, episode=episode)
 
 

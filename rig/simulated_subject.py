@@ -130,10 +130,10 @@ class SimulatedSubject:
                            "duration_scale": self.duration_scale})
         return demos
 
-    def make_rig(self, demos: DemoSet, seed: int) -> PracticedSimRig:
+    def make_rig(self, demos: DemoSet, seed: int, camera=None) -> PracticedSimRig:
         """A simulator following these demonstrations with this subject's gains; `seed` drives
-        its demo draws and tremor (`rig.rng`)."""
-        return PracticedSimRig(demos, self.sim, seed=seed)
+        its demo draws and tremor (`rig.rng`); `camera`: its scene camera (a `SyntheticCamera`)."""
+        return PracticedSimRig(demos, self.sim, seed=seed, camera=camera)
 
     def practise(self, rig: PracticedSimRig, episodes_done: int) -> float:
         """Apply the practice effect before an episode; returns the vigour k_u used."""

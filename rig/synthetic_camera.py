@@ -337,6 +337,18 @@ class SyntheticCamera:
         self._direction = direction
         self._progress = progress
 
+    def get_state(self) -> dict:
+        """The camera's random state (JSON-ready): its appearance and noise generators and the
+        appearance count. Restored with `set_state` before an episode (whose `set_scene(...,
+        new_episode=True)` draws its appearance), that episode's frames come out the same again."""
+        return {"appearance": self._appearance_rng.bit_generator.state,
+                "noise": self._noise_rng.bit_generator.state, "episodes": self._episodes}
+
+    def set_state(self, state: dict) -> None:
+        self._appearance_rng.bit_generator.state = state["appearance"]
+        self._noise_rng.bit_generator.state = state["noise"]
+        self._episodes = int(state["episodes"])
+
     def frame(self) -> np.ndarray:
         """The latest frame, HxWx3 uint8 BGR: the current scene plus fresh sensor noise."""
         if self._clean is None:
