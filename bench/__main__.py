@@ -137,11 +137,22 @@ def main() -> int:
 
         from controller.task_detector import bench_feature_extraction
 
+        from controller.vgg16 import VGG16Base, nnpack_works
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             r = bench_feature_extraction(verbose=False)
-        RESULTS["vision"] = r
+            # every kernel choice, interleaved with a second "auto" run, so a lab sees which is
+            # fastest on its CPU (TaskDetector(conv_backend=...) picks one)
+            others = {}
+            for backend in ("mkldnn", "nnpack", "winograd", "auto"):
+                if backend == "nnpack" and not nnpack_works():
+                    continue
+                others[backend] = round(bench_feature_extraction(conv_backend=backend, verbose=False)["p50_ms"], 1)
+        r["plan"] = ",".join(VGG16Base("auto").layer_plan())
+        RESULTS["vision"] = dict(r, p50_ms_by_backend=others)
         print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in r.items()}, "(target < 150 ms)")
+        print("p50 ms by conv_backend:", others)
 
     if "loop" not in SKIP:
         section("Control loop at 100 Hz with the emulated rig (simulated user + pty Dobot), no training")

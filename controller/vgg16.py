@@ -44,7 +44,7 @@ TORCHVISION_STD_RGB = (0.229, 0.224, 0.225)
 """torchvision's ImageNet normalisation of RGB pixels scaled to [0, 1]."""
 
 InputConvention = Literal["caffe", "torchvision"]
-ConvBackend = Literal["auto", "nnpack", "mkldnn"]
+ConvBackend = Literal["auto", "nnpack", "mkldnn", "winograd"]
 
 WEIGHTS_FORMAT = "tahsc.vgg16-features/1"
 """Tag of the files `save_vgg16_weights` writes."""
@@ -86,10 +86,15 @@ class VGG16Base(nn.Module):
     """VGG16's 13 convolutions and 5 max-pools, then global average pooling: (N, 3, 160, 160)
     caffe-mode BGR -> (N, 512). Frozen: no parameter requires a gradient, always in eval mode.
 
-    conv_backend: "mkldnn" runs every convolution through torch's default (oneDNN) kernels, in
-        channels-last layout; "nnpack" runs the large ones through NNPACK's Winograd kernels (about
-        1.5x faster on one AVX2 core at 160x160; results agree to ~1e-6 relative); "auto" uses
-        nnpack when torch has it and a self-check passes, else mkldnn.
+    conv_backend: how the 3x3 convolutions are computed at inference (all agree to ~1e-6 relative):
+        "mkldnn": every convolution through torch's default (oneDNN) direct kernels, channels-last;
+        "nnpack": the 40x40-and-larger maps through NNPACK's Winograd kernels, the rest oneDNN;
+        "winograd": every convolution past the first through this module's Winograd F(4x4, 3x3)
+        (weights transformed once, then 36 batched matrix products), the first one oneDNN;
+        "auto" (default): per layer, what measured fastest on one AVX2 core at 160x160 input
+        (`layer_plan`): NNPACK for maps of 40x40 and up (oneDNN without a working NNPACK), Winograd
+        F(4x4, 3x3) for the 20x20 maps, oneDNN for the 10x10 maps and the 3-channel first layer.
+        The plan is a fixed rule, not timed at run time, so features do not depend on the load.
     seed: seeds the random (Kaiming-normal) weights the base starts with, until `load_state_dict`.
     """
 
@@ -107,25 +112,58 @@ class VGG16Base(nn.Module):
         self.reset_random(seed)
         self.requires_grad_(False)
         self.eval()
-        if conv_backend not in ("auto", "nnpack", "mkldnn"):
-            raise ValueError(f"conv_backend must be 'auto', 'nnpack' or 'mkldnn', got {conv_backend!r}")
-        if conv_backend == "auto":
-            conv_backend = "nnpack" if nnpack_works() else "mkldnn"
-        elif conv_backend == "nnpack" and not nnpack_works():
+        if conv_backend not in ("auto", "nnpack", "mkldnn", "winograd"):
+            raise ValueError("conv_backend must be 'auto', 'nnpack', 'mkldnn' or 'winograd', "
+                             f"got {conv_backend!r}")
+        if conv_backend == "nnpack" and not nnpack_works():
             raise RuntimeError("conv_backend='nnpack' asked for, but this torch build's NNPACK does not "
                                "work here; use conv_backend='mkldnn' or 'auto'")
         self.conv_backend: ConvBackend = conv_backend
-        if conv_backend == "mkldnn":
-            # oneDNN's direct convolutions are ~15% faster with channels-last weights and input.
-            self.features.to(memory_format=torch.channels_last)
+        self._nnpack = conv_backend in ("auto", "nnpack") and nnpack_works()
+        # (layer index, kernel) -> the weights in that kernel's layout, made on first use
+        self._derived: dict[tuple[int, str], torch.Tensor] = {}
+        # oneDNN's direct convolutions are ~15% faster with channels-last weights and input.
+        self.features.to(memory_format=torch.channels_last)
+
+    def layer_plan(self, size_px: int = 160) -> list[str]:
+        """The kernel each of the 13 convolutions uses at inference for `size_px` square input:
+        "mkldnn", "nnpack" or "winograd"."""
+        plan, hw, in_ch = [], size_px, 3
+        for v in VGG16_CONFIG:
+            if v == "M":
+                hw //= 2
+            else:
+                plan.append(self._kernel_for(in_ch, hw, hw))
+                in_ch = int(v)
+        return plan
+
+    def _kernel_for(self, in_ch: int, h: int, w: int) -> str:
+        if in_ch <= 3 or self.conv_backend == "mkldnn":
+            return "mkldnn"
+        big = h >= 40 and w >= 40
+        if self.conv_backend == "nnpack":
+            return "nnpack" if h >= 20 and w >= 20 else "mkldnn"
+        if self.conv_backend == "winograd":
+            return "winograd"
+        # auto: measured per layer on one Zen 2 core, 160x160 input (ms, oneDNN / NNPACK / F(4,3)):
+        # 64@160 25/17/40, 128@80 24/12/22, 256@40 23/11/14, 512@20 25/21/16, 512@10 8.5/14/10.
+        if big:
+            return "nnpack" if self._nnpack else "mkldnn"
+        if h >= 16 and w >= 16:
+            return "winograd"
+        return "mkldnn"
 
     def reset_random(self, seed: int) -> None:
         """Seeded random weights as torchvision initialises VGG (Kaiming normal, fan out, zero bias)."""
         g = torch.Generator().manual_seed(int(seed))
+        self._derived = {}
         with torch.no_grad():
             for m in self.features:
                 if isinstance(m, nn.Conv2d):
-                    nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu", generator=g)
+                    # drawn in NCHW order whatever the parameter's memory layout (channels-last)
+                    w = torch.empty(m.weight.shape)
+                    nn.init.kaiming_normal_(w, mode="fan_out", nonlinearity="relu", generator=g)
+                    m.weight.copy_(w)
                     nn.init.zeros_(m.bias)
 
     def train(self, mode: bool = True) -> VGG16Base:
@@ -135,14 +173,28 @@ class VGG16Base(nn.Module):
 
     def feature_maps(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) -> (N, 512, H/32, W/32): the last max-pool's output, (N, 512, 5, 5) at 160."""
-        if self.conv_backend == "nnpack" and not torch.is_grad_enabled():
-            for m in self.features:
-                if isinstance(m, nn.Conv2d) and _nnpack_pays(m, x):
-                    x = torch._nnpack_spatial_convolution(x.contiguous(), m.weight.contiguous(), m.bias, [1, 1])
-                else:
-                    x = m(x)
-            return x
-        return self.features(x.contiguous(memory_format=torch.channels_last))
+        x = x.contiguous(memory_format=torch.channels_last)
+        if torch.is_grad_enabled() or self.conv_backend == "mkldnn":
+            return self.features(x)
+        for i, m in enumerate(self.features):
+            if isinstance(m, nn.MaxPool2d):
+                x = _max_pool_2x2(x)
+                continue
+            if not isinstance(m, nn.Conv2d):
+                x = m(x)
+                continue
+            kernel = self._kernel_for(m.in_channels, x.shape[-2], x.shape[-1])
+            if kernel == "nnpack":
+                if (i, kernel) not in self._derived:
+                    self._derived[(i, kernel)] = m.weight.detach().contiguous()
+                x = torch._nnpack_spatial_convolution(x.contiguous(), self._derived[(i, kernel)], m.bias, [1, 1])
+            elif kernel == "winograd":
+                if (i, kernel) not in self._derived:
+                    self._derived[(i, kernel)] = winograd_weights(m.weight)
+                x = winograd_conv3x3(x, self._derived[(i, kernel)], m.bias)
+            else:
+                x = m(x.contiguous(memory_format=torch.channels_last))
+        return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, 160, 160) caffe-mode BGR -> (N, 512) features (GlobalAveragePooling2D)."""
@@ -152,13 +204,64 @@ class VGG16Base(nn.Module):
         """Load weights for caffe-mode input in torchvision's key layout (checked first)."""
         sd = validate_state_dict(state_dict)
         self.features.load_state_dict({k: v.to(torch.float32) for k, v in sd.items()}, strict=True)
+        self._derived = {}
         self.requires_grad_(False)
 
+    def load_state_dict(self, *args, **kwargs):  # type: ignore[override]
+        self._derived = {}  # the transformed weights are derived from the loaded ones
+        return super().load_state_dict(*args, **kwargs)
 
-def _nnpack_pays(conv: nn.Conv2d, x: torch.Tensor) -> bool:
-    # Measured on one AVX2 core (Zen 2) at 160x160 input: Winograd wins from 20x20 maps up, except
-    # for the 3-channel first layer; the 10x10 layers are faster in oneDNN.
-    return conv.in_channels > 3 and x.shape[-1] >= 20 and x.shape[-2] >= 20
+
+# Winograd F(4x4, 3x3) (Lavin & Gray 2016): a 6x6 input tile d gives the 4x4 output tile
+# A^T [(G g G^T) * (B^T d B)] A of the 3x3 cross-correlation with g; 36 products instead of 144.
+_WINO_BT = torch.tensor([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
+                         [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]], dtype=torch.float64)
+_WINO_G = torch.tensor([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
+                        [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], dtype=torch.float64)
+_WINO_AT = torch.tensor([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0],
+                         [0, 1, -1, 8, -8, 1]], dtype=torch.float64)
+_WINO_KB = torch.kron(_WINO_BT, _WINO_BT).float()  # vec(B^T d B) = KB vec(d), row-major vec
+_WINO_KA = torch.kron(_WINO_AT, _WINO_AT).float()  # vec(A^T m A) = KA vec(m)
+
+
+def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
+    """(C_out, C_in, 3, 3) -> (36, C_in, C_out): G g G^T of every kernel (in float64, then float32)."""
+    if weight.shape[-2:] != (3, 3):
+        raise ValueError(f"Winograd F(4x4, 3x3) needs 3x3 kernels, got {tuple(weight.shape)}")
+    u = torch.einsum("ai,ocij,bj->abco", _WINO_G, weight.detach().to(torch.float64), _WINO_G)
+    return u.reshape(36, weight.shape[1], weight.shape[0]).to(torch.float32).contiguous()
+
+
+def winograd_conv3x3(x: torch.Tensor, u: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """Stride-1, padding-1 3x3 convolution of a (1, C_in, H, W) batch by Winograd F(4x4, 3x3), with
+    `u` from `winograd_weights`. Returns (1, C_out, H, W) in channels-last memory. Inference only."""
+    if x.dim() != 4 or x.shape[0] != 1:
+        raise ValueError(f"winograd_conv3x3 takes one image (1, C, H, W), got {tuple(x.shape)}")
+    _, c, h, w = x.shape
+    c_out = u.shape[2]
+    nh, nw = (h + 3) // 4, (w + 3) // 4
+    hwc = x[0].permute(1, 2, 0)  # a view when x is channels-last
+    padded = F.pad(hwc, (0, 0, 1, 1 + 4 * nw - w, 1, 1 + 4 * nh - h))
+    tiles = padded.unfold(0, 6, 4).unfold(1, 6, 4)  # (nh, nw, C, 6, 6), overlapping by 2
+    t = nh * nw
+    d = tiles.permute(3, 4, 0, 1, 2).reshape(36, t * c)
+    v = (_WINO_KB @ d).view(36, t, c)
+    m = torch.bmm(v, u)  # (36, tiles, C_out): the costly part, one matrix product per tile element
+    y = (_WINO_KA @ m.view(36, t * c_out)).view(4, 4, nh, nw, c_out)
+    y = y.permute(2, 0, 3, 1, 4).reshape(4 * nh, 4 * nw, c_out)[:h, :w]
+    y = y + bias if bias is not None else y.contiguous()
+    return y.view(1, h, w, c_out).permute(0, 3, 1, 2)
+
+
+def _max_pool_2x2(x: torch.Tensor) -> torch.Tensor:
+    """VGG's 2x2, stride-2 max-pool, in the layout x comes in. torch's own max-pool is fast on
+    channels-last input only (1.1 ms at 64x160x160 on one core, 13 ms NCHW, and 8 ms to convert);
+    NNPACK's NCHW output is pooled by element-wise maxima of its four strided views (4 ms)."""
+    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        return F.max_pool2d(x, 2, 2)
+    x = x[..., : x.shape[-2] // 2 * 2, : x.shape[-1] // 2 * 2]
+    return torch.maximum(torch.maximum(x[..., 0::2, 0::2], x[..., 0::2, 1::2]),
+                         torch.maximum(x[..., 1::2, 0::2], x[..., 1::2, 1::2]))
 
 
 def nnpack_works() -> bool:

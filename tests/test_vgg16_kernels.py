@@ -1,0 +1,87 @@
+"""The VGG16 base's convolution kernels: Winograd F(4x4, 3x3), the 2x2 max-pool in both layouts,
+the per-layer plan of conv_backend="auto", and that every backend gives the same features."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from controller.vgg16 import VGG16Base, _max_pool_2x2, nnpack_works, winograd_conv3x3, winograd_weights
+
+
+@pytest.mark.parametrize("c_in,c_out,h,w", [(8, 16, 20, 20), (16, 8, 10, 10), (5, 7, 7, 9), (3, 4, 1, 6)])
+def test_winograd_matches_the_direct_convolution(c_in, c_out, h, w):
+    g = torch.Generator().manual_seed(c_in * 100 + h)
+    x = torch.randn(1, c_in, h, w, generator=g)
+    weight = torch.randn(c_out, c_in, 3, 3, generator=g)
+    bias = torch.randn(c_out, generator=g)
+    ref = F.conv2d(x.double(), weight.double(), bias.double(), padding=1)
+    with torch.inference_mode():
+        for layout in (torch.contiguous_format, torch.channels_last):
+            got = winograd_conv3x3(x.contiguous(memory_format=layout), winograd_weights(weight), bias)
+            assert got.shape == ref.shape
+            assert got.is_contiguous(memory_format=torch.channels_last)
+            err = (got.double() - ref).abs().max() / ref.abs().max()
+            assert err < 1e-5, f"relative error {err:.1e}"
+    # without a bias, too
+    got = winograd_conv3x3(x, winograd_weights(weight), None)
+    ref0 = F.conv2d(x, weight, None, padding=1)
+    assert torch.allclose(got, ref0, rtol=1e-4, atol=1e-4 * float(ref0.abs().max()))
+
+
+def test_winograd_refuses_what_it_cannot_do():
+    with pytest.raises(ValueError, match="3x3"):
+        winograd_weights(torch.zeros(4, 4, 5, 5))
+    with pytest.raises(ValueError, match="one image"):
+        winograd_conv3x3(torch.zeros(2, 4, 8, 8), winograd_weights(torch.zeros(4, 4, 3, 3)), None)
+
+
+@pytest.mark.parametrize("shape", [(1, 6, 8, 8), (1, 4, 7, 9), (1, 3, 3, 5)])
+def test_max_pool_matches_torch_in_both_layouts(shape):
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(3))
+    ref = F.max_pool2d(x, 2, 2)
+    for layout in (torch.contiguous_format, torch.channels_last):
+        got = _max_pool_2x2(x.contiguous(memory_format=layout))
+        assert torch.equal(got, ref)
+    # NaN propagates (a broken frame must not pool into finite features)
+    x[0, 0, 0, 0] = float("nan")
+    assert torch.isnan(_max_pool_2x2(x)[0, 0, 0, 0])
+
+
+def test_auto_plan_per_layer():
+    plan = VGG16Base("auto").layer_plan(160)
+    assert len(plan) == 13
+    big = "nnpack" if nnpack_works() else "mkldnn"
+    # 3-channel first layer, then 160/80/40 maps, then the 20x20 and the 10x10 maps
+    assert plan == ["mkldnn"] + [big] * 6 + ["winograd"] * 3 + ["mkldnn"] * 3
+    assert set(VGG16Base("mkldnn").layer_plan()) == {"mkldnn"}
+    assert VGG16Base("winograd").layer_plan()[1:] == ["winograd"] * 12
+    with pytest.raises(ValueError, match="conv_backend"):
+        VGG16Base("fast")
+
+
+def test_every_backend_gives_the_same_features():
+    x = torch.randn(1, 3, 160, 160, generator=torch.Generator().manual_seed(5)) * 60
+    ref = VGG16Base("mkldnn", seed=2).double()
+    with torch.inference_mode():
+        want = ref(x.double())
+        backends = ["mkldnn", "winograd", "auto"] + (["nnpack"] if nnpack_works() else [])
+        for backend in backends:
+            got = VGG16Base(backend, seed=2)(x)
+            rel = float((got.double() - want).norm() / want.norm())
+            assert rel < 1e-5, f"{backend}: relative error {rel:.1e}"
+
+
+def test_transformed_weights_follow_a_weight_change():
+    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(9)) * 60
+    base = VGG16Base("winograd", seed=0)
+    with torch.inference_mode():
+        first = base(x)
+        base.reset_random(1)  # new weights: the cached Winograd transforms must not be reused
+        second = base(x)
+        want = VGG16Base("mkldnn", seed=1)(x)
+        other = VGG16Base("mkldnn", seed=0)
+        base.load_state_dict(other.state_dict())
+        third = base(x)
+    assert torch.allclose(second, want, rtol=1e-4, atol=1e-5 * float(want.abs().max()))
+    assert torch.allclose(third, first, rtol=1e-4, atol=1e-5 * float(first.abs().max()))
+    assert not torch.allclose(first, second)
