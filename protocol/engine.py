@@ -486,13 +486,13 @@ class SubjectEngine:
         if self._camera is None:
             return None
         self._task_frame = None
-        key = ("engine-episode", next(_TASK_KEYS))  # the detector is shared by the process
 
-        def task(info: dict) -> np.ndarray:
+        def task(info: dict) -> np.ndarray:  # called once per episode, at its start
             frame = info.get("first_frame")
             if frame is None:
                 frame = self._rig.camera.frame()
-            feats = self._camera.episode_features(key, frame)
+            # a new key every episode (the detector, and its cache, are shared by the process)
+            feats = self._camera.episode_features(("engine-episode", next(_TASK_KEYS)), frame)
             self._task_frame = (np.asarray(frame), feats)
             return np.asarray(feats, dtype=np.float64)
 

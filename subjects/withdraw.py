@@ -40,7 +40,7 @@ from .codes import validate_subject_code
 from .errors import NotFoundError, SessionConflictError, StoreError
 from .records import utc_now
 
-_SUBJECT_DIRS = ("policies", "checkpoints", "demos")
+_SUBJECT_DIRS = ("policies", "checkpoints", "demos", "frames")
 
 
 class WithdrawalRefusedError(StoreError):
@@ -203,6 +203,9 @@ class WithdrawMethods(StoreBase):
         for sid in session_ids:
             files |= self._globbed(f"checkpoints/{subj.code}", f"session-{sid:05d}-*.ckpt")
             files |= self._globbed(f"demos/{subj.code}", f"session-{sid:05d}*")
+            # task images (the camera task source), the calibration's too: no episode row names those
+            files |= self._globbed(f"frames/{subj.code}/session-{sid:05d}", "*.png")
+            files |= self._globbed(f"frames/{subj.code}/session-{sid:05d}", ".*.png.tmp")
         for pid in policy_ids:
             files |= self._globbed(f"policies/{subj.code}", f"{pid}.pt")
             files |= self._globbed(f"policies/{subj.code}", f".{pid}.pt.*.tmp")
@@ -259,6 +262,10 @@ class WithdrawMethods(StoreBase):
                 done.append(rel)
             except OSError as exc:
                 failed.append((rel, exc))
+        frames = self.data_dir / "frames" / code
+        if frames.is_dir():
+            for session_dir in frames.glob("session-*"):
+                _rmdir_if_empty(session_dir)
         for folder in _SUBJECT_DIRS:
             _rmdir_if_empty(self.data_dir / folder / code)
         with self._write() as conn:
