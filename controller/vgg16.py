@@ -173,9 +173,11 @@ class VGG16Base(nn.Module):
 
     def feature_maps(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) -> (N, 512, H/32, W/32): the last max-pool's output, (N, 512, 5, 5) at 160."""
-        x = x.contiguous(memory_format=torch.channels_last)
         if torch.is_grad_enabled() or self.conv_backend == "mkldnn":
-            return self.features(x)
+            return self.features(x.contiguous(memory_format=torch.channels_last))
+        # Layouts: NNPACK takes and gives NCHW, the Winograd path gives channels-last, oneDNN and
+        # the max-pool keep the layout they get: a layout is converted only where a kernel needs
+        # it (converting 64x160x160 costs 8-16 ms, more than some layers).
         for i, m in enumerate(self.features):
             if isinstance(m, nn.MaxPool2d):
                 x = _max_pool_2x2(x)
@@ -185,15 +187,19 @@ class VGG16Base(nn.Module):
                 continue
             kernel = self._kernel_for(m.in_channels, x.shape[-2], x.shape[-1])
             if kernel == "nnpack":
-                if (i, kernel) not in self._derived:
-                    self._derived[(i, kernel)] = m.weight.detach().contiguous()
-                x = torch._nnpack_spatial_convolution(x.contiguous(), self._derived[(i, kernel)], m.bias, [1, 1])
+                if (i, "nchw") not in self._derived:
+                    self._derived[(i, "nchw")] = m.weight.detach().contiguous()
+                x = torch._nnpack_spatial_convolution(x.contiguous(), self._derived[(i, "nchw")], m.bias, [1, 1])
             elif kernel == "winograd":
                 if (i, kernel) not in self._derived:
                     self._derived[(i, kernel)] = winograd_weights(m.weight)
                 x = winograd_conv3x3(x, self._derived[(i, kernel)], m.bias)
+            elif _channels_last(x):
+                x = m(x)  # the module's weights are channels-last
             else:
-                x = m(x.contiguous(memory_format=torch.channels_last))
+                if (i, "nchw") not in self._derived:
+                    self._derived[(i, "nchw")] = m.weight.detach().contiguous()
+                x = F.conv2d(x.contiguous(), self._derived[(i, "nchw")], m.bias, padding=1)
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -255,13 +261,18 @@ def winograd_conv3x3(x: torch.Tensor, u: torch.Tensor, bias: torch.Tensor | None
 
 def _max_pool_2x2(x: torch.Tensor) -> torch.Tensor:
     """VGG's 2x2, stride-2 max-pool, in the layout x comes in. torch's own max-pool is fast on
-    channels-last input only (1.1 ms at 64x160x160 on one core, 13 ms NCHW, and 8 ms to convert);
-    NNPACK's NCHW output is pooled by element-wise maxima of its four strided views (4 ms)."""
-    if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+    channels-last input only (0.8-1.1 ms at 64x160x160 on one core, 13 ms NCHW, 8 ms to convert);
+    NNPACK's NCHW output is pooled by the maximum of row pairs, then of column pairs (2 ms)."""
+    if _channels_last(x):
         return F.max_pool2d(x, 2, 2)
     x = x[..., : x.shape[-2] // 2 * 2, : x.shape[-1] // 2 * 2]
-    return torch.maximum(torch.maximum(x[..., 0::2, 0::2], x[..., 0::2, 1::2]),
-                         torch.maximum(x[..., 1::2, 0::2], x[..., 1::2, 1::2]))
+    rows = torch.maximum(x[..., 0::2, :], x[..., 1::2, :])
+    return torch.maximum(rows[..., 0::2], rows[..., 1::2])
+
+
+def _channels_last(x: torch.Tensor) -> bool:
+    """True for channels-last memory (with more than one channel, so NCHW is ruled out)."""
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
 def nnpack_works() -> bool:
