@@ -34,6 +34,8 @@ TASK_IMAGE_SIZE_PX = 160
 """Side of the square image the VGG16 base takes (paper: input (None, 160, 160, 3))."""
 
 WEIGHTS_ENV_VAR = "TAHSC_VGG16_WEIGHTS"
+BACKEND_ENV_VAR = "TAHSC_VGG16_BACKEND"
+"""Environment variable overriding conv_backend="auto" (auto, nnpack, mkldnn or winograd)."""
 """Environment variable naming the VGG16 weights file when no path is passed."""
 
 DetectorMode = Literal["first", "first+current"]
@@ -82,7 +84,9 @@ class TaskDetector:
     seed: seed of the random weights when there is no weights file.
     input_convention: override what the weights file expects ("caffe" or "torchvision");
         None: taken from the file (see `controller.vgg16.load_vgg16_weights`).
-    conv_backend: see `controller.vgg16.VGG16Base`.
+    conv_backend: see `controller.vgg16.VGG16Base`; "auto" (the default) can be overridden for the
+        whole process by the `TAHSC_VGG16_BACKEND` environment variable (a lab whose CPU runs
+        another backend faster, as `make bench` shows).
     num_threads: torch's intra-op threads, set for the whole process (one: two threads stall on the
         2-core lab machines); None leaves torch's setting alone.
     """
@@ -106,6 +110,12 @@ class TaskDetector:
             torch.set_num_threads(int(num_threads))
         self.mode: DetectorMode = mode
         self.cache_size = int(cache_size)
+        env_backend = os.environ.get(BACKEND_ENV_VAR, "").strip()
+        if conv_backend == "auto" and env_backend:
+            if env_backend not in ("auto", "nnpack", "mkldnn", "winograd"):
+                raise ValueError(f"{BACKEND_ENV_VAR}={env_backend!r}: must be auto, nnpack, mkldnn or "
+                                 "winograd (see make bench for which is fastest here), or unset")
+            conv_backend = env_backend  # type: ignore[assignment]
         self.base = VGG16Base(conv_backend=conv_backend, seed=seed)
         if weights_path is None:
             env = os.environ.get(WEIGHTS_ENV_VAR, "").strip()

@@ -85,3 +85,20 @@ def test_transformed_weights_follow_a_weight_change():
     assert torch.allclose(second, want, rtol=1e-4, atol=1e-5 * float(want.abs().max()))
     assert torch.allclose(third, first, rtol=1e-4, atol=1e-5 * float(first.abs().max()))
     assert not torch.allclose(first, second)
+
+
+def test_backend_env_var_overrides_auto_only(monkeypatch):
+    import warnings
+
+    from controller.task_detector import BACKEND_ENV_VAR, RandomFeaturesWarning, TaskDetector
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RandomFeaturesWarning)
+        monkeypatch.setenv(BACKEND_ENV_VAR, "mkldnn")
+        assert TaskDetector().base.conv_backend == "mkldnn"
+        assert TaskDetector(conv_backend="winograd").base.conv_backend == "winograd"  # explicit wins
+        monkeypatch.setenv(BACKEND_ENV_VAR, "gpu")
+        with pytest.raises(ValueError, match="TAHSC_VGG16_BACKEND='gpu'"):
+            TaskDetector()
+        monkeypatch.delenv(BACKEND_ENV_VAR)
+        assert TaskDetector().base.conv_backend == "auto"
