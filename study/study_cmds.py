@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--subjects", type=int, default=2, help="subjects besides Subject 0 (default 2)")
     run.add_argument("--data", required=True, help="data dir of the study store (created)")
     run.add_argument("--protocol", default="paper",
-                     help="protocol file, or a shipped one by name: paper (default), quick")
+                     help="protocol file, or a shipped one by name: paper (default), quick, quick-camera")
     run.add_argument("--seed", type=int, default=None, help="study seed (default: the protocol's)")
     run.add_argument("--study", default=None, help="study name (default: the protocol's name)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
