@@ -186,6 +186,8 @@ class VGG16Base(nn.Module):
                 x = m(x)
                 continue
             kernel = self._kernel_for(m.in_channels, x.shape[-2], x.shape[-1])
+            if kernel == "winograd" and x.shape[0] != 1:
+                kernel = "mkldnn"  # the Winograd path takes one image (the first frame) at a time
             if kernel == "nnpack":
                 if (i, "nchw") not in self._derived:
                     self._derived[(i, "nchw")] = m.weight.detach().contiguous()

@@ -71,6 +71,16 @@ def test_every_backend_gives_the_same_features():
             assert rel < 1e-5, f"{backend}: relative error {rel:.1e}"
 
 
+def test_a_batch_of_frames_gives_each_frames_features():
+    x = torch.randn(3, 3, 64, 64, generator=torch.Generator().manual_seed(4)) * 60
+    with torch.inference_mode():
+        for backend in ("auto", "winograd"):
+            base = VGG16Base(backend, seed=3)
+            batch = base(x)
+            single = torch.cat([base(x[i : i + 1]) for i in range(3)])
+            assert torch.allclose(batch, single, rtol=1e-4, atol=1e-5 * float(single.abs().max()))
+
+
 def test_transformed_weights_follow_a_weight_change():
     x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(9)) * 60
     base = VGG16Base("winograd", seed=0)
