@@ -312,3 +312,26 @@ def test_withdrawing_a_camera_subject_deletes_their_task_images(study: Path, tmp
     assert not (data / "frames" / "S01").exists()
     assert any(f.startswith("frames/S01/") and "calibration-" in f for f in report["files"])
     assert len(list((data / "frames" / "S00").rglob("*.png"))) == len(list((study / "frames" / "S00").rglob("*.png")))
+
+
+def test_a_session_is_not_resumed_on_another_detector(tmp_path: Path) -> None:
+    """A paused camera session whose recorded detector is not this computer's (here: the state
+    says seed 7, as if it had started with other weights) is refused, and left as it was."""
+    data = new_study(tmp_path, "other", n_subjects=0)
+    with Store.open(data) as store:
+        row = store.get_study("other")
+        protocol = parse_protocol(row["protocol_toml"])
+        engine = SubjectEngine(store, "other", "S00", make_participant(protocol, row["seed"], "S00"))
+        assert engine.start() == "ready"  # calibrated, the calibration's task images stored
+        (s,) = store.list_sessions("S00")
+        state = s["engine_state"]
+        assert len(state["camera"]["calibration"]) == 2
+        state["camera"]["detector"]["weights"]["seed"] = 7
+        store.set_engine_state(s["id"], state)
+        engine.pause()
+        again = SubjectEngine(store, "other", "S00", make_participant(protocol, row["seed"], "S00"))
+        with pytest.raises(EngineError, match=r"started with the task detector on random VGG16 "
+                                              r"weights \(seed 7\).*runs on random VGG16 weights \(seed 0\)"):
+            again.start()
+        (s,) = store.list_sessions("S00")
+        assert s["status"] == "paused" and s["engine_state"]["cursor"] == 0
