@@ -93,8 +93,9 @@ class VGG16Base(nn.Module):
         (weights transformed once, then 36 batched matrix products), the first one oneDNN;
         "auto" (default): per layer, what measured fastest on one AVX2 core at 160x160 input
         (`layer_plan`): NNPACK for maps of 40x40 and up (oneDNN without a working NNPACK), Winograd
-        F(4x4, 3x3) for the 20x20 maps, oneDNN for the 10x10 maps and the 3-channel first layer.
-        The plan is a fixed rule, not timed at run time, so features do not depend on the load.
+        F(4x4, 3x3) for the 20x20 maps, oneDNN for the 10x10 maps and the 3-channel first layer;
+        on a CPU where torch runs AVX-512 kernels, oneDNN throughout (it won there). The plan is a
+        fixed rule, not timed at run time, so features do not depend on the machine's load.
     seed: seeds the random (Kaiming-normal) weights the base starts with, until `load_state_dict`.
     """
 
@@ -120,6 +121,9 @@ class VGG16Base(nn.Module):
                                "work here; use conv_backend='mkldnn' or 'auto'")
         self.conv_backend: ConvBackend = conv_backend
         self._nnpack = conv_backend in ("auto", "nnpack") and nnpack_works()
+        # NNPACK and this Winograd are tuned on AVX2; where torch's kernels have AVX-512, oneDNN's
+        # direct convolutions won (an Intel Xeon core: oneDNN 111 ms, NNPACK 158 ms per frame)
+        self._avx512 = cpu_capability().startswith("AVX512")
         # (layer index, kernel) -> the weights in that kernel's layout, made on first use
         self._derived: dict[tuple[int, str], torch.Tensor] = {}
         # oneDNN's direct convolutions are ~15% faster with channels-last weights and input.
@@ -147,6 +151,8 @@ class VGG16Base(nn.Module):
             return "winograd"
         # auto: measured per layer on one Zen 2 core, 160x160 input (ms, oneDNN / NNPACK / F(4,3)):
         # 64@160 25/17/40, 128@80 24/12/22, 256@40 23/11/14, 512@20 25/21/16, 512@10 8.5/14/10.
+        if self._avx512:
+            return "mkldnn"
         if big:
             return "nnpack" if self._nnpack else "mkldnn"
         if h >= 16 and w >= 16:
@@ -275,6 +281,14 @@ def _max_pool_2x2(x: torch.Tensor) -> torch.Tensor:
 def _channels_last(x: torch.Tensor) -> bool:
     """True for channels-last memory (with more than one channel, so NCHW is ruled out)."""
     return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+
+
+def cpu_capability() -> str:
+    """The vector instruction set torch's CPU kernels use here: "AVX2", "AVX512", "DEFAULT", ..."""
+    try:
+        return str(torch.backends.cpu.get_cpu_capability())
+    except (AttributeError, RuntimeError):
+        return "DEFAULT"
 
 
 def nnpack_works() -> bool:

@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from controller.vgg16 import VGG16Base, _max_pool_2x2, nnpack_works, winograd_conv3x3, winograd_weights
+from controller.vgg16 import VGG16Base, _max_pool_2x2, cpu_capability, nnpack_works, winograd_conv3x3, winograd_weights
 
 
 @pytest.mark.parametrize("c_in,c_out,h,w", [(8, 16, 20, 20), (16, 8, 10, 10), (5, 7, 7, 9), (3, 4, 1, 6)])
@@ -48,11 +48,15 @@ def test_max_pool_matches_torch_in_both_layouts(shape):
 
 
 def test_auto_plan_per_layer():
-    plan = VGG16Base("auto").layer_plan(160)
+    base = VGG16Base("auto")
+    plan = base.layer_plan(160)
     assert len(plan) == 13
     big = "nnpack" if nnpack_works() else "mkldnn"
     # 3-channel first layer, then 160/80/40 maps, then the 20x20 and the 10x10 maps
-    assert plan == ["mkldnn"] + [big] * 6 + ["winograd"] * 3 + ["mkldnn"] * 3
+    want = ["mkldnn"] + [big] * 6 + ["winograd"] * 3 + ["mkldnn"] * 3
+    assert plan == (["mkldnn"] * 13 if cpu_capability().startswith("AVX512") else want)
+    base._avx512 = True  # as on a CPU with AVX-512 kernels
+    assert base.layer_plan(160) == ["mkldnn"] * 13
     assert set(VGG16Base("mkldnn").layer_plan()) == {"mkldnn"}
     assert VGG16Base("winograd").layer_plan()[1:] == ["winograd"] * 12
     with pytest.raises(ValueError, match="conv_backend"):
