@@ -282,4 +282,5 @@ def train_run(
     if camera_task is not None:
         summary["random_vgg_weights"] = camera_task.random_weights
         summary["task_frames"] = camera_task.episodes
+        summary["task_detector_kernels"] = camera_task.detector.base.layer_plan()
     return rows, summary, ctrl

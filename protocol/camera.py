@@ -39,7 +39,10 @@ def detector_identity(detector: TaskDetector) -> dict[str, Any]:
     weights = ({"source": "random", "seed": int(info["seed"])} if info["source"] == "random"
                else {"source": "file", "sha256": str(info["sha256"])})
     return {"mode": detector.mode, "feature_dim": int(detector.feature_dim),
-            "input_px": TASK_IMAGE_SIZE_PX, "weights": weights}
+            "input_px": TASK_IMAGE_SIZE_PX, "weights": weights,
+            # provenance only (`same_features` ignores it): the kernel each convolution ran on;
+            # kernels agree to ~1e-6 relative, so a policy is not refused over them
+            "kernels": detector.base.layer_plan(TASK_IMAGE_SIZE_PX)}
 
 
 def describe_identity(identity: dict[str, Any] | None) -> str:

@@ -115,8 +115,10 @@ def test_every_episode_stores_its_task_image_and_the_session_its_detector(study:
     with Store.open(study) as store:
         for s in store.list_sessions():
             cam = s["engine_state"]["camera"]
-            assert cam["detector"] == {"mode": "first", "feature_dim": 512, "input_px": 160,
-                                       "weights": {"source": "random", "seed": 0}}
+            assert {k: v for k, v in cam["detector"].items() if k != "kernels"} == {
+                "mode": "first", "feature_dim": 512, "input_px": 160,
+                "weights": {"source": "random", "seed": 0}}
+            assert len(cam["detector"]["kernels"]) == 13
             # the statistics' and the auxiliary loss' episodes: 2 calibration + 2 familiarization
             assert [x["source"] for x in cam["calibration"] + cam["examples"]] == \
                 ["calibration"] * 2 + ["familiarization"] * 2
@@ -134,6 +136,9 @@ def test_the_stored_policy_says_camera_and_carries_the_statistics_of_the_unassis
     arch = meta["architecture"]
     assert (arch["task_source"], arch["obs_dim"], arch["feature_dim"], arch["task_dim"]) == ("camera", 518, 512, 1)
     assert meta["task_detector"]["weights"] == {"source": "random", "seed": 0}
+    from controller.vgg16 import VGG16Base
+
+    assert meta["task_detector"]["kernels"] == VGG16Base("auto").layer_plan(160)  # provenance
     assert meta["feature_statistics"]["frames"] == 4 and meta["random_vgg_weights"] is True
     loaded = load_policy(raw)  # checksum verified
     # the standardisation in the policy file = the statistics of S00's calibration and

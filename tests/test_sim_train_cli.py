@@ -86,4 +86,5 @@ def test_camera_task_head_is_trained_by_ddpg_and_the_base_stays_frozen(tmp_path)
     torch.testing.assert_close(actor_head, critic_head)
     frames = sorted((tmp_path / "frames").glob("*.png"))
     assert len(frames) == summary["task_frames"] >= 8  # calibration + baseline + training + testing episodes
+    assert len(summary["task_detector_kernels"]) == 13  # the kernel of each convolution, for provenance
     assert ctrl.agent.obs_dim == 6 + 512
