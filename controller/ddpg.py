@@ -134,7 +134,7 @@ class DDPG:
         else:
             self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr, fused=True)
         self._critic_opts = [self.critic_opt] + ([self.head_opt] if self.head_opt is not None else [])
-        self.buffer = ReplayBuffer(obs_dim, act_dim, c.buffer_size, seed=seed)
+        self.buffer = ReplayBuffer(obs_dim, act_dim, c.buffer_size, seed=seed, feature_dim=feature_dim)
         self._actor_params = actor_train
         self._critic_params = list(self.critic.parameters())
         self.task_aux = feature_dim > 0 and c.task_aux_weight > 0
