@@ -177,6 +177,8 @@ class SubjectRun:
         self._lock = threading.RLock()
         self._cv = threading.Condition(self._lock)
         self._thread: threading.Thread | None = None
+        self.torch_threads: int | None = None
+        """torch's intra-op threads in the session's worker (set to one when it starts)."""
         self._engine: Any = None
         self._stop = threading.Event()
         self._stop_reason: str | None = None
@@ -245,6 +247,7 @@ class SubjectRun:
                                    else time.monotonic() - self.episode_started),
                 "auto_label": self.auto_label, "pace": self.pace, "driver": self.driver,
                 "driver_age_s": time.monotonic() - self._driver_seen,
+                "torch_threads": self.torch_threads,
             }
 
     # ---- operator actions --------------------------------------------------------------------
@@ -472,6 +475,13 @@ class SubjectRun:
     def _work(self) -> None:
         engine = None
         try:
+            # one torch thread, as the CLI: DDPG updates and the camera's VGG16 on two threads
+            # stall at random on 2-core lab PCs, and the control loop's latency must not depend on
+            # another thread (torch's setting is per process; the app does no other torch work)
+            import torch
+
+            torch.set_num_threads(1)  # per thread under OpenMP: this worker's
+            self.torch_threads = torch.get_num_threads()
             engine = self._engine_for_run()
             self._publish(engine)
             with self._lock:

@@ -216,3 +216,28 @@ def test_refusals_and_jobs(tmp_path):
     assert job.status == "failed" and job.error == "ZeroDivisionError: division by zero"
     assert runner.submit("fine", lambda: 42).wait(10).result == 42
     runner.close()
+
+
+def test_a_run_works_on_one_torch_thread(tmp_path):
+    # the app's process may start with torch on every core; the session's worker sets one thread
+    # (two stall at random on the 2-core lab PCs) before the engine builds anything
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        data = new_data_dir(tmp_path)
+        runner = Runner(data)
+        run = runner.ensure_run("apptiny", "S00", "simulated")
+        run.set_options(auto_label=True, pace=False)
+        run.start_block("tab")
+        _wait(lambda: len(_episodes(data)) >= 1, what="the first episode")
+        assert run.view()["torch_threads"] == 1  # OpenMP's setting is per thread: the worker's
+        try:
+            run.pause("tab")
+        except RunnerError as e:  # the tiny block may have ended already
+            assert "nothing is running" in str(e)
+        run.join(30)
+        runner.close()
+    finally:
+        torch.set_num_threads(before)
