@@ -35,7 +35,7 @@ _SUMMED = ["path_length_mm"]
 _EPISODE_DEFAULTS: dict[str, object] = {
     "study": "", "session": 1, "block": 0, "phase": "test", "episode": 0, "timeout": False,
     "reward": np.nan, "mean_speed": np.nan, "mean_force": np.nan, "policy_id": "",
-    "started_at": "", "outcome": "successful",
+    "started_at": "", "outcome": "successful", "task_image": "",
 }
 
 

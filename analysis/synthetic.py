@@ -126,7 +126,7 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
                         "mean_speed": float(speed.mean()), "mean_force": float(f_mag.mean()),
                         "policy_id": "" if condition == "none" else
                         ("P-zero" if condition == "policy-zero" else f"P-{subject}"),
-                        "x_mm_s": 120.0, "started_at": clock.isoformat(),
+                        "x_mm_s": 120.0, "started_at": clock.isoformat(), "task_image": "",
                     })
                     manip = pos * 1.2 + np.array([200.0, 0.0, -30.0])
                     chunks.append({

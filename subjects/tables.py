@@ -38,6 +38,8 @@ EPISODE_COLUMNS: dict[str, str] = {
     "policy_id": "id of the policy that produced the force (empty for none)",
     "x_mm_s": "the subject's calibrated reward threshold x, mm/s",
     "started_at": "ISO 8601 UTC timestamp",
+    "task_image": "the episode's first camera frame (PNG, path relative to the data directory); "
+                  "empty for the given task source",
 }
 SAMPLE_COLUMN_DOCS: dict[str, str] = {
     "episode_id": "joins to episodes",
@@ -73,6 +75,7 @@ def episodes_table(store: Store, study: str | None = None) -> pd.DataFrame:
             e.c.id.label("episode_id"), e.c.direction, e.c.outcome, e.c.timeout, e.c.duration_s,
             e.c.reward, e.c.mean_speed_mm_s.label("mean_speed"),
             e.c.mean_force_n.label("mean_force"), e.c.policy_id, e.c.x_mm_s, e.c.started_at,
+            e.c.first_frame_path.label("task_image"),
         )
         .join(s, e.c.session_id == s.c.id)
         .join(sub, s.c.subject_id == sub.c.id)
@@ -85,6 +88,7 @@ def episodes_table(store: Store, study: str | None = None) -> pd.DataFrame:
         rows = [tuple(r) for r in conn.execute(query)]
     df = pd.DataFrame.from_records(rows, columns=list(EPISODE_COLUMNS))
     df["policy_id"] = df["policy_id"].fillna("").astype(str)
+    df["task_image"] = df["task_image"].fillna("").astype(str)
     df["started_at"] = [iso_utc(v) for v in df["started_at"]]
     df["timeout"] = df["timeout"].astype(bool)
     for col in _INT_EPISODE:

@@ -17,7 +17,8 @@ POST_LEARNING = 0.90
 
 EPISODE_COLUMNS = ["study", "subject", "session", "stage", "block", "condition", "epoch", "phase",
                    "episode", "episode_id", "direction", "outcome", "timeout", "duration_s",
-                   "reward", "mean_speed", "mean_force", "policy_id", "x_mm_s", "started_at"]
+                   "reward", "mean_speed", "mean_force", "policy_id", "x_mm_s", "started_at",
+                   "task_image"]
 SAMPLE_COLUMNS = ["episode_id", "step", "time_s", "haptic_x_mm", "haptic_y_mm", "haptic_z_mm",
                   "haptic_vx_mm_s", "haptic_vy_mm_s", "haptic_vz_mm_s", "force_x_n", "force_y_n",
                   "force_z_n", "manip_x_mm", "manip_y_mm", "manip_z_mm", "reward"]
@@ -78,7 +79,7 @@ def make_study(n_subjects: int = 6, *, epochs_per_cell: int = 5, training_epochs
                         mean_force=float(np.linalg.norm(force, axis=1).mean()),
                         policy_id="" if condition == "none" else f"P-{condition}-{subject}",
                         x_mm_s=150.0, started_at=f"2025-01-01T10:{episode_id // 60 % 60:02d}:"
-                                                 f"{episode_id % 60:02d}Z"))
+                                                 f"{episode_id % 60:02d}Z", task_image=""))
                     samples.append(pd.DataFrame({
                         "episode_id": episode_id, "step": np.arange(n_samples), "time_s": t,
                         "haptic_x_mm": pos[:, 0], "haptic_y_mm": pos[:, 1],

@@ -68,6 +68,7 @@ def episodes(data: Path):
     with Store.open(data) as store:
         e = episodes_table(store)
         e["frame"] = [store.get_episode(int(i))["first_frame_path"] for i in e.episode_id]
+    assert list(e.task_image) == list(e.frame)  # the tidy table's column for the analysis
     return e
 
 
