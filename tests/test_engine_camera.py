@@ -7,11 +7,7 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import shutil
-import subprocess
-import sys
-import textwrap
 import warnings
 from pathlib import Path
 
@@ -28,9 +24,8 @@ from protocol.study import create_simulated_study, make_participant, run_simulat
 from rig.camera import load_task_image
 from subjects import Store
 from subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, tiny_protocol
+from protocol_kit import KEY, crash, tiny_protocol
 
-ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
 
 CAMERA = ('[task]\nsource = "camera"\n[hyperparameters]\ntask_head_prefit_steps = 300\n'
@@ -232,49 +227,6 @@ def test_a_rig_without_a_camera_is_refused(tmp_path: Path) -> None:
 
 
 # ---- crash safety ------------------------------------------------------------------------------
-CHILD = textwrap.dedent("""
-    import os, sys, torch
-    torch.set_num_threads(1)
-    from subjects import Store
-    from protocol.study import make_participant, simulated_studies
-    from protocol.engine import SubjectEngine
-    from protocol.schema import parse_protocol
-    data, mode, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-    store = Store.open(data)
-    plan = simulated_studies(data)[0]
-    row = store.get_study(plan["study"])
-    protocol = parse_protocol(row["protocol_toml"])
-    steps = 0
-    def on_step(i, sample):
-        global steps
-        steps += 1
-        if mode == "step" and steps == n:
-            os._exit(9)                      # dies mid-episode
-    if mode == "commit":                     # dies after the checkpoint, before the commit
-        real_add, count = store.add_episode, 0
-        def add_episode(meta, samples, engine_state=None):
-            global count
-            if meta["phase"] == "train" and not (engine_state or {}).get("pending"):
-                count += 1
-                if count == n:
-                    os._exit(9)
-            return real_add(meta, samples, engine_state=engine_state)
-        store.add_episode = add_episode
-    for code in plan["subjects"]:
-        e = SubjectEngine(store, plan["study"], code, make_participant(protocol, row["seed"], code))
-        if e.start() != "finished":
-            e.run(on_step=on_step)
-    sys.exit(3)
-""")
-
-
-def crash(data: Path, mode: str, n: int) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-c", CHILD, str(data), mode, str(n)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 9, r.stderr[-3000:]
-
-
 def test_a_killed_camera_session_resumes_bit_identically(study: Path, tmp_path: Path) -> None:
     """Subject 0 alone, killed inside the first training episode (before any checkpoint: the
     resumed process rebuilds the statistics, the auxiliary examples and the prefit head from the

@@ -23,7 +23,7 @@ from protocol.schema import parse_protocol
 from protocol.study import create_simulated_study, make_participant, run_simulated_study
 from subjects import PolicyChecksumError, SessionConflictError, Store
 from subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, tiny_protocol
+from protocol_kit import KEY, crash, tiny_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -52,49 +52,6 @@ def completed(data: Path) -> dict[tuple, tuple[float, float]]:
     e = e[e.outcome != "failed"]
     assert not e.duplicated(KEY).any()
     return {tuple(r[k] for k in KEY): (r.reward, r.duration_s, r.outcome) for _, r in e.iterrows()}
-
-
-CHILD = textwrap.dedent("""
-    import os, sys, torch
-    torch.set_num_threads(1)
-    from subjects import Store
-    from protocol.study import make_participant, simulated_studies
-    from protocol.engine import SubjectEngine
-    from protocol.schema import parse_protocol
-    data, mode, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-    store = Store.open(data)
-    plan = simulated_studies(data)[0]
-    row = store.get_study(plan["study"])
-    protocol = parse_protocol(row["protocol_toml"])
-    steps = 0
-    def on_step(i, sample):
-        global steps
-        steps += 1
-        if mode == "step" and steps == n:
-            os._exit(9)                      # dies mid-episode
-    if mode == "commit":                     # dies after the checkpoint, before the commit
-        real_add, count = store.add_episode, 0
-        def add_episode(meta, samples, engine_state=None):
-            global count
-            if meta["phase"] == "train" and not (engine_state or {}).get("pending"):
-                count += 1
-                if count == n:
-                    os._exit(9)
-            return real_add(meta, samples, engine_state=engine_state)
-        store.add_episode = add_episode
-    for code in plan["subjects"]:
-        e = SubjectEngine(store, plan["study"], code, make_participant(protocol, row["seed"], code))
-        if e.start() != "finished":
-            e.run(on_step=on_step)
-    sys.exit(3)
-""")
-
-
-def crash(data: Path, mode: str, n: int) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-c", CHILD, str(data), mode, str(n)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 9, r.stderr[-3000:]
 
 
 def test_interrupted_and_resumed_study_gives_the_same_episodes_as_an_uninterrupted_one(tmp_path: Path) -> None:
