@@ -252,3 +252,16 @@ def test_ddpg_checkpoint_small_and_exact():
     back = DDPG(OBS, 3, DDPGConfig(buffer_size=10_000, hidden=(64, 48)), seed=1, feature_dim=F)
     back.load_state_dict(sd)
     same_batches(ag.buffer, back.buffer, n=5)
+
+
+def test_ddpg_loads_a_checkpoint_of_the_previous_replay_format():
+    cfg = DDPGConfig(buffer_size=1000, hidden=(64, 48))
+    ag = DDPG(OBS, 3, cfg, seed=0, feature_dim=F)
+    ref = FullObsReplay(OBS, 3, 1000, seed=0)
+    for ep in episodes(seed=12, n=4):
+        ag.buffer.add_batch(*ep)
+        ref.add_batch(*ep)
+    old = roundtrip({**ag.state_dict(), "buffer": ref.state_dict()})
+    back = DDPG(OBS, 3, cfg, seed=1, feature_dim=F)
+    back.load_state_dict(old)
+    same_batches(back.buffer, ref, n=5)
