@@ -83,6 +83,17 @@ class Actor(nn.Module):
         return self.squash_(self.preactivation(obs))
 
 
+def _uninitialised_linear(in_features: int, out_features: int, bias: bool = True) -> nn.Linear:
+    """An nn.Linear whose parameters are left for the caller to fill, drawing no random numbers
+    (as torch.nn.utils.skip_init, which goes through torch's Python reference kernels and imports
+    sympy: seconds on a busy lab PC, the first time a study's training block starts)."""
+    layer = nn.Linear(in_features, out_features, bias=bias, device="meta")
+    layer.weight = nn.Parameter(torch.empty(out_features, in_features))
+    if bias:
+        layer.bias = nn.Parameter(torch.empty(out_features))
+    return layer
+
+
 class Critic(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int = 3, hidden: tuple[int, int] = (400, 300),
                  feature_dim: int = 0, task_dim: int = 1):
@@ -93,8 +104,8 @@ class Critic(nn.Module):
         # the actor's gradient through the critic needs only the small W_a (the same function; the
         # weights are initialised as one Linear(hidden0 + act_dim) would be).
         joint = nn.Linear(hidden[0] + act_dim, hidden[1])
-        self.l2 = torch.nn.utils.skip_init(nn.Linear, hidden[0], hidden[1])
-        self.l2_action = torch.nn.utils.skip_init(nn.Linear, act_dim, hidden[1], bias=False)
+        self.l2 = _uninitialised_linear(hidden[0], hidden[1])
+        self.l2_action = _uninitialised_linear(act_dim, hidden[1], bias=False)
         with torch.no_grad():
             self.l2.weight.copy_(joint.weight[:, : hidden[0]])
             self.l2.bias.copy_(joint.bias)

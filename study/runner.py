@@ -596,6 +596,29 @@ class SubjectRun:
 
 
 # ---- the runner of one data directory ----------------------------------------------------------
+_WARMED = threading.Event()
+
+
+def _warm_up_torch() -> None:
+    """Import, in the background and once per process, what the first training block needs: a
+    torch optimizer's first construction imports torch._dynamo and sympy, seconds of Python that,
+    fought for by the app's reruns, held a subject 25 s at "Waiting for the first samples" on a
+    busy 2-core PC. Done while the experimenter is still choosing the subject."""
+    if _WARMED.is_set():
+        return
+    _WARMED.set()
+
+    def warm() -> None:
+        try:
+            import torch
+
+            torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+        except Exception:  # only a head start: the engine imports for real when it needs to
+            log.debug("torch warm-up failed", exc_info=True)
+
+    threading.Thread(target=warm, name="torch-warm-up", daemon=True).start()
+
+
 class Runner:
     """Every subject run and background job of one data directory, and the e-stop latch."""
 
@@ -608,6 +631,8 @@ class Runner:
         self._runs: dict[tuple[str, str], SubjectRun] = {}
         self._jobs: dict[str, Job] = {}
         self.estop_at: datetime | None = None
+        _warm_up_torch()
+
 
     def get_run(self, study: str, subject: str) -> SubjectRun | None:
         with self._lock:
