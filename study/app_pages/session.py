@@ -253,7 +253,7 @@ def safe_panel() -> None:
 
 active = runner.get_run(study, subject)
 fast = active is not None and (active.active or active.phase == "awaiting_label")
-st.fragment(safe_panel, run_every=0.5 if fast else 2.0)()
+st.fragment(safe_panel, run_every=1.0 if fast else 2.0)()
 
 # ---- NASA-TLX after each test block --------------------------------------------------------------
 due = tlx_due(store, study, subject)
