@@ -159,6 +159,7 @@ class SubjectEngine:
         self.task_source: str = self.protocol.task.source
         self._camera: Any = None  # protocol.camera.CameraSource of a camera study
         self._task_frame: tuple[np.ndarray, np.ndarray] | None = None
+        self._calibration_episodes = 0  # numbers the calibration's task images
 
     # ---- where we are ------------------------------------------------------------------------
     @property
@@ -286,7 +287,6 @@ class SubjectEngine:
         info = dict(self.participant.before_episode(self._rig, self.state["episodes_done"]))
         config = self._episode_config()
         started = datetime.now(UTC)
-        self._task_frame = None
         result = run_episode(self._rig, slot.direction, policy, config, noise=noise,
                                           task=self._task(), should_stop=should_stop, on_step=on_step)
         frame, feats = self._task_frame or (None, None)
@@ -518,9 +518,9 @@ class SubjectEngine:
         it becomes an example for the feature statistics and the task head's auxiliary loss."""
         frame, feats = self._task_frame or (None, None)
         self._task_frame = None
-        n = getattr(self, "_calibration_episodes", 0) + 1
-        self._calibration_episodes = n
-        rel = self._save_task_image(f"calibration-{attempt:02d}-{n:03d}", frame, feats)
+        self._calibration_episodes += 1
+        rel = self._save_task_image(f"calibration-{attempt:02d}-{self._calibration_episodes:03d}",
+                                    frame, feats)
         if rel is not None and r.outcome != "failed" and r.steps > 1:
             examples.append(_task_example(self.store.data_dir, rel, r, "calibration"))
 
