@@ -194,7 +194,11 @@ def main() -> int:
             g = figs[f"test_epoch_{e}"]
             print(f"testing epoch {e}: {g['time_s']:.2f} s, {100 * g['reduction_vs_unassisted']:.1f}% below "
                   f"unassisted (target >= 20%), {g['timeouts']} timeouts")
-        print("push along the path (N), per seed:", json.dumps(figs["push_along_path_n"]), "(target > 0 both ways)")
+        print("push along the path (N, mean +- standard error over each direction's episodes; target > 0 both ways):")
+        for seed, push in figs["push_along_path_n"].items():
+            print(f"  seed {seed}: " + ", ".join(
+                f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} of "
+                f"{push['episodes']} episodes > 0)" for d in ("+1", "-1")))
 
     out = Path("runs/bench.json")
     out.parent.mkdir(exist_ok=True)
