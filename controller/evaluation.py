@@ -10,7 +10,7 @@ PUSH_EPISODES_PER_DIRECTION = 10
 """Noise-free episodes per direction behind `push_along_path`. A policy's push varies from episode
 to episode (the demo the simulated user follows, the camera scene), by up to 0.3-0.4 N (sd) for a
 camera policy; with 10 episodes the standard error of the mean is about a third of that spread,
-with 2 it was about 70%."""
+with 2 it is about 70%."""
 
 
 def push_along_path(rig, policy, config: EpisodeConfig, task=None,
