@@ -34,9 +34,9 @@ TASK_IMAGE_SIZE_PX = 160
 """Side of the square image the VGG16 base takes (paper: input (None, 160, 160, 3))."""
 
 WEIGHTS_ENV_VAR = "TAHSC_VGG16_WEIGHTS"
+"""Environment variable naming the VGG16 weights file when no path is passed."""
 BACKEND_ENV_VAR = "TAHSC_VGG16_BACKEND"
 """Environment variable overriding conv_backend="auto" (auto, nnpack, mkldnn or winograd)."""
-"""Environment variable naming the VGG16 weights file when no path is passed."""
 
 DetectorMode = Literal["first", "first+current"]
 
