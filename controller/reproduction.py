@@ -35,7 +35,9 @@ class SimSetup:
     """Where the camera task source saves the first frames it used (one folder per seed)."""
 
 
-def _make_rig(setup: SimSetup, seed: int):
+def make_sim_rig(setup: SimSetup, seed: int):
+    """The simulator a seed trains (or is checked) on: the demos, the simulator settings and, for
+    the camera task source, a synthetic camera seeded from the same seed."""
     from dataclasses import replace
 
     from rig.demos import DemoSet, default_demos
@@ -55,7 +57,7 @@ def run_seed(config: TrainConfig, seed: int, setup: SimSetup = SimSetup(), progr
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    rig = _make_rig(setup, seed)
+    rig = make_sim_rig(setup, seed)
     frame_dir = f"{setup.frames_dir}/seed-{seed}" if setup.frames_dir else None
     rows, summary, ctrl = train_run(rig, config, seed, progress=progress, frame_dir=frame_dir)
     task_arch = {"task_source": config.task_source, "task_dim": 1}

@@ -21,6 +21,19 @@ def _cmd_sim_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim_check(args: argparse.Namespace) -> int:
+    from study.sim_check import describe, sim_check
+
+    figures = sim_check(args.policy, episodes=args.episodes, epochs=args.epochs, seed=args.seed,
+                        demos=args.demos, user_model=args.user_model)
+    print(describe(figures))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(figures, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tahsc", description="TAHSC haptic shared control: simulation, studies, reports.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -45,6 +58,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated user: 'effort' (default: pushes harder when held back) or the paper's 'paper' model")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_sim_train)
+    ck = simsub.add_parser("check", help="check a stored policy on fresh simulator scenes: its epoch time against "
+                                         "unassisted, and its push along the path in each direction")
+    ck.add_argument("policy", help="a policy file (.pt), e.g. runs/sim/policies/seed-0.pt")
+    ck.add_argument("--episodes", type=int, default=10, help="noise-free episodes per direction for the push (default 10)")
+    ck.add_argument("--epochs", type=int, default=5, help="unassisted and assisted testing epochs (default 5 each)")
+    ck.add_argument("--seed", type=int, default=1000,
+                    help="simulator seed (default 1000: scenes the reproduction's seeds did not train on)")
+    ck.add_argument("--demos", default=None, help="demonstration dataset (.npz); default: the shipped one")
+    ck.add_argument("--user-model", choices=["effort", "paper"], default="effort",
+                    help="simulated user: 'effort' (default) or the paper's 'paper' model")
+    ck.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ck.set_defaults(func=_cmd_sim_check)
 
     for name in ("study.study_cmds", "study.rig_cmds", "study.report_cmds"):
         try:

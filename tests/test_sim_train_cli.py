@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from controller.policy_file import load_policy
-from controller.reproduction import SimSetup, _make_rig
+from controller.reproduction import SimSetup, make_sim_rig
 from controller.training import TrainConfig, train_run
 
 
@@ -48,7 +48,7 @@ def test_sim_train_refuses_bad_arguments(tmp_path):
 def test_camera_task_head_is_trained_by_ddpg_and_the_base_stays_frozen(tmp_path):
     torch.set_num_threads(1)
     config = replace(TrainConfig(), epochs=2, task_source="camera", baseline_epochs=1, calibration_episodes=2)
-    rig = _make_rig(SimSetup(camera=True), seed=0)
+    rig = make_sim_rig(SimSetup(camera=True), seed=0)
     captured = {}
     import controller.training as tr
 
