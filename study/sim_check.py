@@ -8,6 +8,7 @@ the policy generalises, not how it did on the episodes it learned from."""
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -54,6 +55,15 @@ def _detector_seed(meta: dict, where: str) -> int:
     raise ValueError(f"{where}: unknown VGG16 weights source {source!r} in its metadata")
 
 
+def _is_export(path: Path) -> bool:
+    """A store's policy export (a zip of policy.pt and metadata.json), not a policy file (which
+    torch also writes as a zip)."""
+    if not zipfile.is_zipfile(path):
+        return False
+    with zipfile.ZipFile(path) as zf:
+        return "metadata.json" in zf.namelist()
+
+
 def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: int = CHECK_SEED,
               demos: str | None = None, user_model: str = "effort") -> dict:
     """Check a policy file on the simulator: `epochs` unassisted and `epochs` assisted testing
@@ -72,12 +82,21 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
 
     from controller.episode import EpisodeConfig, run_episode
     from controller.evaluation import push_along_path
-    from controller.policy_file import load_policy
+    from controller.policy_file import PolicyFileError, load_policy
     from controller.reproduction import SimSetup, make_sim_rig
     from controller.training import CameraTask, auto_label, epoch_row
 
     torch.set_num_threads(1)
-    loaded = load_policy(path)  # refuses a tampered or pickled file, naming it and the problem
+    if _is_export(path):  # a study's policy, exported from the app or the store
+        from subjects import read_policy_export
+
+        data, _ = read_policy_export(path)  # its sha256 checked against the export's metadata
+        try:
+            loaded = load_policy(data)
+        except PolicyFileError as e:
+            raise PolicyFileError(f"{path} (policy.pt): {e}") from e
+    else:
+        loaded = load_policy(path)  # refuses a tampered or pickled file, naming it and the problem
     meta = loaded.metadata
     arch = meta.get("architecture", {})
     camera = (arch.get("task_source") or ("camera" if arch.get("feature_dim") else "given")) == "camera"

@@ -3,6 +3,7 @@ per-step samples, NASA-TLX questionnaires, policies (bytes + lineage + sha256) a
 in SQLite (WAL) or any SQLAlchemy database. `subjects.tables` gives the tidy tables."""
 
 from .codes import SUBJECT_CODE_RULE, next_subject_code, validate_subject_code
+from .policies import read_policy_export
 from .errors import (
     CheckpointChecksumError,
     NotFoundError,
@@ -35,5 +36,6 @@ __all__ = [
     "WithdrawalIncompleteError",
     "WithdrawalRefusedError",
     "next_subject_code",
+    "read_policy_export",
     "validate_subject_code",
 ]

@@ -236,7 +236,7 @@ class PolicyMethods(StoreBase):
         row go to `imported_from`. Importing a policy already here returns its id unchanged.
         """
         src = Path(path)
-        data, meta = _read_export(src)
+        data, meta = read_policy_export(src)
         with self._read() as conn:
             existing = conn.execute(select(t.policies).where(t.policies.c.id == meta["id"])).first()
         if existing is not None:
@@ -272,8 +272,10 @@ class PolicyMethods(StoreBase):
         return str(meta["id"])
 
 
-def _read_export(src: Path) -> tuple[bytes, dict[str, Any]]:
-    """The verified bytes and metadata of an export file; raises before anything is written."""
+def read_policy_export(src: Path) -> tuple[bytes, dict[str, Any]]:
+    """The verified bytes and metadata of a policy export file (`Store.export_policy`): its layout,
+    fields and the policy's sha256 are checked; raises PolicyImportError or PolicyChecksumError
+    before anything is written."""
     try:
         with zipfile.ZipFile(src) as zf:
             names = set(zf.namelist())

@@ -2,6 +2,7 @@
 
 import io
 import json
+import zipfile
 
 import pytest
 import torch
@@ -93,3 +94,29 @@ def test_check_of_a_random_weights_camera_policy_refuses_a_weights_file(tmp_path
     monkeypatch.setenv("TAHSC_VGG16_WEIGHTS", str(weights))
     code, _, err = _check(capsys, policy)
     assert code == 2 and "RANDOM VGG16 weights (seed 3)" in err and "unset it" in err
+
+
+def test_check_reads_a_study_policy_export_and_refuses_a_flipped_one(tmp_path, capsys):
+    from subjects import Store
+
+    policy = _task_push_policy(tmp_path / "p.pt", 1.0)
+    store = Store.open(tmp_path / "lab")
+    try:
+        store.add_study("pilot", "", seed=1)
+        store.add_subject("pilot", "S01")
+        pid = store.add_policy("S01", open(policy, "rb").read(), {"hyperparameters": {}})
+        export = store.export_policy(pid, tmp_path / "S01-policy.zip")
+    finally:
+        store.close()
+    code, out, _ = _check(capsys, str(export), "--episodes", "2", "--epochs", "1", "--json", str(tmp_path / "e.json"))
+    assert code == 0 and "S01-policy.zip" in out
+    figs = json.loads((tmp_path / "e.json").read_text())
+    assert figs["push_along_path_n"]["+1"] > 0.3 and figs["push_along_path_n"]["-1"] > 0.3
+
+    # the same export with another policy.pt (an opposing one) under the genuine metadata
+    other = open(_task_push_policy(tmp_path / "other.pt", -1.0), "rb").read()
+    with zipfile.ZipFile(export) as src, zipfile.ZipFile(tmp_path / "swapped.zip", "w") as dst:
+        dst.writestr("metadata.json", src.read("metadata.json"))
+        dst.writestr("policy.pt", other)
+    code, _, err = _check(capsys, str(tmp_path / "swapped.zip"))
+    assert code == 2 and "swapped.zip" in err and "does not match its metadata" in err
