@@ -46,3 +46,34 @@ def push_along_path(rig, policy, config: EpisodeConfig, task=None,
         out["se"][key] = float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else None
         out["episodes_positive"][key] = float((means > 0).mean())
     return out
+
+
+def check_policy(rig, policy, config: EpisodeConfig, task=None, epochs: int = 5,
+                 episodes_per_direction: int = PUSH_EPISODES_PER_DIRECTION) -> dict:
+    """What a trained policy does on `rig`, without learning: `epochs` unassisted and `epochs`
+    assisted testing epochs (no noise; one episode per direction each) of the same simulated user,
+    then `push_along_path`. Returns the epoch times (s), the assisted time's reduction against the
+    unassisted one, the timeouts, the assisted epoch return and the push (`push_along_path_n`)."""
+    from controller.training import auto_label, epoch_row
+
+    if epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {epochs}")
+
+    def epoch(pol) -> dict:
+        return epoch_row([auto_label(run_episode(rig, d, pol, config, task=task)) for d in (1, -1)])
+
+    unassisted = [epoch(None) for _ in range(epochs)]
+    assisted = [epoch(policy) for _ in range(epochs)]
+    t0 = float(np.mean([r["time_s"] for r in unassisted]))
+    t1 = float(np.mean([r["time_s"] for r in assisted]))
+    return {
+        "epochs": int(epochs),
+        "unassisted_epoch_time_s": t0,
+        "assisted_epoch_time_s": t1,
+        "reduction_vs_unassisted": 1.0 - t1 / t0,
+        "unassisted_timeouts": int(sum(r["timeouts"] for r in unassisted)),
+        "assisted_timeouts": int(sum(r["timeouts"] for r in assisted)),
+        "assisted_epoch_reward": float(np.mean([r["reward"] for r in assisted])),
+        "push_along_path_n": push_along_path(rig, policy, config, task=task,
+                                             episodes_per_direction=episodes_per_direction),
+    }

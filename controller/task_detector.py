@@ -235,3 +235,38 @@ def bench_feature_extraction(
 
 if __name__ == "__main__":
     bench_feature_extraction()
+
+
+def detector_seed_for_policy(meta: dict, where: str) -> int:
+    """The `seed` to rebuild, with `TaskDetector(seed=...)`, the detector a camera policy was trained
+    on, from the policy's metadata (a study's `task_detector` identity or a `tahsc sim train`
+    policy's `architecture.detector`): random VGG16 weights of that seed, refused while
+    $TAHSC_VGG16_WEIGHTS names a file; or the file that variable names, whose sha256 must match when
+    the policy recorded one. Only mode "first". `where` names the policy in the errors."""
+    identity = meta.get("task_detector")  # a study's policy (protocol.camera.detector_identity)
+    detector = meta.get("architecture", {}).get("detector")  # a `tahsc sim train` policy
+    if identity:
+        weights = identity.get("weights") or {}
+        source, seed, sha, mode = weights.get("source"), weights.get("seed"), weights.get("sha256"), identity.get("mode")
+    elif detector:
+        source, seed, sha, mode = detector.get("weights"), detector.get("seed"), None, detector.get("mode")
+    else:
+        raise ValueError(f"{where}: a camera policy without a recorded task detector; cannot rebuild its features")
+    if mode not in (None, "first"):
+        raise ValueError(f"{where}: trained with detector mode {mode!r}; the check runs mode 'first' only")
+    env = os.environ.get(WEIGHTS_ENV_VAR, "").strip()
+    if source == "random":
+        if env:
+            raise ValueError(f"{where}: trained on RANDOM VGG16 weights (seed {seed}), but ${WEIGHTS_ENV_VAR} names "
+                             f"a weights file ({env}): unset it to check this policy on the features it learned")
+        return int(seed or 0)
+    if source == "file":
+        if not env:
+            raise ValueError(f"{where}: trained on a VGG16 weights file: set ${WEIGHTS_ENV_VAR} to that file")
+        if not Path(env).is_file():
+            raise FileNotFoundError(f"${WEIGHTS_ENV_VAR}={env!r} names no file")
+        if sha and file_sha256(env) != sha:
+            raise ValueError(f"{where}: trained on the VGG16 weights file with sha256 {sha[:16]}..., "
+                             f"but ${WEIGHTS_ENV_VAR} names another ({env})")
+        return int(seed or 0)
+    raise ValueError(f"{where}: unknown VGG16 weights source {source!r} in its metadata")

@@ -7,52 +7,14 @@ the policy generalises, not how it did on the episodes it learned from."""
 
 from __future__ import annotations
 
-import os
 import zipfile
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 
 CHECK_SEED = 1000
 """Default simulator seed of the check: the reproduction's seeds are 0 up to the number of seeds,
 so its scenes are new to the policy."""
-
-
-def _detector_seed(meta: dict, where: str) -> int:
-    """The VGG16 weights a camera policy was trained on, as the detector must be rebuilt: random
-    weights of a seed (the only kind the check can rebuild without a file), or the file named by
-    $TAHSC_VGG16_WEIGHTS, whose sha256 must match when the policy recorded one."""
-    from controller.task_detector import WEIGHTS_ENV_VAR
-    from controller.vgg16 import file_sha256
-
-    identity = meta.get("task_detector")  # a study's policy (protocol.camera.detector_identity)
-    detector = meta.get("architecture", {}).get("detector")  # a `tahsc sim train` policy
-    if identity:
-        weights = identity.get("weights") or {}
-        source, seed, sha, mode = weights.get("source"), weights.get("seed"), weights.get("sha256"), identity.get("mode")
-    elif detector:
-        source, seed, sha, mode = detector.get("weights"), detector.get("seed"), None, detector.get("mode")
-    else:
-        raise ValueError(f"{where}: a camera policy without a recorded task detector; cannot rebuild its features")
-    if mode not in (None, "first"):
-        raise ValueError(f"{where}: trained with detector mode {mode!r}; the check runs mode 'first' only")
-    env = os.environ.get(WEIGHTS_ENV_VAR, "").strip()
-    if source == "random":
-        if env:
-            raise ValueError(f"{where}: trained on RANDOM VGG16 weights (seed {seed}), but ${WEIGHTS_ENV_VAR} names "
-                             f"a weights file ({env}): unset it to check this policy on the features it learned")
-        return int(seed or 0)
-    if source == "file":
-        if not env:
-            raise ValueError(f"{where}: trained on a VGG16 weights file: set ${WEIGHTS_ENV_VAR} to that file")
-        if not Path(env).is_file():
-            raise FileNotFoundError(f"${WEIGHTS_ENV_VAR}={env!r} names no file")
-        if sha and file_sha256(env) != sha:
-            raise ValueError(f"{where}: trained on the VGG16 weights file with sha256 {sha[:16]}..., "
-                             f"but ${WEIGHTS_ENV_VAR} names another ({env})")
-        return int(seed or 0)
-    raise ValueError(f"{where}: unknown VGG16 weights source {source!r} in its metadata")
 
 
 def _is_export(path: Path) -> bool:
@@ -80,11 +42,11 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
         raise FileNotFoundError(f"demo dataset {demos} does not exist")
     import torch
 
-    from controller.episode import EpisodeConfig, run_episode
-    from controller.evaluation import push_along_path
+    from controller.episode import EpisodeConfig
+    from controller.evaluation import check_policy
     from controller.policy_file import PolicyFileError, load_policy
     from controller.reproduction import SimSetup, make_sim_rig
-    from controller.training import CameraTask, auto_label, epoch_row
+    from controller.task_detector import detector_seed_for_policy
 
     torch.set_num_threads(1)
     if _is_export(path):  # a study's policy, exported from the app or the store
@@ -105,27 +67,20 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
     ep = replace(EpisodeConfig(), x_mm_s=float(meta["x_mm_s"]),
                  omega_mm=float(meta.get("omega_mm", EpisodeConfig().omega_mm)),
                  f_max_n=float(meta.get("f_max_n", EpisodeConfig().f_max_n)))
-    detector_seed = _detector_seed(meta, str(path)) if camera else None
+    detector_seed = detector_seed_for_policy(meta, str(path)) if camera else None
     rig = make_sim_rig(SimSetup(demos_path=demos, camera=camera,
-                             sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0}), seed)
+                                sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0}), seed)
     task = None
     if camera:
         import warnings
 
         from controller.task_detector import RandomFeaturesWarning
+        from controller.training import CameraTask
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RandomFeaturesWarning)  # the metadata says which weights
             task = CameraTask(rig, None, detector_seed)
-    act = loaded.snapshot()
-
-    def epoch(policy) -> dict:
-        return epoch_row([auto_label(run_episode(rig, d, policy, ep, task=task)) for d in (1, -1)])
-
-    unassisted = [epoch(None) for _ in range(epochs)]
-    assisted = [epoch(act) for _ in range(epochs)]
-    t0 = float(np.mean([r["time_s"] for r in unassisted]))
-    t1 = float(np.mean([r["time_s"] for r in assisted]))
+    figures = check_policy(rig, loaded.snapshot(), ep, task=task, epochs=epochs, episodes_per_direction=episodes)
     return {
         "policy": str(path),
         "weights_sha256": meta.get("weights_sha256"),
@@ -133,14 +88,7 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
         "simulator_seed": seed,
         "user_model": user_model,
         "x_mm_s": float(meta["x_mm_s"]),
-        "epochs": epochs,
-        "unassisted_epoch_time_s": t0,
-        "assisted_epoch_time_s": t1,
-        "reduction_vs_unassisted": 1.0 - t1 / t0,
-        "unassisted_timeouts": int(sum(r["timeouts"] for r in unassisted)),
-        "assisted_timeouts": int(sum(r["timeouts"] for r in assisted)),
-        "assisted_epoch_reward": float(np.mean([r["reward"] for r in assisted])),
-        "push_along_path_n": push_along_path(rig, act, ep, task=task, episodes_per_direction=episodes),
+        **figures,
         **({"task_frames": task.episodes, "detector_seed": detector_seed} if camera else {}),
     }
 

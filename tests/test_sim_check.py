@@ -120,3 +120,28 @@ def test_check_reads_a_study_policy_export_and_refuses_a_flipped_one(tmp_path, c
         dst.writestr("policy.pt", other)
     code, _, err = _check(capsys, str(tmp_path / "swapped.zip"))
     assert code == 2 and "swapped.zip" in err and "does not match its metadata" in err
+
+
+def test_detector_seed_for_a_policy_trained_on_a_weights_file(tmp_path, monkeypatch):
+    from controller.task_detector import detector_seed_for_policy
+    from controller.vgg16 import file_sha256
+
+    weights, other = tmp_path / "vgg16.pt", tmp_path / "other.pt"
+    weights.write_bytes(b"the weights the policy was trained on")
+    other.write_bytes(b"some other weights")
+    meta = {"task_detector": {"mode": "first", "weights": {"source": "file", "sha256": file_sha256(weights)}}}
+    monkeypatch.delenv("TAHSC_VGG16_WEIGHTS", raising=False)
+    with pytest.raises(ValueError, match="set \\$TAHSC_VGG16_WEIGHTS to that file"):
+        detector_seed_for_policy(meta, "p.pt")
+    monkeypatch.setenv("TAHSC_VGG16_WEIGHTS", str(other))
+    with pytest.raises(ValueError, match="names another"):
+        detector_seed_for_policy(meta, "p.pt")
+    monkeypatch.setenv("TAHSC_VGG16_WEIGHTS", str(weights))
+    assert detector_seed_for_policy(meta, "p.pt") == 0
+    with pytest.raises(ValueError, match="mode 'first' only"):
+        detector_seed_for_policy({"task_detector": {**meta["task_detector"], "mode": "first+current"}}, "p.pt")
+    monkeypatch.delenv("TAHSC_VGG16_WEIGHTS")
+    study_random = {"task_detector": {"mode": "first", "weights": {"source": "random", "seed": 11}}}
+    assert detector_seed_for_policy(study_random, "p.pt") == 11
+    with pytest.raises(ValueError, match="without a recorded task detector"):
+        detector_seed_for_policy({"architecture": {"task_source": "camera"}}, "p.pt")
