@@ -233,10 +233,6 @@ def bench_feature_extraction(
     return result
 
 
-if __name__ == "__main__":
-    bench_feature_extraction()
-
-
 def detector_seed_for_policy(meta: dict, where: str) -> int:
     """The `seed` to rebuild, with `TaskDetector(seed=...)`, the detector a camera policy was trained
     on, from the policy's metadata (a study's `task_detector` identity or a `tahsc sim train`
@@ -270,3 +266,7 @@ def detector_seed_for_policy(meta: dict, where: str) -> int:
                              f"but ${WEIGHTS_ENV_VAR} names another ({env})")
         return int(seed or 0)
     raise ValueError(f"{where}: unknown VGG16 weights source {source!r} in its metadata")
+
+
+if __name__ == "__main__":
+    bench_feature_extraction()

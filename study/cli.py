@@ -35,6 +35,8 @@ def _cmd_sim_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from study.sim_check import CHECK_SEED  # the standard library only: --help stays fast
+
     p = argparse.ArgumentParser(prog="tahsc", description="TAHSC haptic shared control: simulation, studies, reports.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -63,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     ck.add_argument("policy", help="a policy file (.pt), e.g. runs/sim/policies/seed-0.pt")
     ck.add_argument("--episodes", type=int, default=10, help="noise-free episodes per direction for the push (default 10)")
     ck.add_argument("--epochs", type=int, default=5, help="unassisted and assisted testing epochs (default 5 each)")
-    ck.add_argument("--seed", type=int, default=1000,
+    ck.add_argument("--seed", type=int, default=CHECK_SEED,
                     help="simulator seed (default 1000: scenes the reproduction's seeds did not train on)")
     ck.add_argument("--demos", default=None, help="demonstration dataset (.npz); default: the shipped one")
     ck.add_argument("--user-model", choices=["effort", "paper"], default="effort",

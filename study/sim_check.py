@@ -105,6 +105,7 @@ def describe(figures: dict) -> str:
         "push along the path (N, mean +- standard error; > 0 = the way the task goes):",
     ]
     for d in ("+1", "-1"):
-        lines.append(f"  direction {d}: {push[d]:+.2f} +- {push['se'][d] if push['se'][d] is not None else float('nan'):.2f}"
-                     f" ({push['episodes_positive'][d]:.0%} of {push['episodes']} episodes > 0)")
+        se = "n/a" if push["se"][d] is None else f"{push['se'][d]:.2f}"
+        lines.append(f"  direction {d}: {push[d]:+.2f} +- {se} "
+                     f"({push['episodes_positive'][d]:.0%} of {push['episodes']} episodes > 0)")
     return "\n".join(lines)

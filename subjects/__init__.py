@@ -3,7 +3,6 @@ per-step samples, NASA-TLX questionnaires, policies (bytes + lineage + sha256) a
 in SQLite (WAL) or any SQLAlchemy database. `subjects.tables` gives the tidy tables."""
 
 from .codes import SUBJECT_CODE_RULE, next_subject_code, validate_subject_code
-from .policies import read_policy_export
 from .errors import (
     CheckpointChecksumError,
     NotFoundError,
@@ -14,6 +13,7 @@ from .errors import (
     SessionNotOwnedError,
     StoreError,
 )
+from .policies import read_policy_export
 from .samples import SAMPLE_COLUMNS, SAMPLE_VALUE_COLUMNS
 from .schema import SCHEMA_VERSION
 from .store import Store
