@@ -101,15 +101,23 @@ def bench_updates(rounds: int = 6, block: int = 100) -> dict:
     return out
 
 
-def reproduction(**options) -> tuple[float, dict]:
-    """`tahsc sim train` with these options into a scratch directory: wall time (s), figures."""
+def reproduction(check: bool = False, **options) -> tuple[float, dict]:
+    """`tahsc sim train` with these options into a scratch directory: wall time (s), figures.
+    check: also `tahsc sim check` each seed's policy on fresh scenes (figures["fresh_scenes"], by
+    seed; not in the wall time)."""
+    from study.sim_check import sim_check
     from study.sim_train import sim_train
 
     with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the camera's random VGG16 weights without a weights file
         t = time.perf_counter()
         summary = sim_train(Path(d), quiet=True, **options)
-        return time.perf_counter() - t, summary["figures"]
+        wall = time.perf_counter() - t
+        figures = summary["figures"]
+        if check:
+            figures["fresh_scenes"] = {str(s): sim_check(Path(d) / "policies" / f"seed-{s}.pt")
+                                       for s in summary["seeds"]}
+        return wall, figures
 
 
 def main() -> int:
@@ -187,7 +195,7 @@ def main() -> int:
 
     if "camera" not in SKIP:
         section("Camera task source (tahsc sim train --task-source camera, 3 seeds, 25 epochs)")
-        wall, figs = reproduction(seeds=3, task_source="camera")
+        wall, figs = reproduction(check=True, seeds=3, task_source="camera")
         RESULTS["camera"] = {"wall_s": wall, "figures": figs}
         print(f"wall time {wall:.0f} s; unassisted {figs['unassisted_epoch_time_s']:.2f} s per epoch")
         for e in (20, 25):
@@ -199,6 +207,12 @@ def main() -> int:
             print(f"  seed {seed}: " + ", ".join(
                 f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} of "
                 f"{push['episodes']} episodes > 0)" for d in ("+1", "-1")))
+        print("the same policies on fresh scenes (tahsc sim check, simulator seed 1000):")
+        for seed, chk in figs["fresh_scenes"].items():
+            push = chk["push_along_path_n"]
+            print(f"  seed {seed}: {100 * chk['reduction_vs_unassisted']:.1f}% below unassisted; push " + ", ".join(
+                f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} > 0)"
+                for d in ("+1", "-1")))
 
     out = Path("runs/bench.json")
     out.parent.mkdir(exist_ok=True)
