@@ -47,15 +47,20 @@ def holm_adjust(table: pd.DataFrame, alpha: float = 0.05) -> pd.DataFrame:
     p_adj = np.full(len(out), np.nan)
     # multipletests(method="holm") calls gc.collect() every time (statsmodels 0.14/0.15), which
     # costs ~50 ms with scipy/pandas loaded; freezing the existing objects for the loop makes
-    # those collections trivial without changing what is collected afterwards.
-    gc.freeze()
+    # those collections trivial without changing what is collected afterwards. gc.freeze() does
+    # not nest: a heap already frozen (an open rig holds it so, rig.realtime.hold_realtime_process,
+    # while the app builds a report in the same process) is left frozen, not unfrozen here.
+    froze = gc.get_freeze_count() == 0
+    if froze:
+        gc.freeze()
     try:
         for index in out.groupby("family", sort=False).indices.values():
             ran = index[np.isfinite(p_all[index])]
             if len(ran):
                 p_adj[ran] = multipletests(p_all[ran], alpha=alpha, method="holm")[1]
     finally:
-        gc.unfreeze()
+        if froze:
+            gc.unfreeze()
     out["p_adj"] = p_adj
     return out
 

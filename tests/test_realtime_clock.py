@@ -235,3 +235,29 @@ def test_an_open_rig_holds_a_short_switch_interval_and_a_frozen_heap_until_the_l
     assert sys.getswitchinterval() == pytest.approx(before) and gc.get_freeze_count() == 0
     release_realtime_process()  # an extra release is harmless
     assert sys.getswitchinterval() == pytest.approx(before)
+
+
+def test_a_report_built_while_a_rig_is_open_leaves_its_heap_frozen():
+    """The app builds reports in the process that holds an open rig: Holm's adjustment freezes
+    the heap for its own loop, and must not unfreeze the rig's (gc.freeze does not nest)."""
+    import gc
+
+    import pandas as pd
+
+    from analysis.stats import holm_adjust
+    from rig.emulated import EmulatedRig
+
+    table = pd.DataFrame({"family": ["a", "a", "b", "b"], "p": [0.01, 0.04, 0.2, 0.03]})
+    rig = EmulatedRig("simulated", seed=0)
+    try:
+        frozen = gc.get_freeze_count()
+        assert frozen > 0
+        adjusted = holm_adjust(table)
+        # still frozen for the loop (objects freed since leave the count, so not all of it)
+        assert gc.get_freeze_count() > frozen // 2
+    finally:
+        rig.close()
+    assert gc.get_freeze_count() == 0
+    np.testing.assert_allclose(adjusted["p_adj"], [0.02, 0.04, 0.2, 0.06])
+    holm_adjust(table)  # with nothing frozen, it freezes for its loop and unfreezes after
+    assert gc.get_freeze_count() == 0
