@@ -183,23 +183,51 @@ def test_sigkill_at_random_moments_then_resume_loses_and_duplicates_nothing(
         assert [s["status"] for s in store.list_sessions()] == ["finished"] * 3
 
 
+# The interrupted run: `tahsc study run` itself (study.cli.main), with the simulator held in the
+# middle of S01's fourth episode until the signal comes, so that the episode is in flight when it
+# does whatever the scheduler does (a poll for "S01 is under way" raced a loaded machine's run).
+HELD_RUN = r"""
+import sys, time
+import protocol.participant as participant
+import rig.sim as sim
+from study.cli import main
+
+first_seed, hold = [], {"armed": False, "ticks": 0}
+before = participant.SimulatedParticipant.before_episode
+
+def before_episode(self, rig, episodes_done):
+    first_seed[:1] = first_seed[:1] or [self.subject.seed]   # Subject 0 runs first
+    hold["armed"] = self.subject.seed != first_seed[0] and episodes_done == 3
+    return before(self, rig, episodes_done)
+
+tick = sim.SimClock.tick
+
+def held_tick(self):
+    tick(self)
+    if hold["armed"]:
+        hold["ticks"] += 1
+        if hold["ticks"] == 20:  # 0.2 s into the episode
+            print("HELD", flush=True)
+            time.sleep(600)
+
+participant.SimulatedParticipant.before_episode = before_episode
+sim.SimClock.tick = held_tick
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_ctrl_c_discards_the_episode_in_flight_says_how_to_resume_and_exits_130(
         reference: tuple[Path, Path, float], tmp_path: Path) -> None:
     ref, proto, _ = reference
     data = tmp_path / "interrupted"
-    p = subprocess.Popen([TAHSC, "study", "run", "--simulated", "--subjects", "2", "--data",
-                          str(data), "--protocol", str(proto), "--quiet"], cwd=ROOT, env=ENV,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    t0 = time.monotonic()
-    while p.poll() is None and time.monotonic() - t0 < 300:  # until S01 is under way
-        try:
-            with Store.open(data, read_only=True) as store:
-                if (episodes_table(store).subject == "S01").sum() >= 3:
-                    break
-        except RuntimeError:  # no store yet, or one being created (no tables yet)
-            pass
-        time.sleep(0.2)
-    assert p.poll() is None, "the study ended before it could be interrupted"
+    p = subprocess.Popen([sys.executable, "-c", HELD_RUN, "study", "run", "--simulated",
+                          "--subjects", "2", "--data", str(data), "--protocol", str(proto),
+                          "--quiet"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline().strip()  # the child sleeps 600 s at most, so this returns
+    assert line == "HELD", (line, p.stderr.read()[-3000:] if p.poll() is not None else "")
+    with Store.open(data, read_only=True) as store:  # S01 is under way, 3 episodes in
+        assert (episodes_table(store).subject == "S01").sum() == 3
     before = len(completed(data))
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
