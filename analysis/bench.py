@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from analysis.report import build_report
-from analysis.synthetic import SyntheticDesign, synthetic_study
+from tahsc.analysis.report import build_report
+from tahsc.analysis.synthetic import SyntheticDesign, synthetic_study
 
 TARGET_S = 30.0
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analysis.metrics import epoch_metrics, episode_metrics, normalise_episodes
+from tahsc.analysis.metrics import epoch_metrics, episode_metrics, normalise_episodes
 
 BIDS_VERSION = "1.10.0"
 TASK = "pickplace"

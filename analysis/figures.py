@@ -26,9 +26,9 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from scipy import stats
 
-from analysis.design import (CONDITION_LABELS, FORCE, SPEED, STAGE_LABELS, TIME, Measure,
+from tahsc.analysis.design import (CONDITION_LABELS, FORCE, SPEED, STAGE_LABELS, TIME, Measure,
                              cell_label, cell_name)
-from analysis.learning import learning_curve_summary, learning_curves
+from tahsc.analysis.learning import learning_curve_summary, learning_curves
 
 STAGE_LINESTYLES: dict[str, str] = {"pre": "--", "training": ":", "post": "-"}
 """The paper's convention (box edges of the distribution figure)."""

@@ -13,11 +13,11 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from analysis.design import Contrast, Measure
-from analysis.effects import cohens_dz, rank_biserial_paired, row_rng
-from analysis.intervals import paired_dz_ci
-from analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
-from analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
+from tahsc.analysis.design import Contrast, Measure
+from tahsc.analysis.effects import cohens_dz, rank_biserial_paired, row_rng
+from tahsc.analysis.intervals import paired_dz_ci
+from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
+from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
 
 
 def cell_means(table: pd.DataFrame, measure: str, *, log: bool = False) -> pd.DataFrame:

@@ -11,9 +11,9 @@ from collections.abc import Mapping
 import numpy as np
 import pandas as pd
 
-from analysis.design import PAPER_CONTRAST, TEST_STAGES, Contrast, cell_label
-from analysis.rules import StatsRules
-from analysis.sensitivity import detectable_dz, significant_dz
+from tahsc.analysis.design import PAPER_CONTRAST, TEST_STAGES, Contrast, cell_label
+from tahsc.analysis.rules import StatsRules
+from tahsc.analysis.sensitivity import detectable_dz, significant_dz
 
 SIM_FORCE_UNIT = "simulator force units"
 """The unit of forces in a simulated study: the simulator's force scale, not newtons."""

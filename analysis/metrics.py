@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from analysis.design import STAGES
-from analysis.smoothness import log_dimensionless_jerk, sparc
+from tahsc.analysis.design import STAGES
+from tahsc.analysis.smoothness import log_dimensionless_jerk, sparc
 
 EPOCH_KEY: list[str] = ["subject", "session", "stage", "block", "condition", "epoch", "phase"]
 """The columns that identify one epoch."""

@@ -20,10 +20,10 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from analysis.design import TIME, Measure
-from analysis.effects import partial_eta_squared
-from analysis.rows import new_row
-from analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
+from tahsc.analysis.design import TIME, Measure
+from tahsc.analysis.effects import partial_eta_squared
+from tahsc.analysis.rows import new_row
+from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
 
 DESIGN_CELLS: dict[tuple[str, str], tuple[str, str]] = {
     ("pre", "none"): ("pre", "none"),

@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from analysis.design import TEST_STAGES, TIME
-from analysis.rows import call_noting_warnings, new_row
-from analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
+from tahsc.analysis.design import TEST_STAGES, TIME
+from tahsc.analysis.rows import call_noting_warnings, new_row
+from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
 
 ORDER_COLUMNS = ["subject", "stage", "order"]
 """Columns of `condition_orders`: ``order`` lists the stage's conditions in block order,

@@ -23,13 +23,13 @@ import pandas as pd
 from statsmodels.stats.power import TTestPower
 from statsmodels.stats.proportion import proportion_confint
 
-from analysis.design import TEST_STAGES, Contrast
-from analysis.group import paired_t_row
-from analysis.metrics import epoch_metrics
-from analysis.primary import PRIMARY_MEASURE, primary_test, primary_values, resolve_primary
-from analysis.rules import StatsRules
-from analysis.sensitivity import detectable_dz
-from analysis.stats import cells_of
+from tahsc.analysis.design import TEST_STAGES, Contrast
+from tahsc.analysis.group import paired_t_row
+from tahsc.analysis.metrics import epoch_metrics
+from tahsc.analysis.primary import PRIMARY_MEASURE, primary_test, primary_values, resolve_primary
+from tahsc.analysis.rules import StatsRules
+from tahsc.analysis.sensitivity import detectable_dz
+from tahsc.analysis.stats import cells_of
 
 POWER_COLUMNS: list[str] = ["n", "spread", "contrast", "test", "alpha", "power", "ci_low",
                             "ci_high", "simulations", "pool"]

@@ -23,13 +23,13 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import pandas as pd
 
-from analysis.apa import apa
-from analysis.design import (PERSONALIZATION_CONTRAST, PLANNED_CONTRASTS, PRIMARY_CONTRAST,
+from tahsc.analysis.apa import apa
+from tahsc.analysis.design import (PERSONALIZATION_CONTRAST, PLANNED_CONTRASTS, PRIMARY_CONTRAST,
                              TEST_STAGES, TIME, Cell, Contrast)
-from analysis.group import cell_means, paired_t_row, paired_values
-from analysis.metrics import epoch_metrics
-from analysis.rows import STATS_COLUMNS
-from analysis.rules import StatsRules
+from tahsc.analysis.group import cell_means, paired_t_row, paired_values
+from tahsc.analysis.metrics import epoch_metrics
+from tahsc.analysis.rows import STATS_COLUMNS
+from tahsc.analysis.rules import StatsRules
 
 PRIMARY_MEASURE = TIME
 """The measure of the primary test: time per epoch, on the log scale."""

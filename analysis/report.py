@@ -22,21 +22,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analysis.apa import fmt_number, fmt_p
-from analysis.design import (FORCE, MEASURES, PRIMARY_MEASURES, RAW_TLX, SPEED, TEST_STAGES,
+from tahsc.analysis.apa import fmt_number, fmt_p
+from tahsc.analysis.design import (FORCE, MEASURES, PRIMARY_MEASURES, RAW_TLX, SPEED, TEST_STAGES,
                              TIME, Contrast, Measure, cell_label)
-from analysis.figures import (fig_condition_distributions, fig_differences, fig_group_cells,
+from tahsc.analysis.figures import (fig_condition_distributions, fig_differences, fig_group_cells,
                               fig_learning_curves, fig_learning_curves_by_subject,
                               fig_subject_results, fig_trajectory, figure_png)
-from analysis.methods import (data_warnings, describe_design, describe_protocol,
+from tahsc.analysis.methods import (data_warnings, describe_design, describe_protocol,
                               describe_statistics, force_unit, protocol_toml)
-from analysis.metrics import epoch_metrics, episode_metrics, subject_summary
-from analysis.order import condition_orders
-from analysis.pdf import write_pdf
-from analysis.primary import primary_from_protocol, resolve_primary
-from analysis.rules import NOT_ENOUGH, StatsRules
-from analysis.sensitivity import sensitivity_statement
-from analysis.stats import cells_of, design_contrasts, stats_table
+from tahsc.analysis.metrics import epoch_metrics, episode_metrics, subject_summary
+from tahsc.analysis.order import condition_orders
+from tahsc.analysis.pdf import write_pdf
+from tahsc.analysis.primary import primary_from_protocol, resolve_primary
+from tahsc.analysis.rules import NOT_ENOUGH, StatsRules
+from tahsc.analysis.sensitivity import sensitivity_statement
+from tahsc.analysis.stats import cells_of, design_contrasts, stats_table
 
 PACKAGES = ("numpy", "pandas", "scipy", "statsmodels", "matplotlib", "tahsc")
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.design import Contrast, Measure, cell_name
+from tahsc.analysis.design import Contrast, Measure, cell_name
 
 STATS_COLUMNS: list[str] = [
     "measure", "measure_label", "unit", "scope", "level", "contrast", "role", "cell_a", "cell_b",

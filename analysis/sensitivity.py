@@ -12,7 +12,7 @@ import warnings
 
 from scipy import stats
 
-from analysis.rules import StatsRules
+from tahsc.analysis.rules import StatsRules
 
 
 def detectable_dz(n: int, *, power: float = 0.8, alpha: float = 0.05) -> float:

@@ -20,18 +20,18 @@ import numpy as np
 import pandas as pd
 from statsmodels.stats.multitest import multipletests
 
-from analysis.apa import apa
-from analysis.design import (MEASURES, PLANNED_CONTRASTS, PRIMARY_MEASURES, RAW_TLX,
+from tahsc.analysis.apa import apa
+from tahsc.analysis.design import (MEASURES, PLANNED_CONTRASTS, PRIMARY_MEASURES, RAW_TLX,
                              SAMPLE_MEASURES, SUCCESS, TEST_STAGES, Cell, Contrast, Measure)
-from analysis.group import cell_means, group_tests
-from analysis.metrics import epoch_metrics, episode_metrics
-from analysis.models import mixed_model_rows, rm_anova_rows
-from analysis.order import order_rows
-from analysis.primary import (assign_families, cells_of, is_primary_row, resolve_primary,
+from tahsc.analysis.group import cell_means, group_tests
+from tahsc.analysis.metrics import epoch_metrics, episode_metrics
+from tahsc.analysis.models import mixed_model_rows, rm_anova_rows
+from tahsc.analysis.order import order_rows
+from tahsc.analysis.primary import (assign_families, cells_of, is_primary_row, resolve_primary,
                               with_roles)
-from analysis.rows import STATS_COLUMNS
-from analysis.rules import StatsRules
-from analysis.within import within_subject_tests
+from tahsc.analysis.rows import STATS_COLUMNS
+from tahsc.analysis.rules import StatsRules
+from tahsc.analysis.within import within_subject_tests
 
 
 def design_contrasts(cells: set[Cell], primary: Contrast | None = None) -> list[Contrast]:

@@ -22,11 +22,11 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from analysis.design import Cell, Contrast, Measure
-from analysis.effects import hedges_g, rank_biserial_independent, row_rng
-from analysis.intervals import two_sample_d_ci
-from analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
-from analysis.rules import (NOT_ENOUGH, StatsRules, format_p_floor, min_exact_mannwhitney_p,
+from tahsc.analysis.design import Cell, Contrast, Measure
+from tahsc.analysis.effects import hedges_g, rank_biserial_independent, row_rng
+from tahsc.analysis.intervals import two_sample_d_ci
+from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
+from tahsc.analysis.rules import (NOT_ENOUGH, StatsRules, format_p_floor, min_exact_mannwhitney_p,
                             nearly_constant)
 
 

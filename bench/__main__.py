@@ -30,7 +30,7 @@ def section(name: str):
 
 
 def make_ours():
-    from controller.ddpg import DDPG
+    from tahsc.controller.ddpg import DDPG
 
     ag = DDPG(7)
     rng = np.random.default_rng(0)
@@ -108,8 +108,8 @@ def reproduction(check: bool = False, **options) -> tuple[float, dict]:
     """`tahsc sim train` with these options into a scratch directory: wall time (s), figures.
     check: also `tahsc sim check` each seed's policy on fresh scenes (figures["fresh_scenes"], by
     seed; not in the wall time)."""
-    from study.sim_check import sim_check
-    from study.sim_train import sim_train
+    from tahsc.study.sim_check import sim_check
+    from tahsc.study.sim_train import sim_train
 
     with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the camera's random VGG16 weights without a weights file
@@ -143,7 +143,7 @@ def main() -> int:
 
     if "store" not in SKIP:
         section("Store: commit one 300-sample episode (SQLite, WAL, synchronous=FULL)")
-        from subjects.bench import bench_commit_episode
+        from tahsc.subjects.bench import bench_commit_episode
 
         with tempfile.TemporaryDirectory() as d:
             r = bench_commit_episode(d)
@@ -153,9 +153,9 @@ def main() -> int:
     if "vision" not in SKIP:
         section("Task detector: first-frame VGG16 features (160x160, one thread)")
 
-        from controller.task_detector import bench_feature_extraction
+        from tahsc.controller.task_detector import bench_feature_extraction
 
-        from controller.vgg16 import VGG16Base, nnpack_works
+        from tahsc.controller.vgg16 import VGG16Base, nnpack_works
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -174,7 +174,7 @@ def main() -> int:
 
     if "loop" not in SKIP:
         section("Control loop at 100 Hz with the emulated rig (simulated user + pty Dobot), no training")
-        from rig.emulated import bench_loop_jitter
+        from tahsc.rig.emulated import bench_loop_jitter
 
         r = bench_loop_jitter(5.0)
         RESULTS["loop"] = {k: v for k, v in r.items() if isinstance(v, (int, float, str))}
@@ -190,7 +190,7 @@ def main() -> int:
 
     if "report" not in SKIP:
         section("Report of a 20-subject simulated study")
-        from analysis.bench import bench_report
+        from tahsc.analysis.bench import bench_report
 
         r = bench_report(20)
         RESULTS["report"] = {k: v for k, v in r.items() if isinstance(v, (int, float, str))}
@@ -244,7 +244,7 @@ def main() -> int:
 
     if "fit" not in SKIP:
         section("Subject fit: parameter recovery over 12 simulated subjects (python -m protocol.fit recovery)")
-        wall, code = command([sys.executable, "-m", "protocol.fit", "recovery", "--subjects", "12",
+        wall, code = command([sys.executable, "-m", "tahsc.protocol.fit", "recovery", "--subjects", "12",
                               "--out", "runs/bench-fit-recovery"])
         RESULTS["fit"] = {"wall_s": wall, "exit": code}
         print(f"wall time {wall:.0f} s (the median relative errors per trait are in the table above)")

@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _episode_stats(data: Path) -> dict:
-    from subjects import Store
-    from subjects.tables import episodes_table
+    from tahsc.subjects import Store
+    from tahsc.subjects.tables import episodes_table
 
     with Store.open(data) as store:
         eps = episodes_table(store, "rigapp")
@@ -53,8 +53,8 @@ def run_with_page(refresh_s: float | None, blocks: int = 2, timeout_s: float = 2
     from protocol_kit import rig_micro_protocol
     from streamlit.testing.v1 import AppTest
 
-    from protocol.study import create_simulated_study
-    from study.pin import set_pin
+    from tahsc.protocol.study import create_simulated_study
+    from tahsc.study.pin import set_pin
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as d, pytest.MonkeyPatch.context() as mp:

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from controller.networks import Actor, Critic
-from controller.replay import ReplayBuffer
+from tahsc.controller.networks import Actor, Critic
+from tahsc.controller.replay import ReplayBuffer
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,10 @@ from typing import Callable
 
 import numpy as np
 
-from controller.noise import ARProcess
-from controller.reward import assistive_reward, terminal_reward
-from controller.teleop import TeleopConfig, manipulator_velocity
-from rig.interface import Rig, RigFault, effective_force_limit, safe_force
+from tahsc.controller.noise import ARProcess
+from tahsc.controller.reward import assistive_reward, terminal_reward
+from tahsc.controller.teleop import TeleopConfig, manipulator_velocity
+from tahsc.rig.interface import Rig, RigFault, effective_force_limit, safe_force
 
 SAMPLE_COLUMNS = (
     "time_s",

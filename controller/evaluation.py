@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.episode import EpisodeConfig, run_episode
+from tahsc.controller.episode import EpisodeConfig, run_episode
 
 PUSH_EPISODES_PER_DIRECTION = 10
 """Noise-free episodes per direction behind `push_along_path`. A policy's push varies from episode
@@ -54,7 +54,7 @@ def check_policy(rig, policy, config: EpisodeConfig, task=None, epochs: int = 5,
     assisted testing epochs (no noise; one episode per direction each) of the same simulated user,
     then `push_along_path`. Returns the epoch times (s), the assisted time's reduction against the
     unassisted one, the timeouts, the assisted epoch return and the push (`push_along_path_n`)."""
-    from controller.training import auto_label, epoch_row
+    from tahsc.controller.training import auto_label, epoch_row
 
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}")

@@ -32,7 +32,7 @@ class TaskInput(nn.Module):
 
     def __init__(self, n_pos: int, feature_dim: int, task_dim: int = 1):
         super().__init__()
-        from controller.task_head import TaskHead
+        from tahsc.controller.task_head import TaskHead
 
         self.n_pos = n_pos
         self.head = TaskHead(feature_dim, task_dim)

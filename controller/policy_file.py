@@ -15,40 +15,22 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from controller.ddpg import ActorSnapshot
-from controller.networks import Actor
+from tahsc.controller.ddpg import ActorSnapshot
+from tahsc.controller.networks import Actor
+from tahsc.files import code_version
+from tahsc.files import code_version
 
 FORMAT = "tahsc-policy/1"
 
 
 class PolicyFileError(ValueError):
     """A policy file that is malformed, of another format, or whose weights fail their checksum."""
-
-
-def code_version() -> str:
-    """The package version, plus the git commit when run from a checkout."""
-    try:
-        from importlib.metadata import version
-
-        v = version("tahsc")
-    except Exception:
-        v = "unknown"
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=2
-        ).stdout.strip()
-        if sha:
-            v = f"{v}+g{sha}"
-    except Exception:
-        pass
-    return v
 
 
 def weights_sha256(sd: dict) -> str:

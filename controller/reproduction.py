@@ -9,8 +9,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from controller.policy_file import policy_bytes
-from controller.training import TrainConfig, train_run
+from tahsc.controller.policy_file import policy_bytes
+from tahsc.controller.training import TrainConfig, train_run
 
 CURVE_COLUMNS = ["seed", "epoch", "phase", "reward", "time_s", "mean_speed", "mean_force", "timeouts"]
 
@@ -40,13 +40,13 @@ def make_sim_rig(setup: SimSetup, seed: int):
     the camera task source, a synthetic camera seeded from the same seed."""
     from dataclasses import replace
 
-    from rig.demos import DemoSet, default_demos
-    from rig.sim import SimConfig, SimRig
+    from tahsc.rig.demos import DemoSet, default_demos
+    from tahsc.rig.sim import SimConfig, SimRig
 
     demos = DemoSet.load(setup.demos_path) if setup.demos_path else default_demos()
     camera = None
     if setup.camera:
-        from rig.synthetic_camera import SyntheticCamera
+        from tahsc.rig.synthetic_camera import SyntheticCamera
 
         camera = SyntheticCamera(seed + 5000, width=320, height=240)
     return SimRig(demos, replace(SimConfig(), **setup.sim_overrides), seed=seed, camera=camera)

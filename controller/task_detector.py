@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from controller.vgg16 import (
+from tahsc.controller.vgg16 import (
     CAFFE_MEAN_BGR,
     FEATURE_DIM,
     ConvBackend,

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from controller.vgg16 import FEATURE_DIM
+from tahsc.controller.vgg16 import FEATURE_DIM
 
 
 class TaskHead(nn.Module):

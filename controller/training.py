@@ -9,10 +9,10 @@ from typing import Callable
 
 import numpy as np
 
-from controller.ddpg import DDPG, DDPGConfig
-from controller.episode import EpisodeConfig, EpisodeResult, run_episode
-from controller.noise import ARProcess
-from rig.interface import Rig
+from tahsc.controller.ddpg import DDPG, DDPGConfig
+from tahsc.controller.episode import EpisodeConfig, EpisodeResult, run_episode
+from tahsc.controller.noise import ARProcess
+from tahsc.rig.interface import Rig
 
 
 @dataclass(frozen=True)
@@ -178,7 +178,7 @@ class CameraTask:
     def __init__(self, rig: Rig, frame_dir=None, seed: int = 0):
         import warnings
 
-        from controller.task_detector import RandomFeaturesWarning, TaskDetector
+        from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
 
         if rig.camera is None:
             raise ValueError("task_source 'camera' needs a rig with a camera (SimRig(camera=SyntheticCamera(seed)))")
@@ -198,7 +198,7 @@ class CameraTask:
         self.episodes += 1
         feats = self.detector.episode_features(self.episodes, frame)
         if self.frame_dir is not None:
-            from rig.camera import save_task_image
+            from tahsc.rig.camera import save_task_image
 
             save_task_image(frame, f"{self.frame_dir}/episode-{self.episodes:04d}.png")
         info["task_frame"] = self.episodes
@@ -268,7 +268,7 @@ def train_run(
                          **epoch_row(run_epoch(rig, ctrl, ep, train=False, max_repeats=config.max_repeats, task=task))})
         if progress is not None:
             progress("epoch", epoch)
-    from controller.evaluation import push_along_path
+    from tahsc.controller.evaluation import push_along_path
 
     summary = {
         "push_along_path_n": push_along_path(rig, ctrl.policy, ep, task=task),

@@ -2,11 +2,11 @@
 episode slots, the crash-safe engine that walks it (checkpoints, labelling, policy-zero and own
 policies), and whole simulated studies."""
 
-from protocol.engine import EngineError, EpisodeRecord, SubjectEngine, simulator_label
-from protocol.participant import Participant, SimulatedParticipant
-from protocol.plan import Slot, plan_slots, subject_plan
-from protocol.schema import Protocol, ProtocolError, load_protocol, parse_protocol, shipped_protocol
-from protocol.study import create_simulated_study, run_simulated_study
+from tahsc.protocol.engine import EngineError, EpisodeRecord, SubjectEngine, simulator_label
+from tahsc.protocol.participant import Participant, SimulatedParticipant
+from tahsc.protocol.plan import Slot, plan_slots, subject_plan
+from tahsc.protocol.schema import Protocol, ProtocolError, load_protocol, parse_protocol, shipped_protocol
+from tahsc.protocol.study import create_simulated_study, run_simulated_study
 
 __all__ = [
     "EngineError", "EpisodeRecord", "Participant", "Protocol", "ProtocolError",

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.task_detector import (
+from tahsc.controller.task_detector import (
     TASK_IMAGE_SIZE_PX,
     WEIGHTS_ENV_VAR,
     RandomFeaturesWarning,
@@ -109,7 +109,7 @@ class CameraSource:
         hit = self._by_image.get(image)
         if hit is not None:
             return hit.copy()
-        from rig.camera import load_task_image
+        from tahsc.rig.camera import load_task_image
 
         feats = self.detector.features(load_task_image(Path(data_dir) / image))
         self._by_image[image] = feats

@@ -30,11 +30,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from controller.episode import EpisodeConfig, run_episode
-from protocol.schema import Protocol, load_protocol
-from protocol.seeds import derive_seed
-from rig.demos import DemoSet
-from rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.protocol.schema import Protocol, load_protocol
+from tahsc.protocol.seeds import derive_seed
+from tahsc.rig.demos import DemoSet
+from tahsc.rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

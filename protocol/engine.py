@@ -38,23 +38,23 @@ from typing import Any
 
 import numpy as np
 
-from controller.episode import SAMPLE_COLUMNS as EPISODE_SAMPLE_COLUMNS
-from controller.episode import EpisodeConfig, EpisodeResult, run_episode
-from controller.policy_file import (
+from tahsc.controller.episode import SAMPLE_COLUMNS as EPISODE_SAMPLE_COLUMNS
+from tahsc.controller.episode import EpisodeConfig, EpisodeResult, run_episode
+from tahsc.controller.policy_file import (
     PolicyFileError,
     code_version,
     load_policy,
     policy_bytes,
     to_numpy_policy,
 )
-from controller.training import (
+from tahsc.controller.training import (
     CalibrationStopped,
     RLController,
     TrainConfig,
     calibrate_x,
     feature_statistics,
 )
-from protocol.checkpoint import (
+from tahsc.protocol.checkpoint import (
     Checkpoint,
     CheckpointError,
     checkpoint_bytes,
@@ -62,8 +62,8 @@ from protocol.checkpoint import (
     load_checkpoint_bytes,
     set_global_rng_states,
 )
-from protocol.participant import Participant, RecordingStopped
-from protocol.plan import (
+from tahsc.protocol.participant import Participant, RecordingStopped
+from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
     Slot,
@@ -78,12 +78,12 @@ from protocol.plan import (
     subject_plan,
     training_end,
 )
-from protocol.schema import Protocol, parse_protocol, protocol_sha256
-from protocol.seeds import candidate_controller_seed, derive_seed
-from rig.demos import DemoSet
-from subjects import SAMPLE_VALUE_COLUMNS, SessionConflictError, Store, validate_subject_code
-from subjects.owner import owner_state
-from subjects.tables import episodes_table
+from tahsc.protocol.schema import Protocol, parse_protocol, protocol_sha256
+from tahsc.protocol.seeds import candidate_controller_seed, derive_seed
+from tahsc.rig.demos import DemoSet
+from tahsc.subjects import SAMPLE_VALUE_COLUMNS, SessionConflictError, Store, validate_subject_code
+from tahsc.subjects.owner import owner_state
+from tahsc.subjects.tables import episodes_table
 
 if tuple(EPISODE_SAMPLE_COLUMNS) != tuple(SAMPLE_VALUE_COLUMNS):  # the store takes the array as is
     raise ImportError("controller.episode.SAMPLE_COLUMNS and subjects.SAMPLE_VALUE_COLUMNS differ; "
@@ -504,7 +504,7 @@ class SubjectEngine:
                 f"the study {self.study!r} takes its task code from the camera ([task] source = "
                 f"\"camera\") but {self.subject}'s {self.participant.rig_name} rig has no camera "
                 "(the real rig: set $TAHSC_CAMERA to the scene camera)")
-        from protocol.camera import CameraSource, describe_identity, same_features
+        from tahsc.protocol.camera import CameraSource, describe_identity, same_features
 
         if self._camera is None:
             backend = (recorded or {}).get("conv_backend")
@@ -544,7 +544,7 @@ class SubjectEngine:
         the data dir, as the episodes table's `first_frame_path` holds it."""
         if frame is None:
             return None
-        from rig.camera import save_task_image
+        from tahsc.rig.camera import save_task_image
 
         rel = f"frames/{self.subject}/session-{self.session_id:05d}/{name}.png"
         save_task_image(frame, self.store.data_dir / rel)
@@ -700,7 +700,7 @@ class SubjectEngine:
                 raise EngineError(f"policy {policy_id} takes {arch.get('obs_dim')} observations; the "
                                   "engine gives 7 (positions + the given task code)")
             return
-        from protocol.camera import describe_identity, same_features
+        from tahsc.protocol.camera import describe_identity, same_features
 
         want = 6 + self._camera.feature_dim
         if int(arch.get("obs_dim", -1)) != want or feature_dim != self._camera.feature_dim:

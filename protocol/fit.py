@@ -45,17 +45,17 @@ import numpy as np
 import pandas as pd
 from scipy import optimize, stats
 
-from controller.episode import EpisodeConfig, run_episode
-from controller.noise import ARProcess
-from protocol.plan import ROLE_SUBJECT, plan_slots, subject_index, subject_plan
-from protocol.schema import Protocol, load_protocol, parse_protocol, shipped_protocol
-from rig.demos import DemoSet, DemoStyle, TaskGeometry, speed_profile
-from rig.sim import SimConfig
-from rig.simulated_subject import Population, SimulatedSubject, SubjectTraits
-from subjects import NotFoundError, Store
-from subjects.base import code_version
-from subjects.files import atomic_write
-from subjects.tables import episodes_table, samples_table
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.controller.noise import ARProcess
+from tahsc.protocol.plan import ROLE_SUBJECT, plan_slots, subject_index, subject_plan
+from tahsc.protocol.schema import Protocol, load_protocol, parse_protocol, shipped_protocol
+from tahsc.rig.demos import DemoSet, DemoStyle, TaskGeometry, speed_profile
+from tahsc.rig.sim import SimConfig
+from tahsc.rig.simulated_subject import Population, SimulatedSubject, SubjectTraits
+from tahsc.subjects import NotFoundError, Store
+from tahsc.subjects.base import code_version
+from tahsc.subjects.files import atomic_write
+from tahsc.subjects.tables import episodes_table, samples_table
 
 FIT_FORMAT = "tahsc-subject-fit/1"
 FITS_DIR = "fits"

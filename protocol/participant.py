@@ -19,10 +19,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from controller.episode import EpisodeConfig, EpisodeResult, run_episode
-from rig.demos import Demo, DemoSet
-from rig.interface import Rig, RigFault
-from rig.simulated_subject import PracticedSimRig, SimulatedSubject
+from tahsc.controller.episode import EpisodeConfig, EpisodeResult, run_episode
+from tahsc.rig.demos import Demo, DemoSet
+from tahsc.rig.interface import Rig, RigFault
+from tahsc.rig.simulated_subject import PracticedSimRig, SimulatedSubject
 
 
 @runtime_checkable
@@ -78,7 +78,7 @@ class SimulatedParticipant:
     def make_rig(self, demos: DemoSet) -> PracticedSimRig:
         camera = None
         if self.camera_seed is not None:
-            from rig.synthetic_camera import SyntheticCamera
+            from tahsc.rig.synthetic_camera import SyntheticCamera
 
             camera = SyntheticCamera(self.camera_seed)
         return self.subject.make_rig(demos, seed=self.rig_seed, camera=camera)
@@ -247,7 +247,7 @@ class RigConfig:
         if self.kind == "emulated":
             out = _emulator_problems()
             if self.master == "touch-stub" and self.libhd is None:
-                from rig.touch.stub import find_c_compiler
+                from tahsc.rig.touch.stub import find_c_compiler
 
                 if find_c_compiler() is None:
                     out.append("the Touch stub needs a C compiler (install gcc) or a built libhd")
@@ -286,7 +286,7 @@ def _find_libhd(path: str | None, env: str | None) -> str | None:
     hit = _LIBHD_CACHE.get(key)
     if hit is not None and time.monotonic() - hit[0] < 30.0:
         return hit[1]
-    from rig.touch.hd_api import find_hd_library
+    from tahsc.rig.touch.hd_api import find_hd_library
 
     try:
         found: str | None = find_hd_library(path)
@@ -395,7 +395,7 @@ class RigParticipant:
         c = self.config
         teleop = self.episode.teleop
         if c.kind == "emulated":
-            from rig.emulated import EmulatedRig
+            from tahsc.rig.emulated import EmulatedRig
 
             demos = sim = None
             if self.subject is not None:
@@ -403,18 +403,18 @@ class RigParticipant:
                 sim = replace(self.subject.sim, dt_s=c.period_s)
             camera = None
             if self.synthetic_camera_seed is not None:
-                from rig.synthetic_camera import SyntheticCamera
+                from tahsc.rig.synthetic_camera import SyntheticCamera
 
                 camera = SyntheticCamera(self.synthetic_camera_seed)
             return EmulatedRig(c.master, demos=demos, sim_config=sim, seed=self.rig_seed,
                                period_s=c.period_s, xi=teleop.xi,
                                offset_mm=tuple(teleop.offset_mm), libhd=c.libhd,
                                move_speed_mm_s=c.move_speed(), camera=camera)
-        from rig.demos import default_demos
-        from rig.dobot import DobotConfig, DobotSlave, WorkspaceBox
-        from rig.real import RealRig, RigGeometry, task_workspace
-        from rig.realtime import RealTimeClock
-        from rig.touch import TouchConfig, TouchDevice
+        from tahsc.rig.demos import default_demos
+        from tahsc.rig.dobot import DobotConfig, DobotSlave, WorkspaceBox
+        from tahsc.rig.real import RealRig, RigGeometry, task_workspace
+        from tahsc.rig.realtime import RealTimeClock
+        from tahsc.rig.touch import TouchConfig, TouchDevice
 
         ref = DemoSet.load(c.geometry_demos) if c.geometry_demos else default_demos()
         geometry = RigGeometry.from_demos(ref, xi=teleop.xi, offset_mm=tuple(teleop.offset_mm))
@@ -425,7 +425,7 @@ class RigParticipant:
             touch = TouchDevice(TouchConfig(), library=c.libhd)
             dobot = DobotSlave(DobotConfig(port=c.dobot_port, workspace=box))
             if c.camera is not None:
-                from rig.camera import WebcamCamera
+                from tahsc.rig.camera import WebcamCamera
 
                 camera = WebcamCamera(c.camera)
             return RealRig(touch, dobot, camera, RealTimeClock(c.period_s), geometry,

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.schema import Protocol
-from protocol.seeds import derive_seed
+from tahsc.protocol.schema import Protocol
+from tahsc.protocol.seeds import derive_seed
 
 ROLE_POLICY_ZERO = "policy-zero"
 """Subject 0: familiarization and the training stage; their policy becomes policy-zero."""

@@ -34,19 +34,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analysis.design import cell_name
-from analysis.group import paired_test_name
-from analysis.power import (analytic_power, analytic_sensitivity, check_request, distinct_studies,
+from tahsc.analysis.design import cell_name
+from tahsc.analysis.group import paired_test_name
+from tahsc.analysis.power import (analytic_power, analytic_sensitivity, check_request, distinct_studies,
                             power_figure, power_table, resample_tests, save_figure, smallest_n,
                             subject_values)
-from analysis.primary import PRIMARY_MEASURE, primary_test, resolve_primary
-from protocol.schema import Protocol, load_protocol, parse_protocol
-from protocol.study import (create_simulated_study, load_population_from, plan_file,
+from tahsc.analysis.primary import PRIMARY_MEASURE, primary_test, resolve_primary
+from tahsc.protocol.schema import Protocol, load_protocol, parse_protocol
+from tahsc.protocol.study import (create_simulated_study, load_population_from, plan_file,
                             run_simulated_study, simulated_studies, study_progress)
-from rig.simulated_subject import DEFAULT_SPREAD
-from subjects import Store
-from subjects.files import atomic_write
-from subjects.tables import episodes_table
+from tahsc.rig.simulated_subject import DEFAULT_SPREAD
+from tahsc.subjects import Store
+from tahsc.subjects.files import atomic_write
+from tahsc.subjects.tables import episodes_table
 
 POOL_FORMAT = "tahsc-power-pool/1"
 POOL_STUDY = "pool"

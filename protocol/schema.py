@@ -19,9 +19,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from controller.training import TrainConfig
-from rig.sim import SimConfig
-from subjects import SUBJECT_CODE_RULE, validate_subject_code
+from tahsc.controller.training import TrainConfig
+from tahsc.rig.sim import SimConfig
+from tahsc.subjects import SUBJECT_CODE_RULE, validate_subject_code
 
 FORMAT = "tahsc-protocol/1"
 CONDITIONS = ("none", "policy-zero", "own")
@@ -162,7 +162,7 @@ class Protocol(_Strict):
 def shipped_protocol(name: str) -> Path:
     """Path of a protocol shipped with the package, by name: `paper`, `quick`, `quick-camera`,
     `personalization`, `personalization-quick` (docs/protocol.md)."""
-    path = Path(str(resources.files("protocol") / "protocols" / f"{name}.toml"))
+    path = Path(str(resources.files("tahsc.protocol") / "protocols" / f"{name}.toml"))
     if not path.exists():
         shipped = sorted(p.stem for p in path.parent.glob("*.toml"))
         raise ProtocolError(f"no shipped protocol {name!r}; shipped: {', '.join(shipped)}")
@@ -310,9 +310,9 @@ def valid_primary_names() -> list[str]:
     module is absent, the planned contrasts of analysis.design. Imported here, when a protocol
     names its primary contrast, so loading a protocol does not import the analysis stack."""
     try:
-        from analysis.primary import valid_primary_names as names
+        from tahsc.analysis.primary import valid_primary_names as names
     except ImportError:  # an analysis package without analysis/primary.py
-        from analysis.design import PLANNED_CONTRASTS
+        from tahsc.analysis.design import PLANNED_CONTRASTS
 
         return [c.name for c in PLANNED_CONTRASTS]
     return list(names())

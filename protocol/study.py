@@ -21,9 +21,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from protocol.engine import EpisodeRecord, SubjectEngine
-from protocol.participant import RigConfig, RigParticipant, SimulatedParticipant
-from protocol.plan import (
+from tahsc.protocol.engine import EpisodeRecord, SubjectEngine
+from tahsc.protocol.participant import RigConfig, RigParticipant, SimulatedParticipant
+from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
     counterbalance_rows,
@@ -32,11 +32,11 @@ from protocol.plan import (
     subject_index,
     subject_plan,
 )
-from protocol.schema import Protocol, ProtocolError, load_protocol, parse_protocol
-from protocol.seeds import derive_seed
-from rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
-from subjects import NotFoundError, Store
-from subjects.files import atomic_write
+from tahsc.protocol.schema import Protocol, ProtocolError, load_protocol, parse_protocol
+from tahsc.protocol.seeds import derive_seed
+from tahsc.rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
+from tahsc.subjects import NotFoundError, Store
+from tahsc.subjects.files import atomic_write
 
 PLAN_FORMAT = "tahsc-simulated-study/1"
 STUDY_RIGS = ("sim", "emulated")
@@ -105,7 +105,7 @@ def load_population_from(directory: str | Path) -> tuple[SubjectTraits, ...]:
     """The fitted subjects in `directory` (`tahsc subject fit`'s output), read with
     protocol.fit.load_fitted."""
     try:
-        fit = importlib.import_module("protocol.fit")
+        fit = importlib.import_module("tahsc.protocol.fit")
     except ImportError:
         raise RuntimeError("drawing a population around fitted subjects (--population-from) needs "
                            "the subject fit (protocol/fit.py, `tahsc subject fit`), which this "

@@ -28,13 +28,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from rig.demos import DemoSet, default_demos
-from rig.dobot import DobotConfig, DobotEmulator, DobotSlave, EmulatorConfig
-from rig.dobot.kinematics import MagicianGeometry
-from rig.interface import Camera, ForceLimits, MasterReading, safe_force
-from rig.real import ARM_OFFSET_MM, ARM_XI, RealRig, RigGeometry, task_workspace
-from rig.realtime import RealTimeClock, WatchdogMaster
-from rig.sim import SimConfig, SimulatedUser
+from tahsc.rig.demos import DemoSet, default_demos
+from tahsc.rig.dobot import DobotConfig, DobotEmulator, DobotSlave, EmulatorConfig
+from tahsc.rig.dobot.kinematics import MagicianGeometry
+from tahsc.rig.interface import Camera, ForceLimits, MasterReading, safe_force
+from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RealRig, RigGeometry, task_workspace
+from tahsc.rig.realtime import RealTimeClock, WatchdogMaster
+from tahsc.rig.sim import SimConfig, SimulatedUser
 
 def emulated_arm_config(**overrides) -> EmulatorConfig:
     """The emulator settings of the emulated rig: the real Magician's reach and joint ranges
@@ -202,8 +202,8 @@ class EmulatedRig(RealRig):
                 touch = WatchdogMaster(self.user, watchdog_timeout_s, latch=watchdog_latch)
                 clock = UserPacedClock(rt_clock, self.user)
             else:
-                from rig.touch import TouchConfig, TouchDevice
-                from rig.touch.stub import StubControl, build_stub
+                from tahsc.rig.touch import TouchConfig, TouchDevice
+                from tahsc.rig.touch.stub import StubControl, build_stub
 
                 if libhd is None:
                     self._tmpdir = tempfile.mkdtemp(prefix="tahsc-libhd-")
@@ -255,7 +255,7 @@ def emulated_devices(touch_stub: bool = True) -> Iterator[dict]:
     """The emulated devices `tahsc rig check --rig emulated` checks as if they were real: a Dobot
     emulator on a pty and (if a C compiler is found) the Touch stub libHD. Yields {"port",
     "libhd" (None without a compiler), "touch_note", "dobot_config", "emulator"}."""
-    from rig.touch.stub import build_stub, find_c_compiler
+    from tahsc.rig.touch.stub import build_stub, find_c_compiler
 
     emu = DobotEmulator(emulated_arm_config())
     tmp = None

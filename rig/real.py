@@ -41,13 +41,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from rig.camera import WebcamCamera
-from rig.demos import DemoSet
-from rig.dobot import DobotConfig, DobotLink, DobotSlave, WorkspaceBox, describe_alarms
-from rig.dobot.alarms import alarm_meaning, alarm_name
-from rig.dobot.kinematics import MagicianGeometry, inverse_kinematics, reach_alarm
-from rig.interface import Camera, EpisodeSetup, ForceLimits, MasterReading, MasterSide, RigFault, SlaveReading
-from rig.realtime import (
+from tahsc.rig.camera import WebcamCamera
+from tahsc.rig.demos import DemoSet
+from tahsc.rig.dobot import DobotConfig, DobotLink, DobotSlave, WorkspaceBox, describe_alarms
+from tahsc.rig.dobot.alarms import alarm_meaning, alarm_name
+from tahsc.rig.dobot.kinematics import MagicianGeometry, inverse_kinematics, reach_alarm
+from tahsc.rig.interface import Camera, EpisodeSetup, ForceLimits, MasterReading, MasterSide, RigFault, SlaveReading
+from tahsc.rig.realtime import (
     RIG_SWITCH_INTERVAL_S,
     RealTimeClock,
     episode_timing_info,
@@ -571,7 +571,7 @@ class DeviceCheck:
 def probe_touch(library: str | None, config=None) -> tuple[DeviceCheck, object | None]:
     """Open the Touch (libHD at `library`, else $TAHSC_LIBHD, else the system's); report its force
     limits, workspace and servo rate. Returns the open device, or None."""
-    from rig.touch import LIBHD_ENV, TouchConfig, TouchDevice
+    from tahsc.rig.touch import LIBHD_ENV, TouchConfig, TouchDevice
 
     try:
         dev = TouchDevice(config or TouchConfig(), library=library)

@@ -24,7 +24,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from rig.interface import ForceLimits, MasterReading, MasterSide, RigFault, SlaveSide
+from tahsc.rig.interface import ForceLimits, MasterReading, MasterSide, RigFault, SlaveSide
 
 
 def _default_yield() -> None:

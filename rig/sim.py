@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.demos import Demo, DemoSet, default_demos
-from rig.interface import EpisodeSetup, ForceLimits, MasterReading, SlaveReading, safe_force
+from tahsc.rig.demos import Demo, DemoSet, default_demos
+from tahsc.rig.interface import EpisodeSetup, ForceLimits, MasterReading, SlaveReading, safe_force
 
 
 @dataclass(frozen=True)

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from rig.demos import DemoSet, DemoStyle, generate_demos
-from rig.sim import SimConfig, SimRig
+from tahsc.rig.demos import DemoSet, DemoStyle, generate_demos
+from tahsc.rig.sim import SimConfig, SimRig
 
 
 DEFAULT_SPREAD = 1.0

@@ -5,7 +5,7 @@ docs/app.md describes the session flow."""
 
 import streamlit as st
 
-from study.app_state import land_unknown_addresses_on_the_start_page, show_error
+from tahsc.study.app_state import land_unknown_addresses_on_the_start_page, show_error
 
 st.set_page_config(page_title="TAHSC study", page_icon=":material/precision_manufacturing:",
                    layout="wide")

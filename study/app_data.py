@@ -16,10 +16,10 @@ from typing import Any
 
 import pandas as pd
 
-from protocol.plan import (ROLE_POLICY_ZERO, ROLE_SUBJECT, Slot, plan_slots, subject_index,
+from tahsc.protocol.plan import (ROLE_POLICY_ZERO, ROLE_SUBJECT, Slot, plan_slots, subject_index,
                            subject_plan)
-from protocol.schema import Protocol, parse_protocol
-from subjects import Store
+from tahsc.protocol.schema import Protocol, parse_protocol
+from tahsc.subjects import Store
 
 AGE_BANDS = ("18-24", "25-29", "30-34", "35-39", "40-44", "45-49", "50-54", "55-59", "60-64", "65+")
 TLX_SCALES = {
@@ -140,7 +140,7 @@ def done_test_blocks(position: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def questionnaires(store: Store, study: str, code: str | None = None) -> pd.DataFrame:
-    from subjects.tables import questionnaires_table
+    from tahsc.subjects.tables import questionnaires_table
 
     q = questionnaires_table(store, study)
     return q if code is None else q[q["subject"] == code].reset_index(drop=True)
@@ -199,7 +199,7 @@ def study_status(store: Store, study: str) -> pd.DataFrame:
     slots done / total, the next slot), their last episode (when, stage, condition, outcome),
     the policy they hold and the NASA-TLX forms they owe (`tahsc study status`, and the
     Subjects page's overview computes the same positions)."""
-    from subjects.tables import episodes_table
+    from tahsc.subjects.tables import episodes_table
 
     episodes = episodes_table(store, study)
     consent_at = {s["code"]: s["consent_at"] for s in store.list_subjects(study)}
@@ -237,7 +237,7 @@ def policy_label(p: dict[str, Any]) -> str:
 
 def policy_test_results(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per policy and subject: the test epochs run with it (pre/post blocks) and their means."""
-    from analysis.metrics import epoch_metrics
+    from tahsc.analysis.metrics import epoch_metrics
 
     cols = ["policy_id", "subject", "test_epochs", "time_per_epoch_s", "reward", "success_rate",
             "mean_speed_mm_s", "mean_force_n"]
@@ -258,7 +258,7 @@ def policy_test_results(episodes: pd.DataFrame) -> pd.DataFrame:
 def policies_overview(store: Store, study: str, episodes: pd.DataFrame | None = None) -> pd.DataFrame:
     """One row per policy: subject, version, policy-zero, lineage, checksum, training episodes,
     and the mean test results over every subject tested with it."""
-    from subjects.tables import episodes_table
+    from tahsc.subjects.tables import episodes_table
 
     policies = store.list_policies(study=study)
     episodes = episodes_table(store, study) if episodes is None else episodes
@@ -309,7 +309,7 @@ def compare_policies(store: Store, study: str, a: str, b: str) -> tuple[pd.DataF
     """Two policies side by side: (their test results per subject tested with either, one row
     per subject and measure; their metadata that differs: training episodes, lineage,
     hyperparameters)."""
-    from subjects.tables import episodes_table
+    from tahsc.subjects.tables import episodes_table
 
     results = policy_test_results(episodes_table(store, study))
     pa, pb = store.get_policy(a), store.get_policy(b)
@@ -364,14 +364,14 @@ def build_study_report(data_dir: str | os.PathLike[str], study: str,
     """The study's report (or one subject's) into `report_dir(...)`, replaced whole when done.
     The study's is `tahsc report`'s (`study.report_cmds.write_study_report`); one subject's is
     the same call of `analysis.report.build_report` on that subject's rows."""
-    from analysis.report import build_report
-    from study.report_cmds import write_study_report
-    from subjects.tables import episodes_table, questionnaires_table, samples_table
+    from tahsc.analysis.report import build_report
+    from tahsc.study.report_cmds import write_study_report
+    from tahsc.subjects.tables import episodes_table, questionnaires_table, samples_table
 
     out = report_dir(data_dir, study, subject)
     tmp = out.with_name(out.name + ".building")
     shutil.rmtree(tmp, ignore_errors=True)
-    from study.store_cmds import open_for_reading
+    from tahsc.study.store_cmds import open_for_reading
 
     with open_for_reading(data_dir, store) as store:  # a report only reads
         episodes = episodes_table(store, study)
@@ -416,7 +416,7 @@ def build_export_zip(data_dir: str | os.PathLike[str], study: str, fmt: str, *,
                      store: Store | None = None) -> Path:
     """The study's tables as `tahsc export --format csv|bids` writes them, zipped into
     `<data_dir>/exports/<study>-<fmt>.zip`."""
-    from study.study_cmds import export_tables
+    from tahsc.study.study_cmds import export_tables
 
     exports = Path(data_dir) / "exports"
     exports.mkdir(parents=True, exist_ok=True)
@@ -445,7 +445,7 @@ def file_age(path: Path) -> str:
 def rig_check_available() -> bool:
     import importlib.util
 
-    return importlib.util.find_spec("study.rig_cmds") is not None
+    return importlib.util.find_spec("tahsc.study.rig_cmds") is not None
 
 
 def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = None,
@@ -459,7 +459,7 @@ def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = Non
 
     if kind not in ("emulated", "real"):
         raise ValueError(f"rig must be emulated or real, got {kind!r}")
-    cmd = [sys.executable, "-m", "study.cli", "rig", "check", "--rig", kind, "--json",
+    cmd = [sys.executable, "-m", "tahsc.study.cli", "rig", "check", "--rig", kind, "--json",
            "--seconds", f"{seconds:g}"]
     if kind == "real":
         cmd += ["--port", port]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 def _cmd_sim_train(args: argparse.Namespace) -> int:
-    from study.sim_train import sim_train
+    from tahsc.study.sim_train import sim_train
 
     summary = sim_train(
         out=Path(args.out), seeds=args.seeds, epochs=args.epochs, processes=args.processes,
@@ -22,7 +22,7 @@ def _cmd_sim_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim_check(args: argparse.Namespace) -> int:
-    from study.sim_check import describe, sim_check
+    from tahsc.study.sim_check import describe, sim_check
 
     figures = sim_check(args.policy, episodes=args.episodes, epochs=args.epochs, seed=args.seed,
                         demos=args.demos, user_model=args.user_model)
@@ -35,7 +35,7 @@ def _cmd_sim_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from study.sim_check import CHECK_SEED  # the standard library only: --help stays fast
+    from tahsc.study.sim_check import CHECK_SEED  # the standard library only: --help stays fast
 
     p = argparse.ArgumentParser(prog="tahsc", description="TAHSC haptic shared control: simulation, studies, reports.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -74,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     ck.set_defaults(func=_cmd_sim_check)
 
     # Later modules may add sub-commands to the groups earlier ones created (study.cli_groups).
-    for name in ("study.study_cmds", "study.rig_cmds", "study.report_cmds", "study.population_cmds",
-                 "study.fit_cmds", "study.power_cmds"):
+    for name in ("tahsc.study.study_cmds", "tahsc.study.rig_cmds", "tahsc.study.report_cmds",
+                 "tahsc.study.population_cmds", "tahsc.study.fit_cmds", "tahsc.study.power_cmds"):
         try:
             module = __import__(name, fromlist=["register"])
         except ModuleNotFoundError as e:

@@ -28,6 +28,6 @@ def protocol_path(value: str) -> Path:
         if not path.exists():
             raise FileNotFoundError(f"protocol file {value} does not exist")
         return path
-    from protocol.schema import shipped_protocol  # imports the controller's settings (torch)
+    from tahsc.protocol.schema import shipped_protocol  # imports the controller's settings (torch)
 
     return shipped_protocol(value)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from study.cli_groups import command_group
+from tahsc.study.cli_groups import command_group
 
 if TYPE_CHECKING:
-    from protocol.fit import SubjectFit
+    from tahsc.protocol.fit import SubjectFit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,7 +38,7 @@ def _fmt(value: float | None) -> str:
 
 def describe(fit: SubjectFit) -> str:
     """The fit as the command prints it."""
-    from protocol.fit import FITTED_TRAITS  # deferred: scipy and pandas stay out of --help
+    from tahsc.protocol.fit import FITTED_TRAITS  # deferred: scipy and pandas stay out of --help
 
     d = fit.traits.to_dict()
     lines = [f"subject {fit.subject} of study {fit.study}: fitted from "
@@ -60,7 +60,7 @@ def describe(fit: SubjectFit) -> str:
 
 
 def _cmd_subject_fit(args: argparse.Namespace) -> int:
-    from protocol.fit import TWIN_REPLICATES, fit_subject, save_fit
+    from tahsc.protocol.fit import TWIN_REPLICATES, fit_subject, save_fit
 
     replicates = TWIN_REPLICATES if args.replicates is None else args.replicates
     if replicates < 1:

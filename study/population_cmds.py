@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from study.cli_groups import protocol_path
+from tahsc.study.cli_groups import protocol_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,9 +39,9 @@ def _fitted(directory: str | None) -> tuple:
     if directory is None:
         return ()
     try:
-        from protocol.fit import load_fitted
+        from tahsc.protocol.fit import load_fitted
     except ModuleNotFoundError as e:
-        if e.name != "protocol.fit":
+        if e.name != "tahsc.protocol.fit":
             raise
         raise RuntimeError("--population-from needs fitted subjects (tahsc subject fit), which this "
                            "installation cannot read yet; leave --population-from out") from None
@@ -49,8 +49,8 @@ def _fitted(directory: str | None) -> tuple:
 
 
 def _cmd_ceiling(args: argparse.Namespace) -> int:
-    from protocol.ceiling import DEFAULT_EPOCHS, ceiling_table, write_ceiling
-    from protocol.schema import load_protocol
+    from tahsc.protocol.ceiling import DEFAULT_EPOCHS, ceiling_table, write_ceiling
+    from tahsc.protocol.schema import load_protocol
 
     if args.subjects < 1:
         raise ValueError(f"--subjects must be at least 1, got {args.subjects}")

@@ -8,7 +8,7 @@ import math
 import os
 from pathlib import Path
 
-from study.cli_groups import command_group, protocol_path
+from tahsc.study.cli_groups import command_group, protocol_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -85,7 +85,7 @@ class _Bars:
 
 
 def _cmd_study_power(args: argparse.Namespace) -> int:
-    from protocol.power import PowerRequest, run_power
+    from tahsc.protocol.power import PowerRequest, run_power
 
     request = PowerRequest(
         protocol_path=protocol_path(args.protocol), n_values=_numbers(args.n, int, "--n"),

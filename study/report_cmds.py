@@ -14,10 +14,10 @@ def write_study_report(data: str, out: str | Path, study: str | None = None, *,
     (read through `store` when the caller has it open, else opened read-only)."""
     import pandas as pd
 
-    from analysis.report import build_report
-    from subjects.tables import episodes_table, questionnaires_table, samples_table
+    from tahsc.analysis.report import build_report
+    from tahsc.subjects.tables import episodes_table, questionnaires_table, samples_table
 
-    from study.store_cmds import open_for_reading, pick_study
+    from tahsc.study.store_cmds import open_for_reading, pick_study
 
     # read-only: a report never creates or changes a store (an archived study on a read-only
     # medium works; a directory without a store is an error, nothing is created there)

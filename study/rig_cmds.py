@@ -53,8 +53,8 @@ def _print_report(kind: str, report: dict, seconds: float, rate_hz: float, notes
 
 
 def _task(args: argparse.Namespace):
-    from rig.demos import DemoSet, default_demos
-    from rig.real import ARM_OFFSET_MM, ARM_XI, RigGeometry
+    from tahsc.rig.demos import DemoSet, default_demos
+    from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RigGeometry
 
     demos = DemoSet.load(args.demos) if args.demos else default_demos()
     arm_xi = ARM_XI if args.arm_xi is None else args.arm_xi
@@ -65,7 +65,7 @@ def _task(args: argparse.Namespace):
 
 
 def _cmd_rig_check(args: argparse.Namespace) -> int:
-    from rig.real import check_rig
+    from tahsc.rig.real import check_rig
 
     seconds, rate_hz = args.seconds, args.rate_hz
     if not (seconds > 0 and rate_hz > 0):
@@ -77,7 +77,7 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
                   period_s=1.0 / rate_hz, require_camera=camera is not None, task=_task(args))
     notes: list[str] = []
     if args.rig == "emulated":
-        from rig.emulated import emulated_devices
+        from tahsc.rig.emulated import emulated_devices
 
         with emulated_devices(touch_stub=True) as env:
             notes.append(f"Dobot: the emulator on {env['port']}")
@@ -96,7 +96,7 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_rig_emulate(args: argparse.Namespace) -> int:
-    from rig.dobot.emulator import serve
+    from tahsc.rig.dobot.emulator import serve
 
     return serve()
 

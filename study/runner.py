@@ -60,11 +60,11 @@ def operator_message(e: BaseException) -> str:
     """An error in the operator's words: the message of one the app expects (they say what is
     wrong and what to do), a damaged store without command-line advice, anything else as an
     unexpected problem. Never a class name; the traceback goes to the app's log."""
-    from protocol.engine import EngineError
-    from protocol.schema import ProtocolError
-    from study.pin import PinError
-    from subjects import StoreError
-    from subjects.errors import StoreDamagedError
+    from tahsc.protocol.engine import EngineError
+    from tahsc.protocol.schema import ProtocolError
+    from tahsc.study.pin import PinError
+    from tahsc.subjects import StoreError
+    from tahsc.subjects.errors import StoreDamagedError
 
     if isinstance(e, StoreDamagedError):
         return (f"The study store {e.path} is damaged: {e.problem}. Nothing more was written to "
@@ -93,7 +93,7 @@ def rig_options() -> list[RigOption]:
     real: a person at the Touch + Dobot, configured from the environment
     (`RigConfig.real_from_env`: $TAHSC_DOBOT_PORT, $TAHSC_LIBHD, $TAHSC_CAMERA); available only
     when the presence probes find the devices, else listed with what is missing."""
-    from protocol.participant import RigConfig
+    from tahsc.protocol.participant import RigConfig
 
     emulated = RigConfig(kind="emulated").problems()
     real_config = RigConfig.real_from_env()
@@ -123,9 +123,9 @@ def make_participant_for(rig: str, store: Any, study: str, subject: str) -> Any:
         raise RunnerError(f"unknown rig {rig!r}; one of {', '.join(o.name for o in rig_options())}")
     if not option.available:
         raise RunnerError(f"the {rig} rig is {option.note}")
-    from protocol.participant import RigConfig
-    from protocol.schema import parse_protocol
-    from protocol.study import make_participant, make_rig_participant
+    from tahsc.protocol.participant import RigConfig
+    from tahsc.protocol.schema import parse_protocol
+    from tahsc.protocol.study import make_participant, make_rig_participant
 
     row = store.get_study(study)
     protocol = parse_protocol(row["protocol_toml"], f"study {study!r} protocol")
@@ -313,7 +313,7 @@ class SubjectRun:
         """Refuse a block while the previous test block's NASA-TLX is pending (the subject
         would rate it after doing another), and a block at the real rig for a subject whose
         consent is not recorded (Subject 0 included: on the real rig they are a person too)."""
-        from study.app_data import tlx_due
+        from tahsc.study.app_data import tlx_due
 
         due = tlx_due(self.store, self.study, self.subject)
         if due:
@@ -402,8 +402,8 @@ class SubjectRun:
 
     # ---- the worker ---------------------------------------------------------------------------
     def _engine_for_run(self) -> Any:
-        from protocol.engine import SubjectEngine
-        from subjects.owner import owner_state
+        from tahsc.protocol.engine import SubjectEngine
+        from tahsc.subjects.owner import owner_state
 
         engine = self._engine
         if engine is None or engine.status == "aborted":
@@ -472,7 +472,7 @@ class SubjectRun:
                 self._stop.wait(min(delay, 0.1))
 
     def _labeller(self, result: Any) -> str:
-        from protocol.engine import simulator_label
+        from tahsc.protocol.engine import simulator_label
 
         token = uuid.uuid4().hex[:12]
         with self._cv:
@@ -547,7 +547,7 @@ class SubjectRun:
                            on_episode=self._on_episode, on_step=self._on_step)
             self._after_run(engine)
         except Exception as e:
-            from protocol.participant import RecordingStopped
+            from tahsc.protocol.participant import RecordingStopped
 
             stopped = isinstance(e, RecordingStopped)
             if not stopped:
@@ -665,7 +665,7 @@ def back_up_in_background(store: Any, done: Callable[[Any, str | None], None]) -
     data_dir = store.data_dir
 
     def work() -> None:
-        from subjects.backup import backup_store
+        from tahsc.subjects.backup import backup_store
 
         with _BACKUP_LOCK:
             try:
@@ -710,8 +710,8 @@ class Runner:
     """Every subject run and background job of one data directory, and the e-stop latch."""
 
     def __init__(self, data_dir: str | os.PathLike[str]):
-        from subjects import Store
-        from subjects.check import medium_read_only
+        from tahsc.subjects import Store
+        from tahsc.subjects.check import medium_read_only
 
         self.data_dir = Path(data_dir)
         # an archived study on a read-only medium opens read-only: its Analysis page works

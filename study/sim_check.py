@@ -42,15 +42,15 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
         raise FileNotFoundError(f"demo dataset {demos} does not exist")
     import torch
 
-    from controller.episode import EpisodeConfig
-    from controller.evaluation import check_policy
-    from controller.policy_file import PolicyFileError, load_policy
-    from controller.reproduction import SimSetup, make_sim_rig
-    from controller.task_detector import detector_seed_for_policy
+    from tahsc.controller.episode import EpisodeConfig
+    from tahsc.controller.evaluation import check_policy
+    from tahsc.controller.policy_file import PolicyFileError, load_policy
+    from tahsc.controller.reproduction import SimSetup, make_sim_rig
+    from tahsc.controller.task_detector import detector_seed_for_policy
 
     torch.set_num_threads(1)
     if _is_export(path):  # a study's policy, exported from the app or the store
-        from subjects import read_policy_export
+        from tahsc.subjects import read_policy_export
 
         data, _ = read_policy_export(path)  # its sha256 checked against the export's metadata
         try:
@@ -74,8 +74,8 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
     if camera:
         import warnings
 
-        from controller.task_detector import RandomFeaturesWarning
-        from controller.training import CameraTask
+        from tahsc.controller.task_detector import RandomFeaturesWarning
+        from tahsc.controller.training import CameraTask
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RandomFeaturesWarning)  # the metadata says which weights

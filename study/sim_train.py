@@ -37,10 +37,10 @@ def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None
         raise FileNotFoundError(f"demo dataset {demos} does not exist")
     # torch and the figures' libraries after the cheap checks: a bad argument is refused in 0.3 s,
     # not after 5 s of imports
-    from analysis.sim_curves import plot_learning_curves
-    from controller.ddpg import DDPGConfig
-    from controller.reproduction import CURVE_COLUMNS, SimSetup, run_seeds
-    from controller.training import TrainConfig
+    from tahsc.analysis.sim_curves import plot_learning_curves
+    from tahsc.controller.ddpg import DDPGConfig
+    from tahsc.controller.reproduction import CURVE_COLUMNS, SimSetup, run_seeds
+    from tahsc.controller.training import TrainConfig
 
     ddpg = DDPGConfig(actor_lr=1e-3, critic_lr=1e-4) if paper_lr else DDPGConfig()
     if task_source not in ("given", "camera"):

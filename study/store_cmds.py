@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from study.cli_groups import command_group
+from tahsc.study.cli_groups import command_group
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_backup(args: argparse.Namespace) -> int:
-    from subjects.backup import backup_store
+    from tahsc.subjects.backup import backup_store
 
     info = backup_store(args.data, args.to)
     print(f"backup: {info.path} ({info.size_bytes / 1e6:.1f} MB, {info.episodes} episodes, "
@@ -64,7 +64,7 @@ def _cmd_backup(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from subjects.backup import verify
+    from tahsc.subjects.backup import verify
 
     report = verify(args.data if args.data is not None else Path(args.file))
     what = "backup" if report.is_backup else "store"
@@ -81,7 +81,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_restore(args: argparse.Namespace) -> int:
-    from subjects.backup import restore_backup
+    from tahsc.subjects.backup import restore_backup
 
     done = restore_backup(args.source, args.data)
     if done["moved_aside"] is not None:
@@ -93,8 +93,8 @@ def _cmd_restore(args: argparse.Namespace) -> int:
 def _cmd_status(args: argparse.Namespace) -> int:
     import pandas as pd
 
-    from study.app_data import study_status
-    from subjects import Store
+    from tahsc.study.app_data import study_status
+    from tahsc.subjects import Store
 
     with Store.open(args.data, read_only=True) as store:
         studies = [s["name"] for s in store.list_studies()]
@@ -130,7 +130,7 @@ def open_for_reading(data: str | Path, store: Any = None) -> Iterator[Any]:
     if store is not None:
         yield store
         return
-    from subjects import Store
+    from tahsc.subjects import Store
 
     with Store.open(data, read_only=True) as opened:
         yield opened

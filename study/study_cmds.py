@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from study.cli_groups import protocol_path
+from tahsc.study.cli_groups import protocol_path
 
 DEMO_SUBJECTS = 2
 
@@ -83,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_cmd_demo)
 
-    from study import store_cmds  # `tahsc store ...` and `tahsc study status`
+    from tahsc.study import store_cmds  # `tahsc store ...` and `tahsc study status`
 
     store_cmds.register(sub)
 
@@ -102,7 +102,7 @@ def _population_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     error when this build's protocol.study does not take them yet."""
     import inspect
 
-    from protocol.study import create_simulated_study
+    from tahsc.protocol.study import create_simulated_study
 
     given = {k: v for k, v in (("spread", args.spread), ("population_from", args.population_from))
              if v is not None}
@@ -133,7 +133,7 @@ def _one_thread() -> None:
 def _existing_store(data: str, *, read_only: bool = False) -> Any:
     """The store in `data`, checked on open; a directory without one is an error and nothing is
     created there (`read_only`: for the commands that only read)."""
-    from subjects import Store
+    from tahsc.subjects import Store
 
     store = Store.open(data, read_only=True)
     if read_only:
@@ -175,9 +175,9 @@ def _run(data: str, study: str | None, quiet: bool) -> list[dict[str, Any]]:
     backup at the end of every block (`subjects.backup.BlockBackups`) and of the run. Ctrl-C
     raises Interrupted once the engine has paused the session (the episode in flight is not
     recorded)."""
-    from protocol.study import run_simulated_study, simulated_studies
-    from subjects import Store
-    from subjects.backup import BlockBackups
+    from tahsc.protocol.study import run_simulated_study, simulated_studies
+    from tahsc.subjects import Store
+    from tahsc.subjects.backup import BlockBackups
 
     if not simulated_studies(data):
         return run_simulated_study(data, study=study)  # refuses, naming what to do; opens nothing
@@ -239,7 +239,7 @@ def _cmd_study_run(args: argparse.Namespace) -> int:
     if args.subjects < 0:
         raise ValueError(f"--subjects must be >= 0, got {args.subjects}")
     _one_thread()
-    from protocol.study import create_simulated_study
+    from tahsc.protocol.study import create_simulated_study
 
     population = _population_kwargs(args)
     plan = create_simulated_study(args.data, protocol_path(args.protocol), args.subjects,
@@ -265,8 +265,8 @@ def export_tables(data: str, out: str, fmt: str = "csv", study: str | None = Non
                   store: Any = None) -> dict[str, Any]:
     """Write the store's tidy tables to `out` as CSV, or as a BIDS dataset (analysis.bids);
     read through `store` when the caller has it open, else opened read-only."""
-    from study.store_cmds import open_for_reading, pick_study
-    from subjects.tables import episodes_table, export_csv, samples_table
+    from tahsc.study.store_cmds import open_for_reading, pick_study
+    from tahsc.subjects.tables import episodes_table, export_csv, samples_table
 
     with open_for_reading(data, store) as store:
         studies = [s["name"] for s in store.list_studies()]
@@ -275,9 +275,9 @@ def export_tables(data: str, out: str, fmt: str = "csv", study: str | None = Non
         if fmt == "csv":
             return export_csv(store, out, study=study)
         try:
-            from analysis.bids import write_bids
+            from tahsc.analysis.bids import write_bids
         except ModuleNotFoundError as e:
-            if not (e.name or "").startswith("analysis"):
+            if not (e.name or "").startswith("tahsc.analysis"):
                 raise
             raise RuntimeError("--format bids needs analysis.bids, which this build does not have; "
                                "use --format csv") from None
@@ -306,10 +306,10 @@ def withdraw_subject(store: Any, study: str, code: str, reason: str | None = Non
     yet (their pre stage would wait for a policy-zero that never comes)."""
     import json
 
-    from protocol.schema import parse_protocol
-    from protocol.study import plan_file
-    from subjects import WithdrawalRefusedError
-    from subjects.files import atomic_write
+    from tahsc.protocol.schema import parse_protocol
+    from tahsc.protocol.study import plan_file
+    from tahsc.subjects import WithdrawalRefusedError
+    from tahsc.subjects.files import atomic_write
 
     try:
         subject_zero = parse_protocol(store.get_study(study)["protocol_toml"]).policy_zero.subject
@@ -362,9 +362,9 @@ def _cmd_subject_withdraw(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     _one_thread()
-    from protocol.schema import load_protocol
-    from protocol.study import create_simulated_study, plan_file
-    from study.report_cmds import write_study_report
+    from tahsc.protocol.schema import load_protocol
+    from tahsc.protocol.study import create_simulated_study, plan_file
+    from tahsc.study.report_cmds import write_study_report
 
     out = Path(args.out)
     data, export_dir, report_dir = out / "data", out / "export", out / "report"

@@ -8,13 +8,14 @@ import os
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Self
 
 from sqlalchemy import Connection, Row, func, insert, inspect, select
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError, OperationalError
+
+from tahsc.files import code_version
 
 from . import schema as t
 from .check import check_sqlite_file, damaged_message, is_corruption, sqlite_uri
@@ -25,14 +26,6 @@ from .errors import (NotFoundError, SchemaVersionError, StoreDamagedError, Store
 from .records import study_name, utc_now
 
 DB_FILENAME = "study.sqlite"
-
-
-def code_version() -> str:
-    """The installed tahsc version (what a policy row records when the caller gives none)."""
-    try:
-        return importlib_metadata.version("tahsc")
-    except importlib_metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def _resolve(

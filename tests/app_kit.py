@@ -65,8 +65,8 @@ def write_protocol(folder: Path, text: str = APP_TINY, name: str = "apptiny.toml
 
 def new_data_dir(root: Path, *, pin: bool = True, study: bool = True) -> Path:
     """A data directory with the PIN set and the tiny study created (Subject 0 not run)."""
-    from protocol.study import create_simulated_study
-    from study.pin import set_pin
+    from tahsc.protocol.study import create_simulated_study
+    from tahsc.study.pin import set_pin
 
     data = root / "data"
     data.mkdir(parents=True, exist_ok=True)
@@ -83,8 +83,8 @@ def s00_done(tmp_path_factory: pytest.TempPathFactory) -> Path:
     is registered: made once with the CLI's engine loop, copied by `copy_of`."""
     import torch
 
-    from protocol.study import run_simulated_study
-    from subjects import Store
+    from tahsc.protocol.study import run_simulated_study
+    from tahsc.subjects import Store
 
     torch.set_num_threads(1)
     data = new_data_dir(tmp_path_factory.mktemp("s00"))
@@ -98,10 +98,10 @@ def s00_done(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def study_done(s00_done: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`s00_done` with S01 through the whole protocol too (the simulator labels), and S01's
     NASA-TLX of each test cell: two policies, test results under both."""
-    from protocol.engine import SubjectEngine
-    from protocol.schema import parse_protocol
-    from protocol.study import make_participant
-    from subjects import Store
+    from tahsc.protocol.engine import SubjectEngine
+    from tahsc.protocol.schema import parse_protocol
+    from tahsc.protocol.study import make_participant
+    from tahsc.subjects import Store
 
     data = copy_of(s00_done, tmp_path_factory.mktemp("study"))
     with Store.open(data) as store:

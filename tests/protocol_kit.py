@@ -88,10 +88,10 @@ def rig_micro_protocol(name: str, seed: int, fam_epochs: int = 1, max_repeats: i
 CHILD = textwrap.dedent("""
     import os, sys, torch
     torch.set_num_threads(1)
-    from subjects import Store
-    from protocol.study import make_participant, simulated_studies
-    from protocol.engine import SubjectEngine
-    from protocol.schema import parse_protocol
+    from tahsc.subjects import Store
+    from tahsc.protocol.study import make_participant, simulated_studies
+    from tahsc.protocol.engine import SubjectEngine
+    from tahsc.protocol.schema import parse_protocol
     data, mode, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     store = Store.open(data)
     plan = simulated_studies(data)[0]

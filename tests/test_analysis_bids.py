@@ -7,7 +7,7 @@ import json
 import pandas as pd
 import pytest
 
-from analysis.bids import bids_label, write_bids
+from tahsc.analysis.bids import bids_label, write_bids
 
 try:
     from test_analysis_synth import make_study

@@ -9,12 +9,12 @@ from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.quiver import Quiver
 
-from analysis.design import FORCE, TIME
-from analysis.figures import (fig_condition_distributions, fig_differences, fig_group_cells,
+from tahsc.analysis.design import FORCE, TIME
+from tahsc.analysis.figures import (fig_condition_distributions, fig_differences, fig_group_cells,
                               fig_learning_curves, fig_learning_curves_by_subject,
                               fig_subject_results, fig_trajectory, save_figures)
-from analysis.metrics import epoch_metrics, episode_metrics
-from analysis.stats import stats_table
+from tahsc.analysis.metrics import epoch_metrics, episode_metrics
+from tahsc.analysis.stats import stats_table
 
 try:
     from test_analysis_synth import make_study

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from analysis.intervals import noncentrality_ci, paired_dz_ci, two_sample_d_ci
-from analysis.sensitivity import detectable_dz, sensitivity_statement, significant_dz
+from tahsc.analysis.intervals import noncentrality_ci, paired_dz_ci, two_sample_d_ci
+from tahsc.analysis.sensitivity import detectable_dz, sensitivity_statement, significant_dz
 
 
 def test_the_bounds_solve_the_defining_equations():

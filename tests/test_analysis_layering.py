@@ -25,7 +25,7 @@ def imported(path: Path) -> set[str]:
 def test_analysis_imports_only_down():
     files = sorted(PACKAGE.glob("*.py"))
     assert len(files) >= 15
-    offenders = {f.name: sorted(n for n in imported(f) if n.split(".")[0] in FORBIDDEN)
+    offenders = {f.name: sorted(n for n in imported(f) if n.removeprefix("tahsc.").split(".")[0] in FORBIDDEN)
                  for f in files}
     assert {k: v for k, v in offenders.items() if v} == {}
 

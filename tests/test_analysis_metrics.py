@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.metrics import EPOCH_KEY, epoch_metrics, episode_metrics, subject_summary
-from analysis.smoothness import log_dimensionless_jerk, sparc
+from tahsc.analysis.metrics import EPOCH_KEY, epoch_metrics, episode_metrics, subject_summary
+from tahsc.analysis.smoothness import log_dimensionless_jerk, sparc
 
 try:
     from test_analysis_synth import make_study

@@ -9,10 +9,10 @@ import pytest
 from scipy import stats
 from statsmodels.stats.anova import AnovaRM
 
-from analysis.primary import (primary_from_protocol, primary_test, resolve_primary,
+from tahsc.analysis.primary import (primary_from_protocol, primary_test, resolve_primary,
                               valid_primary_names)
-from analysis.stats import stats_table
-from analysis.synthetic import SyntheticDesign, synthetic_study
+from tahsc.analysis.stats import stats_table
+from tahsc.analysis.synthetic import SyntheticDesign, synthetic_study
 
 PERSONAL = "post:own vs post:policy-zero"
 VS_NONE = "post:own vs post:none"

@@ -8,8 +8,8 @@ import re
 import pandas as pd
 import pytest
 
-from analysis.bench import bench_report
-from analysis.report import build_report
+from tahsc.analysis.bench import bench_report
+from tahsc.analysis.report import build_report
 
 try:
     from test_analysis_synth import make_questionnaires, make_study

@@ -13,9 +13,9 @@ from scipy import stats
 from statsmodels.stats.anova import AnovaRM
 from statsmodels.stats.multitest import multipletests
 
-from analysis.metrics import epoch_metrics, episode_metrics
-from analysis.rules import StatsRules
-from analysis.stats import stats_table
+from tahsc.analysis.metrics import epoch_metrics, episode_metrics
+from tahsc.analysis.rules import StatsRules
+from tahsc.analysis.stats import stats_table
 
 try:
     from test_analysis_synth import make_questionnaires, make_study

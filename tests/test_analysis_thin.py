@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.report import build_report
-from analysis.stats import stats_table
+from tahsc.analysis.report import build_report
+from tahsc.analysis.stats import stats_table
 
 try:
     from test_analysis_synth import make_study

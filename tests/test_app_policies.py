@@ -11,7 +11,7 @@ import zipfile
 
 from app_kit import PIN, app, button, copy_of, downloads, no_exception, s00_done, study_done, texts
 
-from subjects import Store
+from tahsc.subjects import Store
 
 __all__ = ["downloads", "s00_done", "study_done"]
 

@@ -16,11 +16,11 @@ import time
 import pytest
 from app_kit import ROOT, copy_of, new_data_dir, s00_done
 
-from study import runner as runner_mod
-from study.pin import PinError, check_pin, pin_path, set_pin
-from study.runner import NotDriverError, Runner, RunnerError
-from subjects import Store
-from subjects.tables import episodes_table
+from tahsc.study import runner as runner_mod
+from tahsc.study.pin import PinError, check_pin, pin_path, set_pin
+from tahsc.study.runner import NotDriverError, Runner, RunnerError
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table
 
 __all__ = ["s00_done"]
 COLUMNS = ["subject", "stage", "block", "condition", "epoch", "phase", "episode", "outcome",
@@ -112,7 +112,7 @@ def test_one_tab_drives_and_the_estop(tmp_path, monkeypatch):
     assert run.view()["phase"] == "paused" and run.driver == "tab-b"
     assert list(_episodes(data).stage) == ["familiarization"] * 3
     # the block's end (not the e-stop before it) backed the store up, rotated as automatic
-    from subjects.backup import list_backups, verify
+    from tahsc.subjects.backup import list_backups, verify
 
     [backup] = list_backups(data)
     assert backup.name.endswith("-auto.sqlite") and run.view()["backup"]["error"] is None
@@ -142,7 +142,7 @@ def test_pause_is_stored_as_a_pause(tmp_path):
 CRASH = textwrap.dedent("""
     import sys, time, torch
     torch.set_num_threads(1)
-    from study.runner import Runner
+    from tahsc.study.runner import Runner
     runner = Runner(sys.argv[1])
     run = runner.ensure_run("apptiny", "S00", "simulated")
     run.set_options(pace=False)
@@ -208,9 +208,9 @@ def test_killed_mid_episode_resumes_exactly(s00_done, tmp_path):
 
 
 def test_takes_over_a_session_its_process_left_running(s00_done, tmp_path):
-    from protocol.engine import SubjectEngine
-    from protocol.schema import parse_protocol
-    from protocol.study import make_participant
+    from tahsc.protocol.engine import SubjectEngine
+    from tahsc.protocol.schema import parse_protocol
+    from tahsc.protocol.study import make_participant
 
     data = copy_of(s00_done, tmp_path)
     with Store.open(data) as store:

@@ -10,8 +10,8 @@ from app_kit import (PIN, app, awaiting, button, copy_of, idle_or_awaiting, labe
                      new_data_dir, no_exception, run_block, s00_done, session_page, start_label,
                      texts, wait_until)
 
-from subjects import Store
-from subjects.tables import episodes_table, questionnaires_table
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table, questionnaires_table
 
 __all__ = ["s00_done"]  # the fixture, imported for pytest
 
@@ -86,7 +86,7 @@ SCALES = ("mental", "physical", "temporal", "performance", "effort", "frustratio
 
 
 def test_tlx_after_a_test_block_and_restart(s00_done, tmp_path, monkeypatch):
-    import study.app_state
+    import tahsc.study.app_state as app_state_module
 
     data = copy_of(s00_done, tmp_path)
     at = session_page(data, monkeypatch, "S01")
@@ -114,7 +114,7 @@ def test_tlx_after_a_test_block_and_restart(s00_done, tmp_path, monkeypatch):
     with Store.open(data) as store:
         assert questionnaires_table(store, "apptiny").empty
     # the runner refuses the next block too (not only the disabled button)
-    run = study.app_state.context().runner().get_run("apptiny", "S01")
+    run = app_state_module.context().runner().get_run("apptiny", "S01")
     with pytest.raises(Exception, match="NASA-TLX of pre"):
         run.start_block(run.driver)
     for k in SCALES:
@@ -128,7 +128,7 @@ def test_tlx_after_a_test_block_and_restart(s00_done, tmp_path, monkeypatch):
     assert q.iloc[0]["effort"] == 40
 
     # a restart of the app (a new runner, nothing in memory) shows the subject where they are
-    study.app_state._context.clear()
+    app_state_module._context.clear()
     again = app(data, monkeypatch)
     again.selectbox(key="session-subject").set_value("S01").run()
     no_exception(again)
@@ -171,13 +171,13 @@ def test_the_auto_label_choice_is_reachable_during_a_block(s00_done, tmp_path, m
 
 
 def test_a_refusal_clears_once_the_session_moves_on(s00_done, tmp_path, monkeypatch):
-    import study.app_state
+    import tahsc.study.app_state as app_state_module
 
     data = copy_of(s00_done, tmp_path)
     at = session_page(data, monkeypatch, "S01")
     # the block starts behind the page's back (as from another window of the same tab), so the
     # page's Start is refused: said in the operator's words
-    run = study.app_state.context().runner().ensure_run("apptiny", "S01", "simulated")
+    run = app_state_module.context().runner().ensure_run("apptiny", "S01", "simulated")
     run.start_block(at.session_state["_tab_id"])
     button(at, start_label(at)).click().run()
     no_exception(at)

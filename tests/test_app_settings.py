@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from app_kit import APP_TINY, PIN, app, button, new_data_dir, no_exception, texts, write_protocol
 
-from study.pin import check_pin
-from subjects import Store
+from tahsc.study.pin import check_pin
+from tahsc.subjects import Store
 
 
 def test_protocol_files(tmp_path, monkeypatch):

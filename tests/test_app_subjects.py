@@ -6,8 +6,8 @@ from __future__ import annotations
 from app_kit import (PIN, app, button, copy_of, new_data_dir, no_exception, s00_done,  # noqa: F401
                      study_done, texts)
 
-from study.pin import check_pin, pin_is_set
-from subjects import Store
+from tahsc.study.pin import check_pin, pin_is_set
+from tahsc.subjects import Store
 
 
 def test_first_start_asks_for_a_pin(tmp_path, monkeypatch):
@@ -100,12 +100,12 @@ def test_subject0_consent_is_recorded_like_everyones(tmp_path, monkeypatch):
 
 
 def test_an_unexpected_error_is_said_not_shown_as_a_traceback(tmp_path, monkeypatch):
-    import study.app_data
+    import tahsc.study.app_data as app_data_module
 
     def boom(*args, **kwargs):
         raise RuntimeError("the disk is on fire")
 
-    monkeypatch.setattr(study.app_data, "subjects_overview", boom)
+    monkeypatch.setattr(app_data_module, "subjects_overview", boom)
     at = app(new_data_dir(tmp_path), monkeypatch, "app_pages/subjects.py")
     assert not at.exception
     # in the operator's words: no class name, the details in the log
@@ -159,7 +159,7 @@ def test_withdraw_consent_behind_the_pin_and_a_confirmation(s00_done, tmp_path, 
 
 
 def test_report_and_export_run_with_a_withdrawn_subject(study_done, tmp_path):
-    from study.cli import main
+    from tahsc.study.cli import main
 
     data = copy_of(study_done, tmp_path)
     with Store.open(data) as store:

@@ -9,14 +9,14 @@ import pytest
 import torch
 from protocol_kit import rig_micro_protocol
 
-from controller.training import CalibrationStopped, TrainConfig, calibrate_x
-from protocol.engine import SubjectEngine
-from protocol.participant import RecordingStopped, RigConfig
-from protocol.schema import parse_protocol
-from protocol.study import make_rig_participant
-from rig.demos import default_demos
-from rig.sim import SimRig
-from subjects import Store
+from tahsc.controller.training import CalibrationStopped, TrainConfig, calibrate_x
+from tahsc.protocol.engine import SubjectEngine
+from tahsc.protocol.participant import RecordingStopped, RigConfig
+from tahsc.protocol.schema import parse_protocol
+from tahsc.protocol.study import make_rig_participant
+from tahsc.rig.demos import default_demos
+from tahsc.rig.sim import SimRig
+from tahsc.subjects import Store
 
 
 def test_calibrate_x_stops_when_asked_and_shows_every_step():

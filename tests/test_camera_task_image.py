@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rig.camera import load_task_image, save_task_image
+from tahsc.rig.camera import load_task_image, save_task_image
 
 
 def test_round_trip_is_lossless(tmp_path):

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from controller.episode import EpisodeConfig, run_episode
-from controller.training import CameraTask
-from rig.emulated import EmulatedRig
-from rig.synthetic_camera import SyntheticCamera
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.controller.training import CameraTask
+from tahsc.rig.emulated import EmulatedRig
+from tahsc.rig.synthetic_camera import SyntheticCamera
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.camera import CameraResolutionWarning, WebcamCamera, default_backend
-from rig.interface import Camera, RigFault
+from tahsc.rig.camera import CameraResolutionWarning, WebcamCamera, default_backend
+from tahsc.rig.interface import Camera, RigFault
 
 BITS, BLOCK_W, BLOCK_H = 12, 40, 40
 

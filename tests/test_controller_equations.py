@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.noise import ARProcess, ar_coefficients, stationary_autocovariance
-from controller.reward import assistive_reward, terminal_reward
-from controller.teleop import manipulator_velocity
-from rig.interface import safe_force
+from tahsc.controller.noise import ARProcess, ar_coefficients, stationary_autocovariance
+from tahsc.controller.reward import assistive_reward, terminal_reward
+from tahsc.controller.teleop import manipulator_velocity
+from tahsc.rig.interface import safe_force
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 vec = st.tuples(finite, finite, finite).map(np.array)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from controller.ddpg import DDPG, DDPGConfig
-from controller.networks import Actor, Critic, radial_squash
-from controller.policy_file import PolicyFileError, load_policy, policy_bytes
+from tahsc.controller.ddpg import DDPG, DDPGConfig
+from tahsc.controller.networks import Actor, Critic, radial_squash
+from tahsc.controller.policy_file import PolicyFileError, load_policy, policy_bytes
 
 torch.set_num_threads(1)
 SMALL = DDPGConfig(hidden=(32, 32), buffer_size=5000, batch_size=32)

@@ -8,11 +8,11 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from rig.dobot.alarms import Alarm
-from rig.dobot.commands import CPMode, CPParams
-from rig.dobot.emulator import HOME_POSE_MM, DobotEmulator, EmulatorConfig
-from rig.dobot.link import DobotLink, DobotTimeout
-from rig.interface import RigFault
+from tahsc.rig.dobot.alarms import Alarm
+from tahsc.rig.dobot.commands import CPMode, CPParams
+from tahsc.rig.dobot.emulator import HOME_POSE_MM, DobotEmulator, EmulatorConfig
+from tahsc.rig.dobot.link import DobotLink, DobotTimeout
+from tahsc.rig.interface import RigFault
 
 START_MM = (220.0, 0.0, 30.0)
 
@@ -108,7 +108,7 @@ def model(**config) -> tuple[DobotEmulator, ManualClock]:
 
 def ask(emu: DobotEmulator, clock: ManualClock, request) -> bytes:
     """Send one request at the clock's time; the answer's params."""
-    from rig.dobot.protocol import decode
+    from tahsc.rig.dobot.protocol import decode
 
     answer = emu.request(request.to_bytes(), at=clock.t)
     assert answer is not None, f"no answer to {request.name}"
@@ -125,7 +125,7 @@ def run_until(emu: DobotEmulator, clock: ManualClock, done, step_s: float = 0.00
 
 
 def test_force_stop_aborts_at_once_and_comes_to_rest_at_its_deceleration() -> None:
-    from rig.dobot import commands as c
+    from tahsc.rig.dobot import commands as c
 
     emu, clock = model()
     d = emu.config.force_stop_decel_mm_s2
@@ -158,7 +158,7 @@ def test_force_stop_aborts_at_once_and_comes_to_rest_at_its_deceleration() -> No
 
 
 def test_stop_exec_finishes_the_current_command_and_clear_keeps_it() -> None:
-    from rig.dobot import commands as c
+    from tahsc.rig.dobot import commands as c
 
     emu, clock = model()
     first = c.decode_index(ask(emu, clock, c.cp_cmd_request(0.0, 10.0, 0.0, 50.0)))
@@ -185,7 +185,7 @@ def test_stop_exec_finishes_the_current_command_and_clear_keeps_it() -> None:
 
 
 def test_a_ptp_move_runs_at_the_set_speed_on_the_injected_clock() -> None:
-    from rig.dobot import commands as c
+    from tahsc.rig.dobot import commands as c
 
     emu, clock = model()
     ask(emu, clock, c.ptp_coordinate_params_request(c.PTPCoordinateParams(100.0, 100.0, 400.0, 400.0)))
@@ -212,7 +212,7 @@ def test_a_ptp_move_runs_at_the_set_speed_on_the_injected_clock() -> None:
 
 
 def cmd_alarms(params: bytes) -> frozenset[int]:
-    from rig.dobot.commands import decode_alarms
+    from tahsc.rig.dobot.commands import decode_alarms
 
     return decode_alarms(params)
 

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rig.dobot import commands as cmd
-from rig.dobot.alarms import Alarm, describe_alarms
-from rig.dobot.commands import CPMode, CPParams
-from rig.dobot.protocol import (
+from tahsc.rig.dobot import commands as cmd
+from tahsc.rig.dobot.alarms import Alarm, describe_alarms
+from tahsc.rig.dobot.commands import CPMode, CPParams
+from tahsc.rig.dobot.protocol import (
     ChecksumError,
     Frame,
     FrameError,
@@ -266,7 +266,7 @@ def test_parser_finds_every_frame_however_the_stream_is_cut(
 
 
 def test_clear_alarms_is_id_20_with_rw_set_as_the_dll_sends_it() -> None:
-    from rig.dobot import commands as c
+    from tahsc.rig.dobot import commands as c
 
     # ProtocolAlarmsState = 20; ClearAllAlarmsState sends it with rw = 1, no params
     assert c.clear_alarms_request().to_bytes().hex(" ") == "aa aa 02 14 01 eb"
@@ -276,7 +276,7 @@ def test_clear_alarms_is_id_20_with_rw_set_as_the_dll_sends_it() -> None:
 def test_ptp_layouts_match_the_dll_structs() -> None:
     import struct
 
-    from rig.dobot import commands as c
+    from tahsc.rig.dobot import commands as c
 
     # PTPCmd: uint8 ptpMode; float x, y, z, r (17 bytes, packed)
     req = c.ptp_cmd_request(c.PTPCmd(c.PTPMode.MOVL_XYZ, 200.0, -10.0, 30.0, 5.0))

@@ -25,10 +25,10 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from rig.dobot import DobotConfig, DobotEmulator, DobotSlave, EmulatorConfig, WorkspaceBox
-from rig.dobot.alarms import Alarm
-from rig.dobot.commands import CommandId
-from rig.interface import RigFault, SlaveSide
+from tahsc.rig.dobot import DobotConfig, DobotEmulator, DobotSlave, EmulatorConfig, WorkspaceBox
+from tahsc.rig.dobot.alarms import Alarm
+from tahsc.rig.dobot.commands import CommandId
+from tahsc.rig.interface import RigFault, SlaveSide
 
 START_MM = (220.0, 0.0, 30.0)
 PERIOD_S = 0.01

@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 import torch
 
-from controller.policy_file import load_policy, policy_bytes
-from controller.task_detector import RandomFeaturesWarning, TaskDetector
-from controller.training import RLController, TrainConfig, feature_statistics
-from protocol.engine import EngineError, SubjectEngine
-from protocol.schema import ProtocolError, parse_protocol
-from protocol.study import create_simulated_study, make_participant, run_simulated_study
-from rig.camera import load_task_image
-from subjects import Store
-from subjects.tables import episodes_table, samples_table
+from tahsc.controller.policy_file import load_policy, policy_bytes
+from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
+from tahsc.controller.training import RLController, TrainConfig, feature_statistics
+from tahsc.protocol.engine import EngineError, SubjectEngine
+from tahsc.protocol.schema import ProtocolError, parse_protocol
+from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study
+from tahsc.rig.camera import load_task_image
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table, samples_table
 from protocol_kit import KEY, crash, tiny_protocol
 
 torch.set_num_threads(1)
@@ -132,7 +132,7 @@ def test_the_stored_policy_says_camera_and_carries_the_statistics_of_the_unassis
     arch = meta["architecture"]
     assert (arch["task_source"], arch["obs_dim"], arch["feature_dim"], arch["task_dim"]) == ("camera", 518, 512, 1)
     assert meta["task_detector"]["weights"] == {"source": "random", "seed": 0}
-    from controller.vgg16 import VGG16Base
+    from tahsc.controller.vgg16 import VGG16Base
 
     assert meta["task_detector"]["kernels"] == VGG16Base("auto").layer_plan(160)  # provenance
     assert meta["feature_statistics"]["frames"] == 4 and meta["random_vgg_weights"] is True

@@ -4,9 +4,9 @@ episodes spread."""
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig
-from controller.evaluation import push_along_path
-from rig.sim import SimRig
+from tahsc.controller.episode import EpisodeConfig
+from tahsc.controller.evaluation import push_along_path
+from tahsc.rig.sim import SimRig
 
 
 def test_push_along_path_signs_and_spread():

@@ -13,9 +13,9 @@ import pandas as pd
 import pytest
 import torch
 
-from controller.policy_file import load_policy
-from protocol.engine import EngineError, SubjectEngine
-from protocol.plan import (
+from tahsc.controller.policy_file import load_policy
+from tahsc.protocol.engine import EngineError, SubjectEngine
+from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
     candidate_ends,
@@ -27,16 +27,16 @@ from protocol.plan import (
     subject_plan,
     williams_rows,
 )
-from protocol.schema import ProtocolError, load_protocol, parse_protocol, shipped_protocol
-from protocol.study import (
+from tahsc.protocol.schema import ProtocolError, load_protocol, parse_protocol, shipped_protocol
+from tahsc.protocol.study import (
     create_simulated_study,
     make_participant,
     plan_file,
     run_simulated_study,
     with_spread,
 )
-from subjects import Store
-from subjects.tables import episodes_table, samples_table
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table, samples_table
 from protocol_kit import KEY, crash
 
 torch.set_num_threads(1)

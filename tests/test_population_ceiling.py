@@ -8,13 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from protocol.ceiling import (CEILING_COLUMNS, PathField, ceiling_table, mean_path, population_subject,
+from tahsc.protocol.ceiling import (CEILING_COLUMNS, PathField, ceiling_table, mean_path, population_subject,
                               write_ceiling)
-from protocol.schema import load_protocol, shipped_protocol
-from protocol.study import simulated_subject
-from rig.demos import Demo, DemoSet, DemoStyle
-from rig.simulated_subject import Population, SubjectTraits
-from study.cli import main
+from tahsc.protocol.schema import load_protocol, shipped_protocol
+from tahsc.protocol.study import simulated_subject
+from tahsc.rig.demos import Demo, DemoSet, DemoStyle
+from tahsc.rig.simulated_subject import Population, SubjectTraits
+from tahsc.study.cli import main
 
 
 def _protocol(tmp_path, extra: str = "", name: str = "tiny"):

@@ -11,10 +11,10 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig, run_episode
-from rig.demos import DemoStyle, default_demos, generate_demos
-from rig.sim import SimConfig, SimRig
-from rig.simulated_subject import PracticedSimRig, SimulatedSubject, SubjectTraits
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.rig.demos import DemoStyle, default_demos, generate_demos
+from tahsc.rig.sim import SimConfig, SimRig
+from tahsc.rig.simulated_subject import PracticedSimRig, SimulatedSubject, SubjectTraits
 
 # Regression fixture: the sha256 of Subject 0's fixed-seed trace below, produced by the code
 # BEFORE the population traits existed (commit c75a59a's rig/ and controller/, extracted with

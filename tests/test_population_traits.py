@@ -9,8 +9,8 @@ from dataclasses import fields
 
 import pytest
 
-from rig.demos import DemoStyle
-from rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
+from tahsc.rig.demos import DemoStyle
+from tahsc.rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
 
 
 def _numbers(t: SubjectTraits) -> dict[str, float]:

@@ -8,12 +8,12 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from analysis.power import (DRAW_COLUMNS, POWER_COLUMNS, analytic_power, analytic_sensitivity,
+from tahsc.analysis.power import (DRAW_COLUMNS, POWER_COLUMNS, analytic_power, analytic_sensitivity,
                             check_request, clopper_pearson, distinct_studies, draw_studies,
                             minimum_n, pool_subjects, power_figure, power_table,
                             primary_contrast, resample_tests, save_figure, smallest_n)
-from analysis.primary import primary_test
-from analysis.rules import StatsRules
+from tahsc.analysis.primary import primary_test
+from tahsc.analysis.rules import StatsRules
 
 PZ = "post:own vs post:policy-zero"
 
@@ -225,7 +225,7 @@ def test_power_figure_draws_one_line_per_spread(tmp_path):
 
 
 def test_a_row_that_differs_from_the_planned_test_stops_the_run(monkeypatch):
-    import analysis.power as power
+    import tahsc.analysis.power as power
 
     real = power.paired_t_row
 

@@ -8,13 +8,13 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from analysis.power import POWER_COLUMNS
-from protocol.power import (PoolSpec, PowerRequest, build_pool, plan_shards, pool_episodes,
+from tahsc.analysis.power import POWER_COLUMNS
+from tahsc.protocol.power import (PoolSpec, PowerRequest, build_pool, plan_shards, pool_episodes,
                             prepare_pool, run_power, shard_seed, spread_dir,
                             with_policy_zero_seeds)
-from protocol.schema import parse_protocol
-from protocol.study import simulated_studies
-from study.cli import main
+from tahsc.protocol.schema import parse_protocol
+from tahsc.protocol.study import simulated_studies
+from tahsc.study.cli import main
 
 TINY_PZ = """
 name = "tiny-pz"

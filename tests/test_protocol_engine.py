@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import torch
 
-from controller.policy_file import load_policy
-from protocol.engine import EngineError, SubjectEngine
-from protocol.plan import plan_slots
-from protocol.schema import parse_protocol
-from protocol.study import create_simulated_study, make_participant, run_simulated_study
-from subjects import PolicyChecksumError, SessionConflictError, Store
-from subjects.tables import episodes_table, samples_table
+from tahsc.controller.policy_file import load_policy
+from tahsc.protocol.engine import EngineError, SubjectEngine
+from tahsc.protocol.plan import plan_slots
+from tahsc.protocol.schema import parse_protocol
+from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study
+from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store
+from tahsc.subjects.tables import episodes_table, samples_table
 from protocol_kit import KEY, crash, tiny_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,10 +191,10 @@ def test_a_second_session_for_a_running_subject_is_refused(after_subject_zero: P
     # a live process owns the session: refused; once that process is dead, it is reclaimed
     script = textwrap.dedent("""
         import sys, torch
-        from subjects import Store
-        from protocol.schema import parse_protocol
-        from protocol.study import make_participant
-        from protocol.engine import SubjectEngine
+        from tahsc.subjects import Store
+        from tahsc.protocol.schema import parse_protocol
+        from tahsc.protocol.study import make_participant
+        from tahsc.protocol.engine import SubjectEngine
         store = Store.open(sys.argv[1]); row = store.get_study("tiny")
         e = SubjectEngine(store, "tiny", "S01", make_participant(parse_protocol(row["protocol_toml"]), row["seed"], "S01"))
         e.start(); print("started", flush=True); sys.stdin.readline()

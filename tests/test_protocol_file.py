@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from controller.training import TrainConfig
-from protocol.plan import (
+from tahsc.controller.training import TrainConfig
+from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
     condition_order,
@@ -23,7 +23,7 @@ from protocol.plan import (
     training_end,
     williams_rows,
 )
-from protocol.schema import ProtocolError, load_protocol, parse_protocol, shipped_protocol
+from tahsc.protocol.schema import ProtocolError, load_protocol, parse_protocol, shipped_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
 TAHSC = Path(sys.executable).with_name("tahsc")

@@ -9,10 +9,10 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig, run_episode
-from rig.demos import DemoStyle
-from rig.sim import SimConfig
-from rig.simulated_subject import SimulatedSubject, SubjectTraits
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.rig.demos import DemoStyle
+from tahsc.rig.sim import SimConfig
+from tahsc.rig.simulated_subject import SimulatedSubject, SubjectTraits
 
 
 def test_subject_zero_is_the_papers_simulated_user() -> None:

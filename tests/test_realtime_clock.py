@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from rig.interface import Clock, RigFault
-from rig.realtime import (
+from tahsc.rig.interface import Clock, RigFault
+from tahsc.rig.realtime import (
     RIG_SWITCH_INTERVAL_S,
     RealTimeClock,
     episode_timing_info,
@@ -158,7 +158,7 @@ def test_a_real_second_at_100_hz():
 
 class _Counting:
     def __init__(self):
-        from rig.interface import ForceLimits, MasterReading, SlaveReading
+        from tahsc.rig.interface import ForceLimits, MasterReading, SlaveReading
         self.limits = ForceLimits(1.0, 1.0)
         self.calls: list[str] = []
         self._m, self._s = MasterReading, SlaveReading
@@ -214,7 +214,7 @@ def test_tuning_is_off_by_default_and_restored():
 def test_an_open_rig_holds_a_short_switch_interval_and_a_frozen_heap_until_the_last_close():
     import gc
 
-    from rig.emulated import EmulatedRig
+    from tahsc.rig.emulated import EmulatedRig
 
     before = sys.getswitchinterval()
     assert before > RIG_SWITCH_INTERVAL_S and gc.get_freeze_count() == 0
@@ -244,8 +244,8 @@ def test_a_report_built_while_a_rig_is_open_leaves_its_heap_frozen():
 
     import pandas as pd
 
-    from analysis.stats import holm_adjust
-    from rig.emulated import EmulatedRig
+    from tahsc.analysis.stats import holm_adjust
+    from tahsc.rig.emulated import EmulatedRig
 
     table = pd.DataFrame({"family": ["a", "a", "b", "b"], "p": [0.01, 0.04, 0.2, 0.03]})
     rig = EmulatedRig("simulated", seed=0)

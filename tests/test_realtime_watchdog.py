@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from rig.interface import ForceLimits, MasterReading, MasterSide
-from rig.realtime import LoopWatchdogTripped, RealTimeClock, WatchdogMaster
+from tahsc.rig.interface import ForceLimits, MasterReading, MasterSide
+from tahsc.rig.realtime import LoopWatchdogTripped, RealTimeClock, WatchdogMaster
 
 TIMEOUT_S, PERIOD_S = 0.05, 0.01
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from controller.ddpg import DDPG, DDPGConfig
-from controller.replay import FEATURE_FORMAT, ReplayBuffer
+from tahsc.controller.ddpg import DDPG, DDPGConfig
+from tahsc.controller.replay import FEATURE_FORMAT, ReplayBuffer
 
 F = 512
 OBS = 6 + F

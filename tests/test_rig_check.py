@@ -8,11 +8,11 @@ import re
 import subprocess
 import sys
 
-from rig.touch.stub import find_c_compiler
+from tahsc.rig.touch.stub import find_c_compiler
 
 
 def tahsc(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "study.cli", *args], capture_output=True, text=True, timeout=60)
+    return subprocess.run([sys.executable, "-m", "tahsc.study.cli", *args], capture_output=True, text=True, timeout=60)
 
 
 def test_the_emulated_rig_checks_out():

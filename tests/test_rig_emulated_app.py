@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from app_kit import button, labels, new_data_dir, no_exception, session_page, start_label, texts, wait_until
 
-from subjects import Store
-from subjects.tables import episodes_table
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table
 
 
 def test_subject0_finishes_the_protocol_on_the_emulated_rig(tmp_path, monkeypatch):

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig, run_episode
-from rig.demos import default_demos
-from rig.sim import SimRig
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.rig.demos import default_demos
+from tahsc.rig.sim import SimRig
 
 
 def _stop_after(n: int, value):

@@ -6,11 +6,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig, run_episode
-from controller.reward import assistive_reward
-from rig.demos import default_demos
-from rig.interface import ForceLimits, effective_force_limit
-from rig.sim import SimConfig, SimRig
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.controller.reward import assistive_reward
+from tahsc.rig.demos import default_demos
+from tahsc.rig.interface import ForceLimits, effective_force_limit
+from tahsc.rig.sim import SimConfig, SimRig
 
 
 def test_the_rule():

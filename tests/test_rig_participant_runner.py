@@ -13,13 +13,13 @@ import pytest
 from app_kit import app, no_exception, texts
 from protocol_kit import rig_micro_protocol
 
-from protocol.participant import RigParticipant
-from rig.dobot.commands import CommandId
-from protocol.study import create_simulated_study, plan_file
-from study.cli import main
-from study.runner import Runner, make_participant_for, rig_options
-from subjects import Store
-from subjects.tables import episodes_table
+from tahsc.protocol.participant import RigParticipant
+from tahsc.rig.dobot.commands import CommandId
+from tahsc.protocol.study import create_simulated_study, plan_file
+from tahsc.study.cli import main
+from tahsc.study.runner import Runner, make_participant_for, rig_options
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table
 
 # Subject 0: familiarization 2 slots + training 2 + its testing epoch 2; 2 recorded demos and 1
 # calibration episode first. Two failed episodes in a row pause the session with an error.
@@ -47,7 +47,7 @@ def arm_is_still(emulator, seconds: float = 0.15) -> bool:
 
 
 def test_rig_options_emulated_here_real_when_the_probes_find_the_devices(tmp_path, monkeypatch):
-    from rig.emulated import emulated_devices
+    from tahsc.rig.emulated import emulated_devices
 
     monkeypatch.setenv("TAHSC_DOBOT_PORT", str(tmp_path / "no-such-tty"))
     monkeypatch.setenv("TAHSC_LIBHD", str(tmp_path / "no-libHD.so"))
@@ -82,7 +82,7 @@ def test_the_session_page_offers_the_emulated_rig(tmp_path, monkeypatch):
     monkeypatch.setenv("TAHSC_DOBOT_PORT", str(tmp_path / "no-such-tty"))
     path, data = study_dir(tmp_path)
     create_simulated_study(data, path, 0)
-    from study.pin import set_pin
+    from tahsc.study.pin import set_pin
 
     set_pin(data, "2468")
     at = app(data, monkeypatch)

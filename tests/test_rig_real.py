@@ -12,16 +12,16 @@ import cv2
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig, run_episode
-from rig.camera import WebcamCamera
-from rig.demos import default_demos
-from rig.dobot import DobotConfig, DobotEmulator, DobotSlave
-from rig.emulated import emulated_arm_config
-from rig.interface import Rig
-from rig.real import RealRig, RigGeometry, task_workspace
-from rig.realtime import RealTimeClock
-from rig.touch import TouchConfig, TouchDevice
-from rig.touch.stub import StubControl, build_stub, find_c_compiler
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.rig.camera import WebcamCamera
+from tahsc.rig.demos import default_demos
+from tahsc.rig.dobot import DobotConfig, DobotEmulator, DobotSlave
+from tahsc.rig.emulated import emulated_arm_config
+from tahsc.rig.interface import Rig
+from tahsc.rig.real import RealRig, RigGeometry, task_workspace
+from tahsc.rig.realtime import RealTimeClock
+from tahsc.rig.touch import TouchConfig, TouchDevice
+from tahsc.rig.touch.stub import StubControl, build_stub, find_c_compiler
 
 SHORT = EpisodeConfig(time_limit_s=0.6)
 # The Touch's own 50 ms servo watchdog is tested in test_touch_device.py; here a longer one keeps a

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from controller.episode import EpisodeConfig, run_episode
-from rig.demos import DemoSet, DemoStyle, default_demo_path, default_demos, generate_demos
-from rig.interface import MasterSide, Rig, SlaveSide
-from rig.sim import SimConfig, SimRig
+from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.rig.demos import DemoSet, DemoStyle, default_demo_path, default_demos, generate_demos
+from tahsc.rig.interface import MasterSide, Rig, SlaveSide
+from tahsc.rig.sim import SimConfig, SimRig
 
 
 def test_shipped_default_dataset_exists_and_matches_generator():

@@ -7,10 +7,10 @@ import zipfile
 import pytest
 import torch
 
-from controller.ddpg import DDPG
-from controller.networks import Actor
-from controller.policy_file import policy_bytes
-from study.cli import main
+from tahsc.controller.ddpg import DDPG
+from tahsc.controller.networks import Actor
+from tahsc.controller.policy_file import policy_bytes
+from tahsc.study.cli import main
 
 META = {"omega_mm": 320.0, "f_max_n": 1.0, "x_mm_s": 150.0, "hyperparameters": {}}
 
@@ -97,7 +97,7 @@ def test_check_of_a_random_weights_camera_policy_refuses_a_weights_file(tmp_path
 
 
 def test_check_reads_a_study_policy_export_and_refuses_a_flipped_one(tmp_path, capsys):
-    from subjects import Store
+    from tahsc.subjects import Store
 
     policy = _task_push_policy(tmp_path / "p.pt", 1.0)
     store = Store.open(tmp_path / "lab")
@@ -123,8 +123,8 @@ def test_check_reads_a_study_policy_export_and_refuses_a_flipped_one(tmp_path, c
 
 
 def test_detector_seed_for_a_policy_trained_on_a_weights_file(tmp_path, monkeypatch):
-    from controller.task_detector import detector_seed_for_policy
-    from controller.vgg16 import file_sha256
+    from tahsc.controller.task_detector import detector_seed_for_policy
+    from tahsc.controller.vgg16 import file_sha256
 
     weights, other = tmp_path / "vgg16.pt", tmp_path / "other.pt"
     weights.write_bytes(b"the weights the policy was trained on")

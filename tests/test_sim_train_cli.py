@@ -11,15 +11,15 @@ import pandas as pd
 import pytest
 import torch
 
-from controller.policy_file import load_policy
-from controller.reproduction import SimSetup, make_sim_rig
-from controller.training import TrainConfig, train_run
+from tahsc.controller.policy_file import load_policy
+from tahsc.controller.reproduction import SimSetup, make_sim_rig
+from tahsc.controller.training import TrainConfig, train_run
 
 
 def test_sim_train_writes_every_output(tmp_path):
     out = tmp_path / "run"
     p = subprocess.run(
-        [sys.executable, "-m", "study.cli", "sim", "train", "--seeds", "1", "--epochs", "5", "--out", str(out),
+        [sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--seeds", "1", "--epochs", "5", "--out", str(out),
          "--processes", "1", "--quiet"],
         capture_output=True, text=True, timeout=600,
     )
@@ -37,10 +37,10 @@ def test_sim_train_writes_every_output(tmp_path):
 
 
 def test_sim_train_refuses_bad_arguments(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "study.cli", "sim", "train", "--seeds", "0", "--out", str(tmp_path)],
+    p = subprocess.run([sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--seeds", "0", "--out", str(tmp_path)],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "at least 1" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "study.cli", "sim", "train", "--demos", str(tmp_path / "nope.npz"),
+    p = subprocess.run([sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--demos", str(tmp_path / "nope.npz"),
                         "--out", str(tmp_path)], capture_output=True, text=True)
     assert p.returncode == 2 and "does not exist" in p.stderr
 
@@ -50,7 +50,7 @@ def test_camera_task_head_is_trained_by_ddpg_and_the_base_stays_frozen(tmp_path)
     config = replace(TrainConfig(), epochs=2, task_source="camera", baseline_epochs=1, calibration_episodes=2)
     rig = make_sim_rig(SimSetup(camera=True), seed=0)
     captured = {}
-    import controller.training as tr
+    import tahsc.controller.training as tr
 
     original = tr.RLController.__init__
 
@@ -71,7 +71,7 @@ def test_camera_task_head_is_trained_by_ddpg_and_the_base_stays_frozen(tmp_path)
     assert not torch.equal(actor_head, captured["head0"]), "the actor's task head did not learn"
     assert not torch.equal(critic_head, captured["critic_head0"]), "the critic's task head did not learn"
     # the frozen VGG16 base is exactly what a fresh detector with the same seed starts from
-    from controller.task_detector import TaskDetector
+    from tahsc.controller.task_detector import TaskDetector
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

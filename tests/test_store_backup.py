@@ -17,11 +17,11 @@ import pandas as pd
 import pytest
 
 from protocol_kit import tiny_protocol
-from subjects import Store, StoreError
-from subjects.backup import (BlockBackups, backup_store, list_backups, restore_backup,
+from tahsc.subjects import Store, StoreError
+from tahsc.subjects.backup import (BlockBackups, backup_store, list_backups, restore_backup,
                              rotate_backups, verify)
-from subjects.bench import synthetic_episode_meta, synthetic_samples
-from subjects.tables import episodes_table, samples_table
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.tables import episodes_table, samples_table
 
 ROOT = Path(__file__).resolve().parents[1]
 TAHSC = str(Path(sys.executable).with_name("tahsc"))

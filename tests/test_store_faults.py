@@ -21,9 +21,9 @@ import pandas as pd
 import pytest
 
 from protocol_kit import tiny_protocol
-from subjects import Store
-from subjects.bench import synthetic_episode_meta, synthetic_samples
-from subjects.tables import episodes_table
+from tahsc.subjects import Store
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.tables import episodes_table
 
 ROOT = Path(__file__).resolve().parents[1]
 TAHSC = str(Path(sys.executable).with_name("tahsc"))
@@ -249,7 +249,7 @@ def test_an_older_store_opened_read_only_is_read_as_it_is(good_store, tmp_path):
     not upgrade it (nothing is written) and reads the newer table as empty."""
     import sqlite3
 
-    from subjects.tables import export_csv
+    from tahsc.subjects.tables import export_csv
 
     data = tmp_path / "data"
     shutil.copytree(good_store, data)

@@ -15,11 +15,11 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from protocol.plan import ROLE_POLICY_ZERO, ROLE_SUBJECT, plan_slots, subject_index, subject_plan
-from protocol.schema import parse_protocol
-from protocol.study import plan_file
-from subjects import Store
-from subjects.tables import episodes_table, samples_table
+from tahsc.protocol.plan import ROLE_POLICY_ZERO, ROLE_SUBJECT, plan_slots, subject_index, subject_plan
+from tahsc.protocol.schema import parse_protocol
+from tahsc.protocol.study import plan_file
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table, samples_table
 from protocol_kit import KEY, tiny_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,7 +129,7 @@ def test_export_writes_the_tidy_tables(reference: tuple[Path, Path, float], tmp_
     assert {"subject", "stage", "condition", "x_mm_s", "policy_id"} <= set(episodes.columns)
     r = tahsc("export", "--data", str(data), "--out", str(tmp_path / "bids"), "--format", "bids")
     try:
-        import analysis.bids  # noqa: F401
+        import tahsc.analysis.bids  # noqa: F401
     except ModuleNotFoundError:
         assert r.returncode == 2 and "analysis.bids" in r.stderr
     else:
@@ -188,9 +188,9 @@ def test_sigkill_at_random_moments_then_resume_loses_and_duplicates_nothing(
 # does whatever the scheduler does (a poll for "S01 is under way" raced a loaded machine's run).
 HELD_RUN = r"""
 import sys, time
-import protocol.participant as participant
-import rig.sim as sim
-from study.cli import main
+import tahsc.protocol.participant as participant
+import tahsc.rig.sim as sim
+from tahsc.study.cli import main
 
 first_seed, hold = [], {"armed": False, "ticks": 0}
 before = participant.SimulatedParticipant.before_episode
@@ -260,7 +260,7 @@ def test_demo_runs_end_to_end_into_data_export_and_report(reference: tuple[Path,
     episodes = pd.read_csv(out / "export" / "episodes.csv")
     assert set(episodes.subject) == {"S00", "S01"}
     try:
-        import analysis.report  # noqa: F401
+        import tahsc.analysis.report  # noqa: F401
     except ModuleNotFoundError:
         assert "no report" in r.stdout
     else:

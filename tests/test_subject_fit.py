@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.fit import (
+from tahsc.protocol.fit import (
     FIT_FORMAT,
     MIN_UNASSISTED_EPISODES,
     Recordings,
@@ -26,12 +26,12 @@ from protocol.fit import (
     simulate_recordings,
     twin_check,
 )
-from protocol.schema import parse_protocol
-from protocol.study import create_simulated_study, plan_around, run_simulated_study, simulated_subject
-from rig.simulated_subject import Population, SubjectTraits
-from study.cli import main as tahsc
-from subjects import Store
-from subjects.tables import episodes_table, samples_table
+from tahsc.protocol.schema import parse_protocol
+from tahsc.protocol.study import create_simulated_study, plan_around, run_simulated_study, simulated_subject
+from tahsc.rig.simulated_subject import Population, SubjectTraits
+from tahsc.study.cli import main as tahsc
+from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table, samples_table
 
 # The paper's stages, few epochs: S00 records 6 unassisted episodes (too few to fit), every other
 # subject 14 (familiarization 3 epochs, pre and post none 2 epochs each).

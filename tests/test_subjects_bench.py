@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from subjects import Store
-from subjects.bench import bench_commit_episode
-from subjects.tables import episodes_table, samples_table
+from tahsc.subjects import Store
+from tahsc.subjects.bench import bench_commit_episode
+from tahsc.subjects.tables import episodes_table, samples_table
 
 
 def test_commit_one_episode_within_budget(tmp_path: Path) -> None:

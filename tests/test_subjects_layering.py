@@ -11,14 +11,20 @@ FORBIDDEN = {"controller", "rig", "protocol", "analysis", "study", "torch", "pic
              "cloudpickle", "joblib", "shelve", "marshal"}
 
 
+def top(module: str) -> str:
+    """The package a module belongs to: the part after tahsc. for the project's own."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "tahsc" and len(parts) > 1 else parts[0]
+
+
 def imported_modules(path: Path) -> set[str]:
     tree = ast.parse(path.read_text(), filename=str(path))
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names |= {alias.name.split(".")[0] for alias in node.names}
+            names |= {top(alias.name) for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names.add(node.module.split(".")[0])
+            names.add(top(node.module))
         elif isinstance(node, ast.Call) and getattr(node.func, "id", None) == "__import__":
             names.add("__import__")
     return names

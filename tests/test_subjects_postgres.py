@@ -18,9 +18,9 @@ from sqlalchemy import create_engine, text, update
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
 
-from subjects import PolicyChecksumError, SessionConflictError, Store, schema
-from subjects.bench import synthetic_episode_meta, synthetic_samples
-from subjects.tables import episodes_table, samples_table
+from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store, schema
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.tables import episodes_table, samples_table
 
 ADMIN_URL = os.environ.get("TAHSC_TEST_PG_URL")
 pytestmark = pytest.mark.skipif(not ADMIN_URL, reason="set TAHSC_TEST_PG_URL to test on PostgreSQL")

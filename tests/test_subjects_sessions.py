@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from subjects import (
+from tahsc.subjects import (
     CheckpointChecksumError,
     SessionConflictError,
     SessionNotOwnedError,
     Store,
 )
-from subjects.bench import synthetic_episode_meta, synthetic_samples
-from subjects.owner import owner_state, this_process
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.owner import owner_state, this_process
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +39,7 @@ def store(tmp_path: Path):
 
 def child(script: str, *args: str, wait: bool = True) -> subprocess.Popen | subprocess.CompletedProcess:
     """Run `script` in another Python process (the store, opened fresh, is `store` there)."""
-    head = "import sys\nfrom subjects import Store\nstore = Store.open(sys.argv[1])\n"
+    head = "import sys\nfrom tahsc.subjects import Store\nstore = Store.open(sys.argv[1])\n"
     code = head + textwrap.dedent(script)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-c", code, *args]

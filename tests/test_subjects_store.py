@@ -13,7 +13,7 @@ import pytest
 from sqlalchemy import text
 from sqlalchemy.exc import IntegrityError
 
-from subjects import (
+from tahsc.subjects import (
     SAMPLE_VALUE_COLUMNS,
     SUBJECT_CODE_RULE,
     NotFoundError,
@@ -23,7 +23,7 @@ from subjects import (
     next_subject_code,
     schema,
 )
-from subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
 
 TLX = dict(mental=10, physical=20, temporal=30, performance=40, effort=50, frustration=60)
 
@@ -227,7 +227,7 @@ def test_episode_and_samples_round_trip(store: Store, session_id: int) -> None:
     assert row["info"] == {"jitter_p99_ms": 0.7, "missing": None}
     assert row["first_frame_path"] == "frames/S01/ep1.png"
     assert row["n_samples"] == 300
-    from subjects.tables import samples_table
+    from tahsc.subjects.tables import samples_table
 
     got = samples_table(store, [eid])
     assert got["step"].tolist() == list(range(300))
@@ -238,7 +238,7 @@ def test_samples_as_dataframe(store: Store, session_id: int) -> None:
     arr = synthetic_samples(20)
     df = pd.DataFrame(arr, columns=list(SAMPLE_VALUE_COLUMNS)).iloc[:, ::-1]  # column order is free
     eid = store.add_episode(synthetic_episode_meta(session_id), df)
-    from subjects.tables import samples_table
+    from tahsc.subjects.tables import samples_table
 
     np.testing.assert_array_equal(samples_table(store, [eid])[list(SAMPLE_VALUE_COLUMNS)].to_numpy(), arr)
     with pytest.raises(ValueError, match=r"missing columns \['force_x_n'\]"):
@@ -325,7 +325,7 @@ def test_database_failure_halfway_through_the_samples_rolls_everything_back(
 
 # ---- questionnaires ----------------------------------------------------------------------------
 def test_a_declined_questionnaire_is_stored_as_declined_and_excludes_scores(store: Store) -> None:
-    from subjects.tables import questionnaires_table
+    from tahsc.subjects.tables import questionnaires_table
 
     store.decline_questionnaire("S01", "pre", "none", reason="too tired")
     [d] = store.list_declined_questionnaires()
@@ -350,7 +350,7 @@ def test_consent_recorded_later_once(store: Store) -> None:
 
 
 def test_questionnaire_round_trip_and_validation(store: Store) -> None:
-    from subjects.tables import questionnaires_table
+    from tahsc.subjects.tables import questionnaires_table
 
     store.add_questionnaire("S01", "pre", "none", TLX)
     with pytest.raises(ValueError, match="already has a NASA-TLX"):

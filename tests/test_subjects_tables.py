@@ -12,9 +12,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from subjects import SAMPLE_VALUE_COLUMNS, Store
-from subjects.bench import synthetic_episode_meta, synthetic_samples
-from subjects.tables import (
+from tahsc.subjects import SAMPLE_VALUE_COLUMNS, Store
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.tables import (
     EPISODE_COLUMNS,
     QUESTIONNAIRE_COLUMNS,
     SAMPLE_COLUMN_DOCS,

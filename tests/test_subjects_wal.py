@@ -11,14 +11,14 @@ from pathlib import Path
 
 from sqlalchemy import text
 
-from subjects import Store
+from tahsc.subjects import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 
 WRITER = """
 import sys
-from subjects import Store
-from subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import Store
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
 data_dir, code, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 # A short busy timeout: in a rollback-journal database the reader's lock would make this fail.
 store = Store.open(data_dir, busy_timeout_s=2.0)
@@ -73,7 +73,7 @@ def test_two_processes_writing_at_once_both_succeed(tmp_path: Path) -> None:
     for proc, (out, err) in zip(procs, results):
         assert proc.returncode == 0, err
         assert out.strip() == "ok 25"
-    from subjects.tables import episodes_table, samples_table
+    from tahsc.subjects.tables import episodes_table, samples_table
 
     with Store.open(tmp_path) as store:
         episodes = episodes_table(store)

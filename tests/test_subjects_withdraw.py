@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from subjects import (NotFoundError, SessionConflictError, Store, WithdrawalIncompleteError,
+from tahsc.subjects import (NotFoundError, SessionConflictError, Store, WithdrawalIncompleteError,
                       WithdrawalRefusedError, schema)
-from subjects.bench import synthetic_episode_meta, synthetic_samples
-from subjects.tables import episodes_table, export_csv, questionnaires_table
+from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects.tables import episodes_table, export_csv, questionnaires_table
 
 TLX = {k: 40.0 for k in ("mental", "physical", "temporal", "performance", "effort", "frustration")}
 TABLES = ("subjects", "sessions", "episodes", "samples", "questionnaires", "policies", "checkpoints")
@@ -265,7 +265,7 @@ def test_a_version_1_store_gains_the_withdrawals_table_on_open(tmp_path):
 
 # ---- the command line ------------------------------------------------------------------------
 def test_cli_withdraw(lab, monkeypatch, capsys):
-    from study.cli import main
+    from tahsc.study.cli import main
 
     store, _ = lab
     data = str(store.data_dir)

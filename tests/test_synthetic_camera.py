@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.interface import Camera
-from rig.synthetic_camera import CameraJitter, SyntheticCamera, clean_appearance, render_scene
+from tahsc.rig.interface import Camera
+from tahsc.rig.synthetic_camera import CameraJitter, SyntheticCamera, clean_appearance, render_scene
 
 
 def test_frames_are_hxwx3_uint8_and_a_camera():

@@ -5,8 +5,8 @@ import warnings
 
 import numpy as np
 
-from controller.task_detector import RandomFeaturesWarning, TaskDetector
-from rig.synthetic_camera import SyntheticCamera
+from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
+from tahsc.rig.synthetic_camera import SyntheticCamera
 
 
 def _dataset(cam, n, seed):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from controller.ddpg import DDPG, DDPGConfig
-from controller.training import feature_statistics
+from tahsc.controller.ddpg import DDPG, DDPGConfig
+from tahsc.controller.training import feature_statistics
 
 N_POS, N_FEAT = 6, 16
 SHIFT = np.where(np.arange(N_FEAT) % 2 == 0, 1.0, -1.0)

@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from controller.task_detector import (
+from tahsc.controller.task_detector import (
     WEIGHTS_ENV_VAR,
     RandomFeaturesWarning,
     TaskDetector,
     bench_feature_extraction,
     preprocess,
 )
-from controller.task_head import TaskHead
-from controller.vgg16 import CAFFE_MEAN_BGR, VGG16Base, nnpack_works
+from tahsc.controller.task_head import TaskHead
+from tahsc.controller.vgg16 import CAFFE_MEAN_BGR, VGG16Base, nnpack_works
 
 
 def make_detector(**kwargs) -> TaskDetector:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from controller.task_detector import WEIGHTS_ENV_VAR, RandomFeaturesWarning, TaskDetector, preprocess
-from controller.vgg16 import (
+from tahsc.controller.task_detector import WEIGHTS_ENV_VAR, RandomFeaturesWarning, TaskDetector, preprocess
+from tahsc.controller.vgg16 import (
     KERAS_CONV_NAMES,
     TORCHVISION_MEAN_RGB,
     TORCHVISION_STD_RGB,

@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from rig.interface import MasterSide, RigFault
-from rig.touch import (
+from tahsc.rig.interface import MasterSide, RigFault
+from tahsc.rig.touch import (
     EStopPressed,
     HDError,
     ServoStalled,
@@ -22,8 +22,8 @@ from rig.touch import (
     WatchdogTripped,
     find_hd_library,
 )
-from rig.touch.hd_api import HD_COMM_ERROR, HD_DEVICE_ALREADY_INITIATED, HD_DEVICE_FAULT
-from rig.touch.stub import StubControl, build_stub, find_c_compiler
+from tahsc.rig.touch.hd_api import HD_COMM_ERROR, HD_DEVICE_ALREADY_INITIATED, HD_DEVICE_FAULT
+from tahsc.rig.touch.stub import StubControl, build_stub, find_c_compiler
 
 LIMIT_N = 0.88  # the stub's nominal continuous force
 
@@ -80,7 +80,7 @@ def force_log(stub: StubControl) -> np.ndarray:
 # ---- loading ----------------------------------------------------------------------------------
 def test_importing_rig_touch_loads_no_library(stub_path):
     code = (
-        "import rig.touch, rig.touch.stub, sys\n"
+        "import tahsc.rig.touch, tahsc.rig.touch.stub, sys\n"
         "maps = open('/proc/self/maps').read()\n"
         "sys.exit(1 if ('libHD' in maps or 'libhd_stub' in maps) else 0)\n"
     )
@@ -404,7 +404,7 @@ def test_wrong_shape_is_a_value_error(open_device):
 
 
 def test_a_warm_motors_warning_is_logged_and_the_servo_carries_on(open_device, stub):
-    from rig.touch.hd_api import HD_WARM_MOTORS, is_warning
+    from tahsc.rig.touch.hd_api import HD_WARM_MOTORS, is_warning
 
     assert is_warning(HD_WARM_MOTORS) and not is_warning(HD_COMM_ERROR)
     device = open_device()

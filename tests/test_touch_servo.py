@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from rig.touch import ServoSafety, TouchConfig, clamp_force
+from tahsc.rig.touch import ServoSafety, TouchConfig, clamp_force
 
 DT = 0.001  # one servo tick, s
 

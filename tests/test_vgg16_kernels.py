@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from controller.vgg16 import (
+from tahsc.controller.vgg16 import (
     NNPACKConv3x3,
     VGG16Base,
     _max_pool_2x2,
@@ -124,7 +124,7 @@ def test_transformed_weights_follow_a_weight_change(backend):
 def test_backend_env_var_overrides_auto_only(monkeypatch):
     import warnings
 
-    from controller.task_detector import BACKEND_ENV_VAR, RandomFeaturesWarning, TaskDetector
+    from tahsc.controller.task_detector import BACKEND_ENV_VAR, RandomFeaturesWarning, TaskDetector
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RandomFeaturesWarning)

@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig.interface import RigFault
+from tahsc.rig.interface import RigFault
 
 
 class CameraResolutionWarning(UserWarning):

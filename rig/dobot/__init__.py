@@ -7,11 +7,11 @@
 - `rig.dobot.emulator`: `DobotEmulator`, the arm on a pseudo-terminal.
 """
 
-from rig.dobot.alarms import Alarm, describe_alarms
-from rig.dobot.commands import CommandId, CPMode, CPParams, Pose
-from rig.dobot.emulator import DobotEmulator, EmulatorConfig
-from rig.dobot.link import DobotLink, DobotProtocolError, DobotTimeout
-from rig.dobot.protocol import (
+from tahsc.rig.dobot.alarms import Alarm, describe_alarms
+from tahsc.rig.dobot.commands import CommandId, CPMode, CPParams, Pose
+from tahsc.rig.dobot.emulator import DobotEmulator, EmulatorConfig
+from tahsc.rig.dobot.link import DobotLink, DobotProtocolError, DobotTimeout
+from tahsc.rig.dobot.protocol import (
     ChecksumError,
     Frame,
     FrameError,
@@ -20,7 +20,7 @@ from rig.dobot.protocol import (
     decode,
     encode,
 )
-from rig.dobot.slave import DobotAlarm, DobotConfig, DobotSlave, WorkspaceBox
+from tahsc.rig.dobot.slave import DobotAlarm, DobotConfig, DobotSlave, WorkspaceBox
 
 __all__ = [
     "Alarm", "ChecksumError", "CommandId", "CPMode", "CPParams", "DobotAlarm", "DobotConfig",

@@ -1,5 +1,5 @@
 """``python -m rig.dobot``: run an emulated Dobot Magician on a pty until Ctrl-C."""
 
-from rig.dobot.emulator import main
+from tahsc.rig.dobot.emulator import main
 
 main()

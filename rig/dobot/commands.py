@@ -48,7 +48,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from rig.dobot.protocol import FrameError, encode
+from tahsc.rig.dobot.protocol import FrameError, encode
 
 
 class CommandId(IntEnum):

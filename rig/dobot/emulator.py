@@ -60,9 +60,9 @@ from typing import Any
 
 import numpy as np
 
-from rig.dobot import commands as cmd
-from rig.dobot.alarms import Alarm
-from rig.dobot.commands import (
+from tahsc.rig.dobot import commands as cmd
+from tahsc.rig.dobot.alarms import Alarm
+from tahsc.rig.dobot.commands import (
     CommandId,
     CPMode,
     CPParams,
@@ -73,14 +73,14 @@ from rig.dobot.commands import (
     PTPJumpParams,
     PTPMode,
 )
-from rig.dobot.kinematics import (
+from tahsc.rig.dobot.kinematics import (
     MagicianGeometry,
     forward_kinematics,
     inverse_kinematics,
     joints_alarm,
     reach_alarm,
 )
-from rig.dobot.protocol import Frame, FrameError, FrameParser, encode
+from tahsc.rig.dobot.protocol import Frame, FrameError, FrameParser, encode
 
 HOME_POSE_MM = (259.1, 0.0, -8.6)
 """Where a Magician's tip ends up after homing (approximately)."""

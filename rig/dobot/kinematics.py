@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.dobot.alarms import Alarm
+from tahsc.rig.dobot.alarms import Alarm
 
 
 @dataclass(frozen=True)

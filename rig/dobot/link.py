@@ -16,10 +16,10 @@ from typing import TypeVar
 
 import serial
 
-from rig.dobot import commands as cmd
-from rig.dobot.commands import CPMode, CPParams, Pose, Request
-from rig.dobot.protocol import Frame, FrameError, FrameParser
-from rig.interface import RigFault
+from tahsc.rig.dobot import commands as cmd
+from tahsc.rig.dobot.commands import CPMode, CPParams, Pose, Request
+from tahsc.rig.dobot.protocol import Frame, FrameError, FrameParser
+from tahsc.rig.interface import RigFault
 
 T = TypeVar("T")
 

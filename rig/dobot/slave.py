@@ -44,11 +44,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig.dobot import commands as cmd
-from rig.dobot.alarms import describe_alarms
-from rig.dobot.commands import CPMode, CPParams, Pose
-from rig.dobot.link import BAUDRATE, DobotLink, DobotProtocolError, DobotTimeout
-from rig.interface import RigFault, SlaveReading
+from tahsc.rig.dobot import commands as cmd
+from tahsc.rig.dobot.alarms import describe_alarms
+from tahsc.rig.dobot.commands import CPMode, CPParams, Pose
+from tahsc.rig.dobot.link import BAUDRATE, DobotLink, DobotProtocolError, DobotTimeout
+from tahsc.rig.interface import RigFault, SlaveReading
 
 
 class DobotAlarm(RigFault):

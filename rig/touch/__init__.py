@@ -5,11 +5,11 @@ Importing this package loads no library: `TouchDevice(...)` loads libHD when it 
 rate limit, watchdog, e-stop) runs in the 1 kHz servo callback (`rig.touch.servo`).
 """
 
-from rig.touch.config import TouchConfig
-from rig.touch.device import TouchDevice, TouchStatus, WorkspaceBox
-from rig.touch.errors import EStopPressed, HDError, ServoStalled, TouchUnavailable, WatchdogTripped
-from rig.touch.hd_api import LIBHD_ENV, HDLibrary, find_hd_library
-from rig.touch.servo import ServoSafety, clamp_force
+from tahsc.rig.touch.config import TouchConfig
+from tahsc.rig.touch.device import TouchDevice, TouchStatus, WorkspaceBox
+from tahsc.rig.touch.errors import EStopPressed, HDError, ServoStalled, TouchUnavailable, WatchdogTripped
+from tahsc.rig.touch.hd_api import LIBHD_ENV, HDLibrary, find_hd_library
+from tahsc.rig.touch.servo import ServoSafety, clamp_force
 
 __all__ = [
     "LIBHD_ENV",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rig.touch.hd_api import HD_DEVICE_BUTTON_1
+from tahsc.rig.touch.hd_api import HD_DEVICE_BUTTON_1
 
 
 @dataclass(frozen=True)

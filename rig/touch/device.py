@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.interface import ForceLimits, MasterReading, RigFault, safe_force
-from rig.touch.config import TouchConfig
-from rig.touch.errors import EStopPressed, HDError, ServoStalled, WatchdogTripped
-from rig.touch.hd_api import (
+from tahsc.rig.interface import ForceLimits, MasterReading, RigFault, safe_force
+from tahsc.rig.touch.config import TouchConfig
+from tahsc.rig.touch.errors import EStopPressed, HDError, ServoStalled, WatchdogTripped
+from tahsc.rig.touch.hd_api import (
     HD_CALLBACK_CONTINUE,
     HD_CALLBACK_DONE,
     HD_CURRENT_BUTTONS,
@@ -40,7 +40,7 @@ from rig.touch.hd_api import (
     HDSchedulerCallback,
     error_name,
 )
-from rig.touch.servo import ServoSafety
+from tahsc.rig.touch.servo import ServoSafety
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ zeroes the force and ends the episode as failed-repeat."""
 
 from __future__ import annotations
 
-from rig.interface import RigFault
+from tahsc.rig.interface import RigFault
 
 
 class TouchUnavailable(RigFault):
@@ -27,7 +27,7 @@ class HDError(RigFault):
         self.handle = handle
         self.text = text
         self.hint = hint
-        from rig.touch.hd_api import error_name  # the names live with the constants
+        from tahsc.rig.touch.hd_api import error_name  # the names live with the constants
 
         super().__init__(
             f"OpenHaptics error during {operation}: {text} "

@@ -9,7 +9,7 @@ from __future__ import annotations
 import ctypes
 import os
 
-from rig.touch.errors import HDError, TouchUnavailable
+from tahsc.rig.touch.errors import HDError, TouchUnavailable
 
 # ---- HD/hdDefines.h ----
 HD_SUCCESS = 0x0000

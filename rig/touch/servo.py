@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import threading
 
-from rig.touch.config import TouchConfig
+from tahsc.rig.touch.config import TouchConfig
 
 SERVO_PERIOD_S = 0.001
 """Nominal HD servo period (1 kHz)."""

@@ -4,10 +4,10 @@ in the runner), and the downloads: report HTML/PDF, the tidy tables as CSV, a BI
 import pandas as pd
 import streamlit as st
 
-from analysis.figures import fig_trajectory
-from study.app_data import build_export_zip, build_study_report, existing_report, file_age
-from study.app_state import frame, job_status
-from subjects.tables import episodes_table, samples_table
+from tahsc.analysis.figures import fig_trajectory
+from tahsc.study.app_data import build_export_zip, build_study_report, existing_report, file_age
+from tahsc.study.app_state import frame, job_status
+from tahsc.subjects.tables import episodes_table, samples_table
 
 f = frame()
 ctx, runner, store, study = f.ctx, f.runner, f.store, f.study

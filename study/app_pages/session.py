@@ -8,12 +8,12 @@ import numpy as np
 import pandas as pd
 import streamlit as st
 
-from study.app_data import (TLX_SCALES, describe_slot, plan_table, questionnaires,
+from tahsc.study.app_data import (TLX_SCALES, describe_slot, plan_table, questionnaires,
                             subject_position, tlx_due)
-from study.app_state import describe_error, flash, frame, pin_field, pin_ok, show_error, tab_id
-from study.runner import STORE_RIGS, rig_options
-from subjects import SAMPLE_VALUE_COLUMNS
-from subjects.tables import episodes_table
+from tahsc.study.app_state import describe_error, flash, frame, pin_field, pin_ok, show_error, tab_id
+from tahsc.study.runner import STORE_RIGS, rig_options
+from tahsc.subjects import SAMPLE_VALUE_COLUMNS
+from tahsc.subjects.tables import episodes_table
 
 f = frame()
 ctx, runner, store, study = f.ctx, f.runner, f.store, f.study

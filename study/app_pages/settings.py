@@ -8,12 +8,12 @@ from pathlib import Path
 import pandas as pd
 import streamlit as st
 
-from protocol.schema import ProtocolError, load_protocol, shipped_protocol
-from protocol.study import create_simulated_study, plan_file
-from study.app_data import protocol_blocks, rig_check, rig_check_available, study_protocol
-from study.app_state import describe_error, flash, frame, pin_ok
-from study.pin import PinError, pin_is_set, set_pin
-from study.runner import rig_options
+from tahsc.protocol.schema import ProtocolError, load_protocol, shipped_protocol
+from tahsc.protocol.study import create_simulated_study, plan_file
+from tahsc.study.app_data import protocol_blocks, rig_check, rig_check_available, study_protocol
+from tahsc.study.app_state import describe_error, flash, frame, pin_ok
+from tahsc.study.pin import PinError, pin_is_set, set_pin
+from tahsc.study.runner import rig_options
 
 f = frame(needs_store=False)
 ctx = f.ctx

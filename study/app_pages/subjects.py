@@ -6,9 +6,9 @@ from datetime import UTC, datetime
 
 import streamlit as st
 
-from study.app_data import AGE_BANDS, subjects_overview
-from study.app_state import flash, frame, pin_field, pin_ok, utc_stamp
-from subjects import next_subject_code, validate_subject_code
+from tahsc.study.app_data import AGE_BANDS, subjects_overview
+from tahsc.study.app_state import flash, frame, pin_field, pin_ok, utc_stamp
+from tahsc.subjects import next_subject_code, validate_subject_code
 
 NOT_GIVEN = "(not given)"
 
@@ -133,7 +133,7 @@ with st.container(border=True):
             if not sure:
                 st.error("Tick the confirmation first: nothing was deleted.")
             elif pin_ok(ctx, pin):
-                from study.study_cmds import withdraw_subject
+                from tahsc.study.study_cmds import withdraw_subject
 
                 try:
                     report = withdraw_subject(store, study, who, reason or None)

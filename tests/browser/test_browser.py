@@ -90,7 +90,7 @@ def shots() -> Path:
 
 
 def test_browser(server, shots):
-    from subjects import Store
+    from tahsc.subjects import Store
 
     url = server["url"]
     with sync_api.sync_playwright() as p:
@@ -215,7 +215,7 @@ def test_browser(server, shots):
 
     assert not errors, errors
     with Store.open(server["data"]) as store:
-        from subjects.tables import episodes_table
+        from tahsc.subjects.tables import episodes_table
 
         e = episodes_table(store, "apptiny")
     assert list(e.stage[:2]) == ["familiarization"] * 2 and set(e.outcome[:2]) == {"successful"}
