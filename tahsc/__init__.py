@@ -9,6 +9,7 @@ in site-packages:
     tahsc.subjects    subjects/    the study store (SQLite or PostgreSQL via SQLAlchemy)
     tahsc.protocol    protocol/    the four-stage study engine, crash-safe
     tahsc.analysis    analysis/    metrics, tests, figures, reports (tidy tables in and out)
+    tahsc.simstudy    simstudy/    the paper's simulation study: Algorithm 1 with baselines, the reproduction, sim check
     tahsc.study       study/       the faces: the Streamlit app and the `tahsc` command line
 
 This folder itself holds the bottom layer every package may import and that imports none of
