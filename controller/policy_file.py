@@ -24,7 +24,6 @@ import torch
 from tahsc.controller.ddpg import ActorSnapshot
 from tahsc.controller.networks import Actor
 from tahsc.files import code_version
-from tahsc.files import code_version
 
 FORMAT = "tahsc-policy/1"
 

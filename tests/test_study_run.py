@@ -129,7 +129,7 @@ def test_export_writes_the_tidy_tables(reference: tuple[Path, Path, float], tmp_
     assert {"subject", "stage", "condition", "x_mm_s", "policy_id"} <= set(episodes.columns)
     r = tahsc("export", "--data", str(data), "--out", str(tmp_path / "bids"), "--format", "bids")
     try:
-        import tahsc.analysis.bids  # noqa: F401
+        import tahsc.analysis.bids as _bids  # noqa: F401
     except ModuleNotFoundError:
         assert r.returncode == 2 and "analysis.bids" in r.stderr
     else:
@@ -260,7 +260,7 @@ def test_demo_runs_end_to_end_into_data_export_and_report(reference: tuple[Path,
     episodes = pd.read_csv(out / "export" / "episodes.csv")
     assert set(episodes.subject) == {"S00", "S01"}
     try:
-        import tahsc.analysis.report  # noqa: F401
+        import tahsc.analysis.report as _report  # noqa: F401
     except ModuleNotFoundError:
         assert "no report" in r.stdout
     else:
