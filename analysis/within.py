@@ -7,11 +7,18 @@ and practice is estimated in the mixed model (`analysis.models`); within one sub
 separable from the condition, and contrasts across stages (post vs pre) are confounded with it
 entirely. The rows are in ``descriptive`` Holm families.
 
-Per contrast and measure: Student's t (pooled SD; on log values for completion time) with Hedges'
-g and its noncentral-t CI (which excludes 0 exactly when that t test has p < alpha), the ratio of
-geometric means with its CI for log-scale measures, and a Mann-Whitney U test, exact (with ties:
-an exact permutation p, or the tie-corrected normal approximation for large samples), run only
-when its smallest attainable p is below alpha.
+Per contrast and measure: Student's t (pooled SD; on log values for completion time) with the
+estimate in the measure's unit (the mean difference, or the ratio of geometric means for log-scale
+measures) and its CI, and a Mann-Whitney U test with its rank-biserial r, exact (with ties: an
+exact permutation p, or the tie-corrected normal approximation for large samples), run only when
+its smallest attainable p is below alpha.
+
+No standardized effect size is reported within a subject (`NO_WITHIN_EFFECT_SIZE`): a
+standardized mean difference is in units of the spread of people, and within one subject the only
+unit is that subject's epoch-to-epoch SD under one policy, which for measures the policy nearly
+determines (mean force, SPARC, force-velocity angle) is close to zero. Such a within-case d is not
+on the scale of a between-group d (docs/analysis.md, "Within one subject"); d_z with its
+noncentral-t CI is reported across subjects (`analysis.group`).
 """
 
 from __future__ import annotations
@@ -23,11 +30,16 @@ import pandas as pd
 from scipy import stats
 
 from tahsc.analysis.design import Cell, Contrast, Measure
-from tahsc.analysis.effects import hedges_g, rank_biserial_independent, row_rng
-from tahsc.analysis.intervals import two_sample_d_ci
+from tahsc.analysis.effects import rank_biserial_independent, row_rng
 from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
 from tahsc.analysis.rules import (NOT_ENOUGH, StatsRules, format_p_floor, min_exact_mannwhitney_p,
                             nearly_constant)
+
+
+NO_WITHIN_EFFECT_SIZE = "none: no standardized effect within one subject"
+"""``effect_size_name`` of the within-subject Student t rows, whose ``effect_size`` and effect CI are
+NaN on purpose: the only unit of a standardized difference within one subject is its
+epoch-to-epoch SD, not the spread of people (docs/analysis.md, "Within one subject")."""
 
 
 def cell_epoch_values(epochs: pd.DataFrame, subject: str, cell: Cell, measure: str) -> np.ndarray:
@@ -47,22 +59,25 @@ def student_test_name(measure: Measure) -> str:
 
 def student_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast,
                 rules: StatsRules) -> dict[str, object]:
-    """Student's t of a vs b (log values when `measure.log`), Hedges' g and its noncentral-t CI.
+    """Student's t of a vs b (log values when `measure.log`) with the estimate and its CI.
 
     For a log measure mean_a / mean_b are geometric means and the estimate is their ratio a / b
-    with the back-transformed CI of the mean log difference.
+    with the back-transformed CI of the mean log difference; otherwise the mean difference a - b
+    in the unit with the t CI. No standardized effect size: ``effect_size`` and its CI are NaN
+    and ``effect_size_name`` is `NO_WITHIN_EFFECT_SIZE` (see the module docstring).
     """
     test = student_test_name(measure)
     unit = measure.unit or "unit"
+    no_effect = dict(effect_size_name=NO_WITHIN_EFFECT_SIZE)
     positive = measure.log and len(a) and len(b) and np.all(a > 0) and np.all(b > 0)
     if positive:
         common = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b),
                       mean_a=float(np.exp(np.mean(np.log(a)))),
                       mean_b=float(np.exp(np.mean(np.log(b)))),
-                      estimate_name="ratio of geometric means a / b")
+                      estimate_name="ratio of geometric means a / b", **no_effect)
         common["estimate"] = common["mean_a"] / common["mean_b"]
     else:
-        common = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b),
+        common = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b), **no_effect,
                       mean_a=float(np.mean(a)) if len(a) else np.nan,
                       mean_b=float(np.mean(b)) if len(b) else np.nan,
                       estimate_name=f"mean difference a - b ({unit})")
@@ -81,19 +96,10 @@ def student_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, cont
                        note=f"{NOT_ENOUGH}zero variance in both cells (all values equal)")
     res, warned = call_noting_warnings(stats.ttest_ind, xa, xb, equal_var=True)
     ci = res.confidence_interval(confidence_level=rules.ci_level)
-    g = float(hedges_g(xa, xb))
-    es_low, es_high = two_sample_d_ci(float(res.statistic), len(a), len(b), rules.ci_level)
     ci_low, ci_high, ci_name = difference_ci(ci, measure.log, rules.ci_level, unit)
-    level = f"{rules.ci_level:.0%}"
-    note = join_notes(warned, "" if np.isfinite(es_low) and np.isfinite(es_high) else
-                      "the noncentral-t CI of g could not be computed this far out")
     return new_row(measure, scope, contrast, test, "t", **common,
                    statistic=float(res.statistic), df=float(res.df), p=float(res.pvalue),
-                   effect_size=g,
-                   effect_size_name="Hedges' g (log)" if measure.log else "Hedges' g",
-                   effect_ci_low=es_low, effect_ci_high=es_high,
-                   effect_ci_name=f"{level} noncentral-t CI of delta (g)",
-                   ci_low=ci_low, ci_high=ci_high, ci_name=ci_name, note=note)
+                   ci_low=ci_low, ci_high=ci_high, ci_name=ci_name, note=warned)
 
 
 def mannwhitney_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str,

@@ -13,9 +13,11 @@ from scipy import stats
 from statsmodels.stats.anova import AnovaRM
 from statsmodels.stats.multitest import multipletests
 
+from tahsc.analysis.checks import interval_disagreements
 from tahsc.analysis.metrics import epoch_metrics, episode_metrics
 from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.stats import stats_table
+from tahsc.analysis.within import NO_WITHIN_EFFECT_SIZE
 
 try:
     from test_analysis_synth import make_questionnaires, make_study
@@ -87,7 +89,7 @@ def _nct_interval(t, df, scale, level=0.95):
     return root(1 - alpha / 2) / scale, root(alpha / 2) / scale
 
 
-def test_within_subject_student_t_on_log_time_with_g_and_its_nct_ci(study):
+def test_within_subject_student_t_on_log_time_with_the_ratio_and_no_standardized_effect(study):
     *_, epochs, table = study
     a, b = _cell(epochs, "S01", "post", "own"), _cell(epochs, "S01", "post", "none")
     row = _row(table, measure="time_per_epoch_s", scope="S01", contrast=PRIMARY,
@@ -97,31 +99,53 @@ def test_within_subject_student_t_on_log_time_with_g_and_its_nct_ci(study):
     assert row["test"] == "Student t (log)" and row["family"].startswith("descriptive | ")
     assert row["statistic"] == pytest.approx(ref.statistic)
     assert row["df"] == len(a) + len(b) - 2 and row["p"] == pytest.approx(ref.pvalue)
-    pooled = np.sqrt(((len(a) - 1) * la.var(ddof=1) + (len(b) - 1) * lb.var(ddof=1))
-                     / (len(a) + len(b) - 2))
-    g = (la.mean() - lb.mean()) / pooled * (1 - 3 / (4 * (len(a) + len(b)) - 9))
-    assert row["effect_size"] == pytest.approx(g)
-    low, high = _nct_interval(ref.statistic, len(a) + len(b) - 2,
-                              np.sqrt(len(a) * len(b) / (len(a) + len(b))))
-    assert (row["effect_ci_low"], row["effect_ci_high"]) == pytest.approx((low, high), abs=1e-6)
     ratio = np.exp(la.mean() - lb.mean())
     ci = ref.confidence_interval(0.95)
     assert row["estimate"] == pytest.approx(ratio)
     assert (row["ci_low"], row["ci_high"]) == pytest.approx((np.exp(ci.low), np.exp(ci.high)))
     assert (row["n_a"], row["n_b"], row["n"]) == (5, 5, 10)
+    # no standardized effect within one subject: its unit would be the epoch-to-epoch SD
+    assert np.isnan(row["effect_size"]) and np.isnan(row["effect_ci_low"])
+    assert row["effect_size_name"] == NO_WITHIN_EFFECT_SIZE
+    assert " g = " not in row["apa"] and "ratio = " in row["apa"]
+
+
+def test_no_standardized_effect_size_within_a_subject(study):
+    *_, table = study
+    within = table[table["level"] == "subject"]
+    student = within[within["test"].str.startswith("Student")]
+    assert len(student) > 50
+    assert student["effect_size"].isna().all() and student["effect_ci_low"].isna().all()
+    assert student["effect_ci_high"].isna().all()
+    assert (student["effect_size_name"] == NO_WITHIN_EFFECT_SIZE).all()
+    assert not table["effect_size_name"].str.startswith("Hedges").any()
+    # the unit-ful estimate and the rank-biserial r stay
+    ran = student[np.isfinite(student["p"])]
+    assert np.isfinite(ran["ci_low"]).all() and np.isfinite(ran["estimate"]).all()
+    mwu = within[within["test"].str.startswith("Mann-Whitney") & np.isfinite(within["p"])]
+    assert len(mwu) and mwu["effect_size"].between(-1, 1).all()
+    # standardized effects stay across subjects, with their noncentral-t CI
+    group_t = table[(table["level"] == "group") & table["test"].str.startswith("paired t")
+                    & np.isfinite(table["p"])]
+    assert len(group_t) and group_t["effect_size_name"].str.startswith("d_z").all()
+    assert np.isfinite(group_t["effect_ci_low"]).all()
 
 
 def test_every_interval_agrees_with_its_test(study):
     *_, table = study
     ran = table[np.isfinite(table["p"]) & np.isfinite(table["effect_ci_low"])]
-    assert len(ran) > 50
+    assert len(ran) >= 10 and (ran["level"] == "group").all()  # d_z: across subjects only
     excludes_zero = (ran["effect_ci_low"] > 0) | (ran["effect_ci_high"] < 0)
     np.testing.assert_array_equal(excludes_zero.to_numpy(), (ran["p"] < 0.05).to_numpy())
     assert (np.sign(ran["effect_ci_low"] + ran["effect_ci_high"])
             == np.sign(ran["statistic"])).all()
-    ratios = ran[ran["estimate_name"].str.startswith("ratio")]
+    with_ci = table[np.isfinite(table["p"]) & np.isfinite(table["ci_low"])]
+    assert len(with_ci) > 50
+    ratios = with_ci[with_ci["estimate_name"].str.startswith("ratio")]
+    assert (ratios["level"] == "subject").any() and (ratios["level"] == "group").any()
     excludes_one = (ratios["ci_low"] > 1) | (ratios["ci_high"] < 1)
     np.testing.assert_array_equal(excludes_one.to_numpy(), (ratios["p"] < 0.05).to_numpy())
+    assert interval_disagreements(table, 0.05) == []
 
 
 def test_intervals_do_not_resample(study):
