@@ -54,8 +54,9 @@ class Measure:
     unit: str
     """Unit of the column ('' when dimensionless)."""
     log: bool = False
-    """Within-subject tests and Hedges' g are computed on log values (completion times are
-    right-skewed); group tests and CIs stay in the unit."""
+    """Every test, model and figure uses log values (completion times are right-skewed and
+    effects on them multiplicative); differences are reported as ratios of geometric means
+    (docs/analysis.md, "One scale for time")."""
     assisted_only: bool = False
     """Only defined when a force is rendered: contrasts with a 'none' cell are skipped."""
     within: bool = True

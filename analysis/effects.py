@@ -1,7 +1,9 @@
-"""Effect sizes: Hedges' g, d_z, rank-biserial correlations, partial eta squared. The tests
-themselves come from scipy and statsmodels; these are the standardised differences reported next
-to them. Their CIs in the stats table are noncentral-t intervals (`analysis.intervals`); the
-bootstrap CI of g here is kept for large samples only (see `hedges_g_ci`)."""
+"""Effect sizes: d_z, rank-biserial correlations, partial eta squared (in the stats table), and
+Hedges' g (not in it: the table has no two-group comparison of people, and within one subject it
+reports no standardized effect, docs/analysis.md "Within one subject"). The tests themselves
+come from scipy and statsmodels. The CI of d_z in the stats table is a noncentral-t interval
+(`analysis.intervals`); the bootstrap CI of g here is kept for large samples only (see
+`hedges_g_ci`)."""
 
 from __future__ import annotations
 
@@ -40,7 +42,7 @@ def hedges_g_ci(a: np.ndarray, b: np.ndarray, *, rng: np.random.Generator, n_res
     Valid only for samples of roughly 20 or more per group: with a few values per group the
     resamples repeat a handful of distinct samples, some with near-zero variance, and the
     interval is not a CI (at 3 per group it gave bounds up to 5e14). The stats table does not
-    use it (its cells hold 3-10 epochs); it uses `analysis.intervals.two_sample_d_ci`.
+    use it (for a noncentral-t CI of a two-sample delta see `analysis.intervals.two_sample_d_ci`).
 
     BCa first; percentile when BCa is undefined (tiny or degenerate samples). Returns
     ``(low, high, method)``; ``(nan, nan, "")`` when no resample has a finite g.

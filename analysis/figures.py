@@ -29,6 +29,10 @@ from scipy import stats
 from tahsc.analysis.design import (CONDITION_LABELS, FORCE, SPEED, STAGE_LABELS, TIME, Measure,
                              cell_label, cell_name)
 from tahsc.analysis.learning import learning_curve_summary, learning_curves
+from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS, Samples
+
+POSITION_COLUMNS: list[str] = list(SAMPLE_VALUE_COLUMNS[Samples.HAPTIC_POS])
+FORCE_COLUMNS: list[str] = list(SAMPLE_VALUE_COLUMNS[Samples.FORCE])
 
 STAGE_LINESTYLES: dict[str, str] = {"pre": "--", "training": ":", "post": "-"}
 """The paper's convention (box edges of the distribution figure)."""
@@ -457,7 +461,7 @@ def fig_differences(table: pd.DataFrame, measure: Measure = TIME,
 
 
 def _pick_episode(samples: pd.DataFrame) -> int:
-    force = np.linalg.norm(samples[["force_x_n", "force_y_n", "force_z_n"]].to_numpy(float), axis=1)
+    force = np.linalg.norm(samples[FORCE_COLUMNS].to_numpy(float), axis=1)
     per_episode = pd.Series(force, index=samples["episode_id"].to_numpy()).groupby(level=0).max()
     assisted = per_episode[per_episode > 0]
     return int((assisted if len(assisted) else per_episode).index[0])
@@ -483,8 +487,8 @@ def fig_trajectory(samples: pd.DataFrame, episode_id: int | None = None, *, ever
     s = samples[samples["episode_id"] == episode_id].sort_values("step")
     if s.empty:
         return _empty(fig, f"episode {episode_id} has no samples")
-    pos = s[["haptic_x_mm", "haptic_y_mm", "haptic_z_mm"]].to_numpy(float)
-    force = s[["force_x_n", "force_y_n", "force_z_n"]].to_numpy(float)
+    pos = s[POSITION_COLUMNS].to_numpy(float)
+    force = s[FORCE_COLUMNS].to_numpy(float)
     axis_index = {"x": 0, "y": 1, "z": 2}
     if plane is None:
         ranges = np.ptp(pos, axis=0)

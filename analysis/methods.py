@@ -14,6 +14,7 @@ import pandas as pd
 from tahsc.analysis.design import PAPER_CONTRAST, TEST_STAGES, Contrast, cell_label
 from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.sensitivity import detectable_dz, significant_dz
+from tahsc.vocabulary import Outcome
 
 SIM_FORCE_UNIT = "simulator force units"
 """The unit of forces in a simulated study: the simulator's force scale, not newtons."""
@@ -113,7 +114,7 @@ def describe_design(epochs: pd.DataFrame, episodes: pd.DataFrame | None = None) 
                      f"in {len(per_subject)} subject{'s' if len(per_subject) != 1 else ''}")
     text.append("Epochs per cell: " + "; ".join(cells) + ".")
     if episodes is not None and len(episodes):
-        failed = int((episodes["outcome"] == "failed").sum())
+        failed = int((episodes["outcome"] == Outcome.FAILED).sum())
         timeouts = int(episodes.get("timeout", pd.Series(False)).astype(bool).sum())
         text.append(f"Of {len(episodes)} recorded episodes, {failed} failed "
                     f"({failed / len(episodes):.1%}; repeated by the protocol and excluded) and "
@@ -190,20 +191,26 @@ def describe_statistics(rules: StatsRules, primary: Contrast | None = None, *,
         "least two subjects, Grizzle's carryover test (Student t of the subjects' block totals "
         "between the two orders; low power: a null result does not rule carryover out).",
         f"Within each subject (family descriptive | measure | subject | test), epochs are the "
-        f"observations: Student's t test (pooled SD; on log time) with Hedges' g and its "
-        f"noncentral-t {ci} CI, and an exact Mann-Whitney U test where its smallest attainable "
-        f"two-sided p is below {alpha} (with ties: an exact permutation p, or the tie-corrected "
-        f"normal approximation beyond {rules.n_permutations} arrangements). These rows "
-        f"describe one subject's epochs, not independent people: the epochs of a cell are one "
-        f"block, so a within-subject difference mixes the condition with the block's position "
-        f"(practice); practice is estimated across subjects by the mixed model and the order "
-        f"checks. With a deterministic policy a force effect within a subject measures the "
-        f"policy, not the person.",
-        f"Confidence intervals of d_z and g come from the noncentral t distribution (test "
-        f"inversion), so an interval excludes 0 exactly when the t test next to it has "
-        f"p < {alpha}; no bootstrap is used (a bootstrap of g is not valid with 3-10 epochs "
-        f"per cell). A test the data cannot support is reported as 'not enough data' rather "
-        f"than run.",
+        f"observations: Student's t test (pooled SD; on log time) with the difference in the "
+        f"measure's unit (for time the ratio of geometric means) and its {ci} CI, and an exact "
+        f"Mann-Whitney U test with its rank-biserial r where its smallest attainable two-sided "
+        f"p is below {alpha} (with ties: an exact permutation p, or the tie-corrected normal "
+        f"approximation beyond {rules.n_permutations} arrangements). These rows describe one "
+        f"subject's epochs, not independent people: the epochs of a cell are one block, so a "
+        f"within-subject difference mixes the condition with the block's position (practice); "
+        f"practice is estimated across subjects by the mixed model and the order checks.",
+        "No standardized effect size (d or g) is reported within a subject. A standardized "
+        "mean difference is in units of the spread of people; within one subject the only "
+        "unit is that subject's epoch-to-epoch SD under one policy, which for measures the "
+        "policy nearly determines (mean force, smoothness, force-velocity angle) is close to "
+        "zero and makes d arbitrarily large. Such a within-case d is not on the scale of a "
+        "between-group d (Busk & Serlin, 1992; Hedges, Pustejovsky & Shadish, 2012); d_z is "
+        "reported across subjects, where its unit is the variation between people.",
+        f"Confidence intervals of d_z come from the noncentral t distribution (test "
+        f"inversion), so an interval excludes 0 exactly when the paired t test next to it has "
+        f"p < {alpha}; no bootstrap is used (a bootstrap of a standardized difference is not "
+        f"valid with 3-12 observations). A test the data cannot support is reported as 'not "
+        f"enough data' rather than run.",
     ]
     if n_subjects is not None and n_subjects >= 2:
         out.append(

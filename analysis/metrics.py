@@ -12,13 +12,14 @@ import pandas as pd
 
 from tahsc.analysis.design import STAGES
 from tahsc.analysis.smoothness import log_dimensionless_jerk, sparc
+from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS, Outcome, Samples
 
 EPOCH_KEY: list[str] = ["subject", "session", "stage", "block", "condition", "epoch", "phase"]
 """The columns that identify one epoch."""
 
-POSITION = ["haptic_x_mm", "haptic_y_mm", "haptic_z_mm"]
-VELOCITY = ["haptic_vx_mm_s", "haptic_vy_mm_s", "haptic_vz_mm_s"]
-FORCE = ["force_x_n", "force_y_n", "force_z_n"]
+POSITION = list(SAMPLE_VALUE_COLUMNS[Samples.HAPTIC_POS])
+VELOCITY = list(SAMPLE_VALUE_COLUMNS[Samples.HAPTIC_VEL])
+FORCE = list(SAMPLE_VALUE_COLUMNS[Samples.FORCE])
 
 EPISODE_METRIC_COLUMNS: list[str] = [
     "episode_id", "n_samples", "duration_s", "sampling_rate_hz", "mean_speed_mm_s",
@@ -35,7 +36,7 @@ _SUMMED = ["path_length_mm"]
 _EPISODE_DEFAULTS: dict[str, object] = {
     "study": "", "session": 1, "block": 0, "phase": "test", "episode": 0, "timeout": False,
     "reward": np.nan, "mean_speed": np.nan, "mean_force": np.nan, "policy_id": "",
-    "started_at": "", "outcome": "successful", "task_image": "",
+    "started_at": "", "outcome": Outcome.SUCCESSFUL.value, "task_image": "",
 }
 
 
@@ -167,7 +168,7 @@ def epoch_metrics(episodes: pd.DataFrame, metrics: pd.DataFrame | None = None) -
         if column not in eps:
             eps[column] = np.nan
 
-    failed = eps["outcome"] == "failed"
+    failed = eps["outcome"] == Outcome.FAILED
     n_failed = eps[failed].groupby(EPOCH_KEY, dropna=False).size().rename("n_failed")
     valid = eps[~failed].sort_values("episode_id", kind="stable")
     # a store should hold one non-failed episode per epoch and direction; keep the last if not
@@ -180,7 +181,7 @@ def epoch_metrics(episodes: pd.DataFrame, metrics: pd.DataFrame | None = None) -
         present = valid[column].notna()
         valid[f"{column}__wx"] = (valid[column] * weight).where(present, 0.0)
         valid[f"{column}__w"] = weight.where(present, 0.0)
-    valid["__successful"] = (valid["outcome"] == "successful").astype(float)
+    valid["__successful"] = (valid["outcome"] == Outcome.SUCCESSFUL).astype(float)
     valid["__timeout"] = valid["timeout"].astype(bool).astype(int)
 
     grouped = valid.groupby(EPOCH_KEY, dropna=False, sort=False)

@@ -24,6 +24,7 @@ from tahsc.analysis.design import TIME, Measure
 from tahsc.analysis.effects import partial_eta_squared
 from tahsc.analysis.rows import new_row
 from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
+from tahsc.vocabulary import Outcome
 
 DESIGN_CELLS: dict[tuple[str, str], tuple[str, str]] = {
     ("pre", "none"): ("pre", "none"),
@@ -161,7 +162,8 @@ def mixed_model_data(episodes: pd.DataFrame) -> pd.DataFrame:
     e = episodes.sort_values(["subject", "session", "episode_id"], kind="stable").copy()
     e["practice"] = e.groupby(["subject", "session"]).cumcount().astype(float)
     keep = (e["stage"].isin(["pre", "post"])
-            & (e.get("outcome", pd.Series("successful", index=e.index)) != "failed")
+            & (e.get("outcome", pd.Series(Outcome.SUCCESSFUL.value, index=e.index))
+               != Outcome.FAILED)
             & (e["duration_s"] > 0))
     if "phase" in e:
         keep &= e["phase"] == "test"

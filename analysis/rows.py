@@ -36,9 +36,13 @@ family: the Holm family, ``tier | measure | scope | kind of test``; tier is ``pr
     rows of one family.
 statistic, df, df2, p, p_adj: the test statistic, its degrees of freedom (df2: denominator df of
     F), p, Holm-adjusted p. NaN when the test was not run (then `note` says why).
-effect_size, effect_size_name: Hedges' g, d_z, r_rb, partial eta^2, or the time ratio exp(b).
-effect_ci_low, effect_ci_high, effect_ci_name: the CI of the effect size (noncentral t for g and
-    d_z; it excludes 0 exactly when the t test's p < alpha). NaN where none is defined.
+effect_size, effect_size_name: d_z (group paired t), r_rb (rank tests), partial eta^2
+    (RM-ANOVA), or the time ratio exp(b) (MixedLM). The within-subject Student t rows have none:
+    effect_size NaN and effect_size_name ``"none: no standardized effect within one subject"``
+    (`analysis.within.NO_WITHIN_EFFECT_SIZE`; its only unit would be the subject's epoch-to-epoch
+    SD, not the spread of people; docs/analysis.md).
+effect_ci_low, effect_ci_high, effect_ci_name: the CI of d_z (noncentral t; it excludes 0 exactly
+    when the paired t's p < alpha). NaN where none is defined.
 ci_low, ci_high, ci_name: the CI of the estimate (the mean difference in the measure's unit; for
     log-scale measures the ratio a / b; a model coefficient).
 estimate, estimate_name: the difference a - b in the unit, or for log-scale measures the ratio

@@ -3,8 +3,8 @@ per test, Holm-corrected per family (see `analysis.rows.STATS_COLUMNS` for the c
 
 Rules (`analysis.rules.StatsRules`; docs/analysis.md): time is analysed on the log scale
 everywhere (ratios reported back-transformed). Within a subject, epochs are the observations and
-the rows describe that subject's epochs (Student's t with Hedges' g and its noncentral-t CI;
-exact Mann-Whitney U); across subjects, each subject's cell mean is one observation (paired t with
+the rows describe that subject's epochs (Student's t with the difference or ratio and its CI,
+no standardized effect size; exact Mann-Whitney U with r_rb); across subjects, each subject's cell mean is one observation (paired t with
 d_z, its noncentral-t CI and the CI of the difference or ratio; exact Wilcoxon signed-rank only
 where it can reach p < alpha; RM-ANOVA for N >= 3 complete subjects; a mixed model on the
 episodes). A test that cannot be run is a row with p = NaN and a "not enough data: ..." note.

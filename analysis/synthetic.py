@@ -14,6 +14,8 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pandas as pd
 
+from tahsc.vocabulary import Outcome
+
 
 @dataclass(frozen=True)
 class SyntheticDesign:
@@ -111,17 +113,17 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
                         force = magnitude * unit + rng.normal(0, noise, vel.shape)
                     f_mag = np.linalg.norm(force, axis=1)
                     reward = -0.3 * f_mag - 0.08 * (1.0 + factor)
-                    outcome = "failed" if failed else (
-                        "successful" if rng.random() > 0.05 else "unsuccessful")
+                    outcome = Outcome.FAILED if failed else (
+                        Outcome.SUCCESSFUL if rng.random() > 0.05 else Outcome.UNSUCCESSFUL)
                     if not failed:
-                        reward[-1] += 10.0 if outcome == "successful" else -10.0
+                        reward[-1] += 10.0 if outcome == Outcome.SUCCESSFUL else -10.0
                     episode_id += 1
                     clock += timedelta(seconds=duration + 2.0)
                     episodes.append({
                         "study": "synthetic", "subject": subject, "session": 1, "stage": stage,
                         "block": block, "condition": condition, "epoch": epoch, "phase": phase,
                         "episode": episode, "episode_id": episode_id, "direction": direction,
-                        "outcome": outcome, "timeout": False, "duration_s": duration,
+                        "outcome": outcome.value, "timeout": False, "duration_s": duration,
                         "reward": float(reward.sum()),
                         "mean_speed": float(speed.mean()), "mean_force": float(f_mag.mean()),
                         "policy_id": "" if condition == "none" else

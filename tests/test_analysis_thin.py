@@ -41,7 +41,8 @@ def test_one_subject_only(small):
     assert t["note"] == "not enough data: N=1 < 3 needed"
     assert t["family"].startswith("primary | ")
     within = table[(table["scope"] == "S00") & table["test"].str.startswith("Student")]
-    assert np.isfinite(within["p"]).all() and np.isfinite(within["effect_ci_low"]).all()
+    assert np.isfinite(within["p"]).all() and np.isfinite(within["ci_low"]).all()
+    assert within["effect_ci_low"].isna().all()  # no standardized effect within a subject
     mixed = table[table["test"] == "MixedLM"]
     assert mixed["note"].tolist() == ["not enough data: N=1 subjects < 3 needed"]
 
