@@ -18,18 +18,14 @@ from tahsc.controller.noise import ARProcess
 from tahsc.controller.reward import assistive_reward, terminal_reward
 from tahsc.controller.teleop import TeleopConfig, manipulator_velocity
 from tahsc.rig.interface import Rig, RigFault, effective_force_limit, safe_force
-
-SAMPLE_COLUMNS = (
-    "time_s",
-    "haptic_x_mm", "haptic_y_mm", "haptic_z_mm",
-    "haptic_vx_mm_s", "haptic_vy_mm_s", "haptic_vz_mm_s",
-    "force_x_n", "force_y_n", "force_z_n",
-    "manip_x_mm", "manip_y_mm", "manip_z_mm",
-    "reward",
-)  # fmt: skip
+from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS, Samples
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps one observation to an action in the unit ball (force / f_max)."""
+
+TaskFn = Callable[[dict], np.ndarray]
+"""A task source: called once at an episode's start with the rig's setup info, returns the task
+code (e.g. the camera features of the episode's first frame)."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +65,8 @@ class EpisodeResult:
     next_obs: np.ndarray
     absorbing: np.ndarray
     samples: np.ndarray
-    """(steps, len(SAMPLE_COLUMNS)) in SAMPLE_COLUMNS order."""
+    """(steps, len(SAMPLE_VALUE_COLUMNS)) in `tahsc.vocabulary.SAMPLE_VALUE_COLUMNS` order (the store's
+    samples table takes it as is); columns by name with `tahsc.vocabulary.Samples`."""
     info: dict = field(default_factory=dict)
     labelled: bool = False
 
@@ -81,13 +78,13 @@ class EpisodeResult:
     def mean_speed_mm_s(self) -> float:
         if self.steps == 0:
             return 0.0
-        return float(np.linalg.norm(self.samples[:, 4:7], axis=1).mean())
+        return float(np.linalg.norm(self.samples[:, Samples.HAPTIC_VEL], axis=1).mean())
 
     @property
     def mean_force_n(self) -> float:
         if self.steps == 0:
             return 0.0
-        return float(np.linalg.norm(self.samples[:, 7:10], axis=1).mean())
+        return float(np.linalg.norm(self.samples[:, Samples.FORCE], axis=1).mean())
 
     def label(self, outcome: str) -> "EpisodeResult":
         """Apply the operator's (or the simulator's) verdict, Algorithm 1: successful -> last reward
@@ -102,7 +99,7 @@ class EpisodeResult:
         if outcome != "failed" and self.steps > 0:
             self.rew[-1] += terminal_reward(outcome == "successful")
             self.absorbing[-1] = 1.0
-            self.samples[-1, -1] = self.rew[-1]
+            self.samples[-1, Samples.REWARD] = self.rew[-1]
         return self
 
 
@@ -122,7 +119,7 @@ def run_episode(
     policy: Policy | None,
     config: EpisodeConfig,
     *,
-    task: np.ndarray | Callable[[dict], np.ndarray] | None = None,
+    task: np.ndarray | TaskFn | None = None,
     noise: ARProcess | None = None,
     should_stop: Callable[[], bool | str | None] | None = None,
     on_step: Callable[[int, np.ndarray], None] | None = None,
@@ -231,6 +228,6 @@ def run_episode(
         rew=np.array(rew_l, dtype=np.float64),
         next_obs=np.array(nobs_l).reshape(n, d),
         absorbing=np.zeros(n),
-        samples=np.array(samp_l).reshape(n, len(SAMPLE_COLUMNS)),
+        samples=np.array(samp_l).reshape(n, len(SAMPLE_VALUE_COLUMNS)),
         info=info,
     )

@@ -24,6 +24,7 @@ import torch
 from tahsc.controller.ddpg import ActorSnapshot
 from tahsc.controller.networks import Actor
 from tahsc.files import code_version
+from tahsc.vocabulary import TaskSource
 
 FORMAT = "tahsc-policy/1"
 
@@ -110,6 +111,21 @@ def load_policy(data: bytes | str | Path) -> LoadedPolicy:
         raise PolicyFileError(f"{where}: weights do not fit the declared architecture: {e}") from e
     actor.eval()
     return LoadedPolicy(actor=actor, metadata=meta)
+
+
+def policy_task_source(metadata: dict) -> TaskSource:
+    """The task source a policy was trained with, from its metadata: the architecture's
+    `task_source`, or, in a file written before that was recorded, camera when the actor takes
+    camera features (`feature_dim` > 0) and given otherwise."""
+    arch = metadata.get("architecture") or {}
+    recorded = arch.get("task_source")
+    if recorded:
+        try:
+            return TaskSource(recorded)
+        except ValueError:
+            raise PolicyFileError(f"policy metadata: architecture.task_source must be one of "
+                                  f"{', '.join(TaskSource)}, got {recorded!r}") from None
+    return TaskSource.CAMERA if int(arch.get("feature_dim", 0) or 0) > 0 else TaskSource.GIVEN
 
 
 def to_numpy_policy(loaded: LoadedPolicy):

@@ -5,6 +5,7 @@ appended with the DDPG network", eq. `s = [p_M, p_H, task]`).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -46,3 +47,21 @@ class TaskHead(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """(..., feature_dim) -> (..., task_dim) task code in [-1, 1]."""
         return torch.tanh(self.dense(features))
+
+
+def feature_statistics(features: np.ndarray, mode: str = "per-feature") -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation to standardise task features (rows = frames) with.
+    'per-feature': each feature's own, the deviation floored at a tenth of the median deviation (so
+    a ReLU feature that happened to be almost constant on these few frames is not blown up);
+    'global': one scale for every feature, the RMS distance of a frame's features from the mean."""
+    f = np.asarray(features, dtype=np.float64)
+    if f.ndim != 2 or len(f) < 2:
+        raise ValueError(f"need the features of at least 2 frames as rows, got shape {f.shape}")
+    mean = f.mean(axis=0)
+    if mode == "per-feature":
+        sd = f.std(axis=0)
+        return mean, np.maximum(sd, 0.1 * float(np.median(sd)) + 1e-6)
+    if mode == "global":
+        scale = float(np.sqrt(((f - mean) ** 2).sum(axis=1).mean())) + 1e-6
+        return mean, np.full(f.shape[1], scale)
+    raise ValueError(f"task_feature_norm must be 'per-feature' or 'global', not {mode!r}")

@@ -13,19 +13,28 @@ and in every policy trained through it; a policy trained on other features is re
 
 from __future__ import annotations
 
+import itertools
 import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tahsc.controller.episode import EpisodeResult, TaskFn
 from tahsc.controller.task_detector import (
     TASK_IMAGE_SIZE_PX,
     WEIGHTS_ENV_VAR,
     RandomFeaturesWarning,
     TaskDetector,
 )
+from tahsc.controller.task_head import feature_statistics
+from tahsc.controller.training import RLController
+from tahsc.files import sha256_hex
+from tahsc.protocol.context import EngineError, SessionContext
+from tahsc.protocol.engine_state import CameraRecord, TaskExample
+from tahsc.vocabulary import Outcome, Samples, TaskSource
 
 _DETECTORS: dict[tuple[Any, ...], TaskDetector] = {}
 """Detectors built in this process (building one takes seconds), by seed, weights and backend."""
@@ -109,6 +118,7 @@ class CameraSource:
         hit = self._by_image.get(image)
         if hit is not None:
             return hit.copy()
+        # deferred: the rig.camera package imports the webcam's device module
         from tahsc.rig.camera import load_task_image
 
         feats = self.detector.features(load_task_image(Path(data_dir) / image))
@@ -116,4 +126,182 @@ class CameraSource:
         return feats.copy()
 
 
-__all__ = ["CameraSource", "describe_identity", "detector_identity", "same_features"]
+_TASK_KEYS = itertools.count(1)
+"""Detector cache keys of the engine's episodes: a new one every episode (the detector, and its
+cache, are shared by the process)."""
+
+
+def task_example(data_dir: Path, image: str, r: EpisodeResult, source: str) -> TaskExample:
+    """An unassisted episode for the camera task source: its stored task image (relative path,
+    sha256) and the user's net displacement over it (where the stylus went, mm)."""
+    p_h = r.samples[:, Samples.HAPTIC_POS]
+    dx, dy, dz = (float(v) for v in p_h[-1] - p_h[0])
+    return TaskExample(image, sha256_hex((Path(data_dir) / image).read_bytes()), source, (dx, dy, dz))
+
+
+class EngineCamera:
+    """The camera task source of one subject's session: the detector (the one the session
+    started with, when resuming), each episode's task image and features, the stored task images,
+    and the camera side of the RL-controller (feature statistics, the task head's examples)."""
+
+    def __init__(self, ctx: SessionContext):
+        self.ctx = ctx
+        self.source: CameraSource | None = None
+        self.task_frame: tuple[np.ndarray, np.ndarray] | None = None
+        """The last episode's task image and its features (taken by `task`)."""
+        self._calibration_episodes = 0  # numbers the calibration's task images
+
+    @property
+    def on(self) -> bool:
+        """A camera study, its detector open."""
+        return self.source is not None
+
+    def open(self, recorded: CameraRecord | None) -> None:
+        """A camera study: the frozen task detector (the one the session started with, when
+        resuming: same weights, same kernels), refused if it is not the detector the session
+        recorded, or if the participant's rig has no camera. Nothing is written before."""
+        ctx = self.ctx
+        if ctx.task_source != TaskSource.CAMERA:
+            return
+        if not getattr(ctx.participant, "has_camera", False):
+            raise EngineError(
+                f"the study {ctx.study!r} takes its task code from the camera ([task] source = "
+                f"\"camera\") but {ctx.subject}'s {ctx.participant.rig_name} rig has no camera "
+                "(the real rig: set $TAHSC_CAMERA to the scene camera)")
+        if self.source is None:
+            backend = None if recorded is None else recorded.conv_backend
+            try:
+                self.source = CameraSource(ctx.protocol.task.detector_seed, backend)
+            except (RuntimeError, ValueError):  # that kernel is not available on this computer
+                self.source = CameraSource(ctx.protocol.task.detector_seed)
+        if recorded is not None and not same_features(recorded.detector, self.source.identity):
+            raise EngineError(
+                f"the running session of {ctx.subject} started with the task detector on {describe_identity(recorded.detector)}; this computer's "
+                f"detector runs on {describe_identity(self.source.identity)}. Its policy and "
+                "feature statistics fit the first only: set $TAHSC_VGG16_WEIGHTS as when the "
+                "session started, or abort the session and start over")
+
+    def record(self) -> CameraRecord | None:
+        """The new session's camera record (None: not a camera study)."""
+        if self.source is None:
+            return None
+        return CameraRecord(self.source.identity, self.source.conv_backend, None, ())
+
+    def task(self) -> TaskFn | None:
+        """The camera task source for `run_episode`: the episode's first frame (the real rig's
+        `setup.info["first_frame"]`, else the rig camera's frame) through the detector, once;
+        the frame and features are kept for the episode's record. None: the given task code."""
+        source = self.source
+        if source is None:
+            return None
+        self.task_frame = None
+
+        def task(info: dict) -> np.ndarray:  # called once per episode, at its start
+            frame = info.get("first_frame")
+            if frame is None:
+                frame = self.ctx.rig.camera.frame()
+            feats = source.episode_features(("engine-episode", next(_TASK_KEYS)), frame)
+            self.task_frame = (np.asarray(frame), feats)
+            return np.asarray(feats, dtype=np.float64)
+
+        return task
+
+    def take_frame(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The last episode's (task image, features), or (None, None)."""
+        return self.task_frame or (None, None)
+
+    def save_task_image(self, name: str, frame: np.ndarray | None,
+                        features: np.ndarray | None) -> str | None:
+        """Store a task image under the data dir (PNG, atomic); returns its path relative to
+        the data dir, as the episodes table's `first_frame_path` holds it."""
+        if frame is None:
+            return None
+        # deferred: the rig.camera package imports the webcam's device module
+        from tahsc.rig.camera import save_task_image
+
+        ctx = self.ctx
+        rel = f"frames/{ctx.subject}/session-{ctx.sid:05d}/{name}.png"
+        save_task_image(frame, ctx.store.data_dir / rel)
+        if features is not None and self.source is not None:
+            self.source.remember(rel, features)
+        return rel
+
+    def calibration_recorder(self, attempt: int,
+                             examples: list[TaskExample]) -> Callable[[EpisodeResult], None] | None:
+        """`calibrate_x`'s `on_episode` in a camera study: each calibration episode's task image
+        is stored, and (if it ran) it becomes an example for the feature statistics and the task
+        head's auxiliary loss. None: not a camera study."""
+        if self.source is None:
+            return None
+
+        def record(r: EpisodeResult) -> None:
+            frame, feats = self.take_frame()
+            self.task_frame = None
+            self._calibration_episodes += 1
+            rel = self.save_task_image(f"calibration-{attempt:02d}-{self._calibration_episodes:03d}",
+                                       frame, feats)
+            if rel is not None and r.outcome != Outcome.FAILED and r.steps > 1:
+                examples.append(task_example(self.ctx.store.data_dir, rel, r, "calibration"))
+
+        return record
+
+    def task_examples(self) -> list[TaskExample]:
+        """The unassisted episodes before training that fix the feature statistics and are the
+        auxiliary loss's first examples: the calibration of x, then familiarization."""
+        cam = self.ctx.s.camera
+        return [] if cam is None else cam.task_examples
+
+    def example_features(self, examples: list[TaskExample]) -> np.ndarray:
+        assert self.source is not None
+        data_dir = self.ctx.store.data_dir
+        rows = []
+        for e in examples:
+            path = data_dir / e.image
+            data = path.read_bytes() if path.exists() else b""
+            if sha256_hex(data) != e.sha256:
+                raise EngineError(f"task image {path} of {self.ctx.subject} is missing or does not "
+                                  "match its recorded sha256; restore it from a backup")
+            rows.append(self.source.image_features(data_dir, e.image))
+        return np.array(rows, dtype=np.float64)
+
+    def prepare_controller(self, ctrl: RLController, from_policy_zero: bool) -> None:
+        """Before training (no checkpoint yet): fix the feature statistics from the unassisted
+        episodes' first frames (a fine-tuned policy-zero keeps its own, which its actor was
+        trained on), add those episodes as the task head's auxiliary examples, and prefit the
+        head on them, as `tahsc.simstudy.training.train_run` does with its calibration and
+        baseline episodes."""
+        examples = self.task_examples()
+        feats = self.example_features(examples)
+        agent, config = ctrl.agent, ctrl.config
+        if from_policy_zero:
+            ti = agent.actor.task_input
+            agent.set_feature_statistics(ti.feat_mean.numpy(), ti.feat_std.numpy())
+            for net in (agent.critic, agent.critic_target):
+                net.task_input.head.load_state_dict(ti.head.state_dict())
+        else:
+            if len(feats) < 2:
+                raise EngineError(f"{self.ctx.subject}: the camera task source needs the first frames "
+                                  f"of at least 2 unassisted episodes before training, got {len(feats)}")
+            agent.set_feature_statistics(*feature_statistics(feats, config.task_feature_norm))
+        omega = config.episode.omega_mm
+        for f, e in zip(feats, examples):
+            agent.add_task_example(f, np.asarray(e.displacement_mm, dtype=np.float64) / omega)
+        agent.fit_task_head(config.task_head_prefit_steps)
+
+    def policy_metadata(self) -> dict[str, Any]:
+        """What a policy trained through this detector records about it."""
+        assert self.source is not None
+        return {
+            "task_detector": self.source.identity,
+            "feature_statistics": {
+                "tensors": ["task_input.feat_mean", "task_input.feat_std"],
+                "mode": self.ctx.base_config.task_feature_norm,
+                "frames": len(self.task_examples()),
+                "from": "the first frames of the calibration and familiarization episodes",
+            },
+            "random_vgg_weights": self.source.random_weights,
+        }
+
+
+__all__ = ["CameraSource", "EngineCamera", "describe_identity", "detector_identity", "same_features",
+           "task_example"]

@@ -38,7 +38,6 @@ from typing import Any
 
 import numpy as np
 
-from tahsc.controller.episode import SAMPLE_COLUMNS as EPISODE_SAMPLE_COLUMNS
 from tahsc.controller.episode import EpisodeConfig, EpisodeResult, run_episode
 from tahsc.controller.policy_file import (
     PolicyFileError,
@@ -52,8 +51,8 @@ from tahsc.controller.training import (
     RLController,
     TrainConfig,
     calibrate_x,
-    feature_statistics,
 )
+from tahsc.controller.task_head import feature_statistics
 from tahsc.protocol.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -81,13 +80,10 @@ from tahsc.protocol.plan import (
 from tahsc.protocol.schema import Protocol, parse_protocol, protocol_sha256
 from tahsc.protocol.seeds import candidate_controller_seed, derive_seed
 from tahsc.rig.demos import DemoSet
-from tahsc.subjects import SAMPLE_VALUE_COLUMNS, SessionConflictError, Store, validate_subject_code
+from tahsc.subjects import SessionConflictError, Store, validate_subject_code
 from tahsc.subjects.owner import owner_state
 from tahsc.subjects.tables import episodes_table
 
-if tuple(EPISODE_SAMPLE_COLUMNS) != tuple(SAMPLE_VALUE_COLUMNS):  # the store takes the array as is
-    raise ImportError("controller.episode.SAMPLE_COLUMNS and subjects.SAMPLE_VALUE_COLUMNS differ; "
-                      "map the columns in protocol.engine before storing samples")
 
 ENGINE_FORMAT = "tahsc-engine/1"
 _TASK_KEYS = itertools.count(1)

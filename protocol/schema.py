@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from tahsc.controller.training import TrainConfig
 from tahsc.rig.sim import SimConfig
 from tahsc.subjects import SUBJECT_CODE_RULE, validate_subject_code
+from tahsc.vocabulary import TaskSource
 
 FORMAT = "tahsc-protocol/1"
 CONDITIONS = ("none", "policy-zero", "own")
@@ -32,7 +33,8 @@ TRAIT_FIELDS = ("k_u", "k_s", "tremor_mm_s")
 PROTOCOL_OWNED = ("epochs", "test_every", "calibration_episodes", "task_source")
 """TrainConfig fields the protocol sets from its blocks, familiarization and [task] table, never as
 overrides."""
-TASK_SOURCES = ("given", "camera")
+TASK_SOURCES: tuple[str, ...] = tuple(s.value for s in TaskSource)
+"""The `[task] source` values (`tahsc.vocabulary.TaskSource`); `Task.source` accepts exactly these."""
 
 
 class ProtocolError(ValueError):

@@ -39,8 +39,9 @@ def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None
     # not after 5 s of imports
     from tahsc.analysis.sim_curves import plot_learning_curves
     from tahsc.controller.ddpg import DDPGConfig
-    from tahsc.controller.reproduction import CURVE_COLUMNS, SimSetup, run_seeds
     from tahsc.controller.training import TrainConfig
+    from tahsc.simstudy.config import RunConfig
+    from tahsc.simstudy.reproduction import CURVE_COLUMNS, SimSetup, run_seeds
 
     ddpg = DDPGConfig(actor_lr=1e-3, critic_lr=1e-4) if paper_lr else DDPGConfig()
     if task_source not in ("given", "camera"):
@@ -49,7 +50,7 @@ def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None
         if not (task_aux_weight >= 0 and np.isfinite(task_aux_weight)):
             raise ValueError(f"--task-aux-weight must be a finite number >= 0, got {task_aux_weight}")
         ddpg = replace(ddpg, task_aux_weight=float(task_aux_weight))
-    config = replace(TrainConfig(), epochs=epochs, ddpg=ddpg, task_source=task_source)
+    config = RunConfig(replace(TrainConfig(), epochs=epochs, ddpg=ddpg, task_source=task_source))
     out.mkdir(parents=True, exist_ok=True)
     seed_list = list(range(first_seed, first_seed + seeds))
     t0 = time.perf_counter()

@@ -17,7 +17,8 @@ import torch
 
 from tahsc.controller.policy_file import load_policy, policy_bytes
 from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
-from tahsc.controller.training import RLController, TrainConfig, feature_statistics
+from tahsc.controller.task_head import feature_statistics
+from tahsc.controller.training import RLController, TrainConfig
 from tahsc.protocol.engine import EngineError, SubjectEngine
 from tahsc.protocol.schema import ProtocolError, parse_protocol
 from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study

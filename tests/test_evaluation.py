@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tahsc.controller.episode import EpisodeConfig
-from tahsc.controller.evaluation import push_along_path
+from tahsc.simstudy.evaluation import push_along_path
 from tahsc.rig.sim import SimRig
 
 

@@ -11,9 +11,13 @@ import pandas as pd
 import pytest
 import torch
 
+import tahsc.simstudy.training as simtraining
 from tahsc.controller.policy_file import load_policy
-from tahsc.controller.reproduction import SimSetup, make_sim_rig
-from tahsc.controller.training import TrainConfig, train_run
+from tahsc.controller.task_detector import TaskDetector
+from tahsc.controller.training import TrainConfig
+from tahsc.simstudy.config import RunConfig
+from tahsc.simstudy.reproduction import SimSetup, make_sim_rig
+from tahsc.simstudy.training import train_run
 
 
 def test_sim_train_writes_every_output(tmp_path):
@@ -47,36 +51,33 @@ def test_sim_train_refuses_bad_arguments(tmp_path):
 
 def test_camera_task_head_is_trained_by_ddpg_and_the_base_stays_frozen(tmp_path):
     torch.set_num_threads(1)
-    config = replace(TrainConfig(), epochs=2, task_source="camera", baseline_epochs=1, calibration_episodes=2)
+    config = RunConfig(replace(TrainConfig(), epochs=2, task_source="camera", calibration_episodes=2), baseline_epochs=1)
     rig = make_sim_rig(SimSetup(camera=True), seed=0)
     captured = {}
-    import tahsc.controller.training as tr
-
-    original = tr.RLController.__init__
+    original = simtraining.RLController.__init__
 
     def spy(self, *a, **k):  # keep the initial head weights to compare against
         original(self, *a, **k)
         captured["head0"] = self.agent.actor.task_input.head.dense.weight.detach().clone()
         captured["critic_head0"] = self.agent.critic.task_input.head.dense.weight.detach().clone()
 
-    tr.RLController.__init__ = spy
+    simtraining.RLController.__init__ = spy
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rows, summary, ctrl = train_run(rig, config, 0, frame_dir=tmp_path / "frames")
+            run = train_run(rig, config, 0, frame_dir=tmp_path / "frames")
+        summary, ctrl = run.summary, run.ctrl
     finally:
-        tr.RLController.__init__ = original
+        simtraining.RLController.__init__ = original
     actor_head = ctrl.agent.actor.task_input.head.dense.weight
     critic_head = ctrl.agent.critic.task_input.head.dense.weight
     assert not torch.equal(actor_head, captured["head0"]), "the actor's task head did not learn"
     assert not torch.equal(critic_head, captured["critic_head0"]), "the critic's task head did not learn"
     # the frozen VGG16 base is exactly what a fresh detector with the same seed starts from
-    from tahsc.controller.task_detector import TaskDetector
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fresh = TaskDetector(seed=0)
-    used = ctrl.camera_task.detector
+    used = run.camera_task.detector
     for (k, a), (_, b) in zip(used.base.state_dict().items(), fresh.base.state_dict().items()):
         assert torch.equal(a, b), f"frozen base weight {k} changed"
     assert not any(p.requires_grad for p in used.base.parameters())

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tahsc.controller.ddpg import DDPG, DDPGConfig
-from tahsc.controller.training import feature_statistics
+from tahsc.controller.task_head import feature_statistics
 
 N_POS, N_FEAT = 6, 16
 SHIFT = np.where(np.arange(N_FEAT) % 2 == 0, 1.0, -1.0)
