@@ -9,7 +9,7 @@ forces in newtons (the simulator's force unit is documented in `rig.sim`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -18,6 +18,11 @@ class RigFault(RuntimeError):
     """A device stopped behaving: serial timeout, device error, camera loss, non-finite reading,
     e-stop. The episode loop zeroes the force, stops the arm and ends the episode as failed-repeat;
     the session survives."""
+
+
+class RecordingStopped(RuntimeError):
+    """The familiarization recording, or the calibration of x after it, was stopped (the app's
+    pause or e-stop); nothing of it is kept and it starts over when the session continues."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +103,19 @@ class Camera(Protocol):
 
 
 @runtime_checkable
+class SeededCamera(Protocol):
+    """A camera with random state (`rig.synthetic_camera.SyntheticCamera`): its appearance and
+    noise generators, saved and restored with the rig's so a repeated episode sees the same
+    task image."""
+
+    def frame(self) -> np.ndarray: ...
+
+    def get_state(self) -> dict[str, Any]: ...
+
+    def set_state(self, state: dict[str, Any]) -> None: ...
+
+
+@runtime_checkable
 class Clock(Protocol):
     """Paces the control loop. The simulator's clock advances the physics by one period; the
     real-time clock sleeps until the next deadline on perf_counter and counts overruns."""
@@ -145,6 +163,28 @@ class Rig(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def rig_rng_state(rig: Any) -> dict[str, Any]:
+    """A seeded rig's random state (a `Rig` with `rng`, a numpy Generator: the simulator, the
+    emulated rig), JSON-ready; with a seeded
+    camera, `{"rig": ..., "camera": ...}` (the camera's generators too)."""
+    state: dict[str, Any] = rig.rng.bit_generator.state
+    camera = rig.camera
+    return {"rig": state, "camera": camera.get_state()} if isinstance(camera, SeededCamera) else state
+
+
+def set_rig_rng_state(rig: Any, state: dict[str, Any] | None) -> None:
+    """Restore what `rig_rng_state` gave (None: nothing to restore)."""
+    if state is None:
+        return
+    if "camera" in state and "rig" in state:
+        rig.rng.bit_generator.state = state["rig"]
+        camera = rig.camera
+        if isinstance(camera, SeededCamera):
+            camera.set_state(state["camera"])
+    else:
+        rig.rng.bit_generator.state = state
 
 
 def effective_force_limit(f_max_n: float, limits: ForceLimits) -> float:

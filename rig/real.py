@@ -1,5 +1,6 @@
 """The real rig: the Touch (master side), the Dobot Magician (slave side), the webcam, paced by the
-real-time clock, behind `rig.interface.Rig`; and the device checks behind `tahsc rig check`.
+real-time clock, behind `rig.interface.Rig` (the device checks behind `tahsc rig check` are
+`rig.check`; the rig is assembled from a configuration in `rig.assembly`).
 
 Faults. Every call the control loop makes on `RealRig.master` / `RealRig.slave` goes through a
 guard: a `RigFault` from a device (Touch HD error, servo stall, watchdog trip, stylus e-stop;
@@ -32,26 +33,31 @@ of the episode's info, so it is never written into the JSON episode record; save
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-
 from tahsc.rig.camera import WebcamCamera
 from tahsc.rig.demos import DemoSet
-from tahsc.rig.dobot import DobotConfig, DobotLink, DobotSlave, WorkspaceBox, describe_alarms
+from tahsc.rig.dobot import DobotSlave, WorkspaceBox
 from tahsc.rig.dobot.alarms import alarm_meaning, alarm_name
 from tahsc.rig.dobot.kinematics import MagicianGeometry, inverse_kinematics, reach_alarm
-from tahsc.rig.interface import Camera, EpisodeSetup, ForceLimits, MasterReading, MasterSide, RigFault, SlaveReading
+from tahsc.rig.interface import (
+    Camera,
+    EpisodeSetup,
+    ForceLimits,
+    MasterReading,
+    MasterSide,
+    RigFault,
+    SlaveReading,
+)
 from tahsc.rig.realtime import (
     RIG_SWITCH_INTERVAL_S,
     RealTimeClock,
     episode_timing_info,
-    hold_loop,
     hold_realtime_process,
     release_realtime_process,
 )
@@ -549,168 +555,3 @@ class RealRig:
                 raise RigFault(f"the stylus stayed {d:.0f} mm from the start point {np.round(start_mm, 1)} "
                                f"for {self.start_timeout_s:.0f} s: bring it to the start platform")
             time.sleep(0.01)
-
-
-# ---- device checks (`tahsc rig check`) -----------------------------------------------------------
-
-
-@dataclass
-class DeviceCheck:
-    """What `check_rig` found about one device."""
-
-    name: str
-    """'touch', 'dobot' or 'camera'."""
-    found: bool
-    required: bool
-    message: str
-    """One line: what was found, or what is wrong and what to do about it."""
-    details: dict = field(default_factory=dict)
-    """Limits and state: force limits, workspace, pose, alarms, queue, image size."""
-
-
-def probe_touch(library: str | None, config=None) -> tuple[DeviceCheck, object | None]:
-    """Open the Touch (libHD at `library`, else $TAHSC_LIBHD, else the system's); report its force
-    limits, workspace and servo rate. Returns the open device, or None."""
-    from tahsc.rig.touch import LIBHD_ENV, TouchConfig, TouchDevice
-
-    try:
-        dev = TouchDevice(config or TouchConfig(), library=library)
-    except RigFault as exc:
-        return DeviceCheck("touch", False, True, f"not found: {exc}"), None
-    time.sleep(0.1)  # let the servo run, for its rate
-    st = dev.status()
-    uw = dev.usable_workspace
-    details = {
-        "library": library or os.environ.get(LIBHD_ENV) or "the system's (find_library('HD'))",
-        "nominal_peak_force_n": dev.limits.max_force_n,
-        "nominal_continuous_force_n": dev.limits.max_continuous_force_n,
-        "enforced_force_limit_n": dev.force_limit_n,
-        "force_rate_limit_n_s": dev.config.max_force_rate_n_s,
-        "watchdog_timeout_ms": 1e3 * dev.config.watchdog_timeout_s,
-        "usable_workspace_mm": [uw.min_mm.round(1).tolist(), uw.max_mm.round(1).tolist()],
-        "servo_rate_hz": round(st.servo_rate_hz, 1),
-        "position_mm": dev.read().position_mm.round(1).tolist(),
-    }
-    msg = (f"found: force limit {dev.force_limit_n:.2f} N enforced (nominal {dev.limits.max_force_n:.2f} N peak, "
-           f"{dev.limits.max_continuous_force_n:.2f} N continuous), servo {st.servo_rate_hz:.0f} Hz")
-    return DeviceCheck("touch", True, True, msg, details), dev
-
-
-def probe_dobot(port: str, config: DobotConfig | None = None) -> tuple[DeviceCheck, DobotSlave | None]:
-    """Query the Dobot on `port` (pose, alarms, queue) with a bare link, then connect a
-    `DobotSlave` (which force-stops, clears the queue and the alarms). Moves nothing."""
-    cfg = config or DobotConfig(port=port)
-    try:
-        link = DobotLink(port, reply_timeout_s=cfg.reply_timeout_s)
-    except RigFault as exc:
-        return DeviceCheck("dobot", False, True, f"not found: {exc}"), None
-    try:
-        pose = link.get_pose()
-        alarms = link.get_alarms()
-        left = link.left_space()
-        index = link.current_index()
-    except RigFault as exc:
-        link.close()
-        return DeviceCheck("dobot", False, True, f"not answering on {port!r}: {exc}"), None
-    link.close()
-    box = cfg.workspace
-    details = {
-        "port": port,
-        "pose_mm": np.round(pose.position_mm, 1).tolist(),
-        "joints_deg": [round(float(j), 1) for j in pose.joints_deg],
-        "alarms": describe_alarms(alarms) if alarms else "none",
-        "queue_left_space": left,
-        "queue_current_index": index,
-        "workspace_mm": asdict(box),
-        "inside_workspace": box.contains(pose.position_mm),
-        "max_speed_mm_s": cfg.max_speed_mm_s,
-        "command_timeout_ms": 1e3 * cfg.command_timeout_s,
-    }
-    try:
-        slave = DobotSlave(cfg)
-    except RigFault as exc:
-        return DeviceCheck("dobot", False, True, f"answers on {port!r} but cannot be driven: {exc}", details), None
-    msg = (f"found on {port}: tip at {np.round(pose.position_mm, 1).tolist()} mm, alarms "
-           f"{'none' if not alarms else describe_alarms(alarms) + ' (cleared)'}, queue {left} free")
-    return DeviceCheck("dobot", True, True, msg, details), slave
-
-
-def probe_camera(device: int | str, required: bool = True) -> tuple[DeviceCheck, WebcamCamera | None]:
-    """Open the webcam (index, /dev/videoN or a video file) and read a frame."""
-    try:
-        cam = WebcamCamera(device)
-        img = cam.read(fresh=True).image
-    except RigFault as exc:
-        return DeviceCheck("camera", False, required, f"not found: {exc}"), None
-    info = cam.info()
-    details = {k: info[k] for k in ("device", "backend", "actual_size", "actual_fourcc", "source_fps")}
-    msg = f"found: {img.shape[1]}x{img.shape[0]} {info['actual_fourcc'] or '?'} at {info['source_fps']:.0f} fps"
-    return DeviceCheck("camera", True, required, msg, details), cam
-
-
-def check_rig(
-    *,
-    port: str | None,
-    libhd: str | None,
-    camera: int | str | None,
-    check_touch: bool = True,
-    seconds: float = 2.0,
-    period_s: float = 0.01,
-    require_touch: bool = True,
-    require_dobot: bool = True,
-    require_camera: bool = True,
-    dobot_config: DobotConfig | None = None,
-    task: tuple[DemoSet, RigGeometry] | None = None,
-) -> dict:
-    """Find and report each device, then run `seconds` of the loop's device traffic at 1/period_s
-    (zero force, zero velocity: nothing moves) and report its jitter. Everything is closed after.
-
-    Returns {"devices": [DeviceCheck...], "loop": jitter stats + loop_error + loop_devices,
-    "ok": every required device found and the loop ran without a fault}. A `port` / `camera` of
-    None, or check_touch=False, skips that device (reported as not found, required or not per
-    `require_*`). task: (demos, geometry) checked point by point against the real arm's reach
-    and joint ranges (`first_unreachable`), reported as the required "task" check.
-    """
-    checks: list[DeviceCheck] = []
-    if task is not None:
-        demos, geo = task
-        problem = first_unreachable(demos, geo)
-        n = sum(len(d.haptic_mm) for d in demos.demos)
-        details = {"arm_map": f"p_arm = {geo.arm_xi:g} p_H + {tuple(geo.arm_offset_mm)} mm",
-                   "task_map": f"p = {geo.xi:g} p_H + {tuple(geo.offset_mm)} mm", "points": n}
-        checks.append(DeviceCheck(
-            "task", problem is None, True,
-            f"every one of the {n} points of the {len(demos.demos)} demos is within the Magician's "
-            "reach and joint ranges" if problem is None else f"does not fit: {problem}", details))
-    touch = slave = cam = None
-    try:
-        if check_touch:
-            chk, touch = probe_touch(libhd)
-            chk.required = require_touch
-        else:
-            chk = DeviceCheck("touch", False, require_touch, "skipped")
-        checks.append(chk)
-        if port is None:
-            checks.append(DeviceCheck("dobot", False, require_dobot, "skipped (no port given)"))
-        else:
-            chk, slave = probe_dobot(port, dobot_config)
-            chk.required = require_dobot
-            checks.append(chk)
-        if camera is None:
-            checks.append(DeviceCheck("camera", False, require_camera, "skipped (no camera given)"))
-        else:
-            chk, cam = probe_camera(camera, require_camera)
-            checks.append(chk)
-        clock = RealTimeClock(period_s)
-        loop = hold_loop(clock, seconds, master=touch, slave=slave)
-        loop["loop_devices"] = [n for n, d in (("touch", touch), ("dobot", slave)) if d is not None]
-    finally:
-        for dev in (touch, slave, cam):
-            if dev is not None:
-                try:
-                    dev.close()
-                except Exception:  # noqa: BLE001
-                    pass
-    ok = all(c.found for c in checks if c.required) and loop["loop_error"] is None
-    return {"devices": checks, "loop": loop, "ok": ok}
-

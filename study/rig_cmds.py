@@ -1,28 +1,34 @@
 """`tahsc rig ...`: the real (or emulated) rig's device check, and a standalone Dobot emulator.
-Wiring and printing only; the checks are `rig.real.check_rig`, the emulated devices
-`rig.emulated.emulated_devices`, the emulator `rig.dobot.emulator.serve`."""
+Argument parsing and printing only; the checks are `rig.check` (`check_rig`,
+`check_emulated_rig`), the emulator `rig.dobot.emulator.serve`."""
 
 from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
+
+from tahsc.vocabulary import RigKind
+
+if TYPE_CHECKING:
+    from tahsc.rig.check import RigCheck
 
 
 def _camera_arg(value: str) -> int | str:
     return int(value) if value.isdigit() else value
 
 
-def _fmt(value) -> str:
+def _fmt(value: object) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
     return str(value)
 
 
-def _print_report(kind: str, report: dict, seconds: float, rate_hz: float, notes: list[str]) -> None:
+def _print_report(kind: str, report: RigCheck, seconds: float, rate_hz: float) -> None:
     print(f"tahsc rig check ({kind} rig)")
-    for note in notes:
+    for note in report.notes:
         print(f"  note: {note}")
-    for c in report["devices"]:
+    for c in report.devices:
         if c.name == "task":
             state = "FITS" if c.found else "NO FIT"
         else:
@@ -31,41 +37,30 @@ def _print_report(kind: str, report: dict, seconds: float, rate_hz: float, notes
         print(f"  {c.name:<7} {state:<9} ({need}) {c.message}")
         for key, value in c.details.items():
             print(f"            {key}: {_fmt(value)}")
-    loop = report["loop"]
+    loop = report.loop
     devices = ", ".join(loop["loop_devices"]) or "no device"
     print(f"  loop    {seconds:g} s at {rate_hz:g} Hz ({devices}; zero force, zero velocity): "
           f"jitter p50 {loop['p50_ms']:.3f} ms, p99 {loop['p99_ms']:.3f} ms, max {loop['max_ms']:.3f} ms, "
           f"overruns {loop['overruns']} of {loop['ticks']} ticks")
     if loop["loop_error"]:
         print(f"  loop    ended early by a fault: {loop['loop_error']}")
-    missing = [c.name for c in report["devices"] if c.required and not c.found]
-    if report["ok"]:
+    if report.ok:
         print("result: OK")
     else:
-        task = [c for c in missing if c == "task"]
-        missing = [c for c in missing if c != "task"]
-        why = [f"missing required device(s): {', '.join(missing)}"] if missing else []
-        if task:
+        missing = report.missing()
+        devices_missing = [c for c in missing if c != "task"]
+        why = [f"missing required device(s): {', '.join(devices_missing)}"] if devices_missing else []
+        if "task" in missing:
             why.append("the task does not fit the arm")
         if loop["loop_error"]:
             why.append("the loop faulted")
         print(f"result: NOT READY ({'; '.join(why)})")
 
 
-def _task(args: argparse.Namespace):
-    from tahsc.rig.demos import DemoSet, default_demos
-    from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RigGeometry
-
-    demos = DemoSet.load(args.demos) if args.demos else default_demos()
-    arm_xi = ARM_XI if args.arm_xi is None else args.arm_xi
-    arm_offset = ARM_OFFSET_MM if args.arm_offset is None else tuple(args.arm_offset)
-    if not arm_xi > 0:
-        raise ValueError(f"--arm-xi must be > 0, got {arm_xi}")
-    return demos, RigGeometry.from_demos(demos, arm_xi=arm_xi, arm_offset_mm=arm_offset)
-
-
 def _cmd_rig_check(args: argparse.Namespace) -> int:
-    from tahsc.rig.real import check_rig
+    # rig.check opens devices (the webcam's OpenCV, pyserial, libHD): loaded when the command
+    # runs, so `tahsc --help` and every other command start without them.
+    from tahsc.rig.check import check_emulated_rig, check_rig, task_of
 
     seconds, rate_hz = args.seconds, args.rate_hz
     if not (seconds > 0 and rate_hz > 0):
@@ -73,29 +68,22 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
     camera = None if args.no_camera else args.camera
     if args.rig == "real" and camera is None and not args.no_camera:
         camera = 0
+    task = task_of(args.demos, args.arm_xi, None if args.arm_offset is None else tuple(args.arm_offset))
     common = dict(camera=None if camera is None else _camera_arg(str(camera)), seconds=seconds,
-                  period_s=1.0 / rate_hz, require_camera=camera is not None, task=_task(args))
-    notes: list[str] = []
+                  period_s=1.0 / rate_hz, require_camera=camera is not None, task=task)
     if args.rig == "emulated":
-        from tahsc.rig.emulated import emulated_devices
-
-        with emulated_devices(touch_stub=True) as env:
-            notes.append(f"Dobot: the emulator on {env['port']}")
-            notes.append(f"Touch: {env['touch_note']}")
-            libhd = args.libhd or env["libhd"]
-            report = check_rig(port=env["port"], libhd=libhd, check_touch=libhd is not None,
-                               require_touch=libhd is not None, dobot_config=env["dobot_config"], **common)
+        report = check_emulated_rig(libhd=args.libhd, **common)
     else:
         report = check_rig(port=args.port, libhd=args.libhd, **common)
     if args.json:
-        out = dict(report, devices=[vars(c) for c in report["devices"]])
-        print(json.dumps(out, indent=2, default=str))
+        print(json.dumps(report.to_json(), indent=2, default=str))
     else:
-        _print_report(args.rig, report, seconds, rate_hz, notes)
-    return 0 if report["ok"] else 1
+        _print_report(args.rig, report, seconds, rate_hz)
+    return 0 if report.ok else 1
 
 
 def _cmd_rig_emulate(args: argparse.Namespace) -> int:
+    # the emulator (a device module): loaded when the command runs
     from tahsc.rig.dobot.emulator import serve
 
     return serve()
@@ -112,7 +100,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "short loop (zero force, zero velocity) and report its jitter. Exit code 0 when "
                     "every required device is there and the loop ran, 1 otherwise.",
     )
-    ck.add_argument("--rig", choices=["emulated", "real"], default="real",
+    ck.add_argument("--rig", choices=[RigKind.EMULATED.value, RigKind.REAL.value],
+                    default=RigKind.REAL.value,
                     help="real devices (default), or the emulated ones: a Dobot emulator on a pty and "
                          "the Touch stub libHD (built here if a C compiler exists)")
     ck.add_argument("--port", default="/dev/ttyUSB0", help="the Dobot's serial port (default /dev/ttyUSB0)")

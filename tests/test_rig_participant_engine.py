@@ -14,7 +14,8 @@ import pytest
 
 from tahsc.protocol.engine import SubjectEngine
 from protocol_kit import rig_micro_protocol
-from tahsc.protocol.participant import Participant, RigConfig, RigParticipant
+from tahsc.protocol.participant import Participant
+from tahsc.rig.assembly import RigConfig, RigParticipant
 from tahsc.protocol.plan import plan_slots
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import make_rig_participant, simulated_subject
