@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tahsc.controller.episode import EpisodeConfig, EpisodeResult, run_episode
-from tahsc.rig.demos import Demo, DemoSet
+from tahsc.rig.demos import Demo, DemoSet, default_demos
 from tahsc.rig.interface import RecordingStopped, rig_rng_state, set_rig_rng_state
 from tahsc.rig.probe import (
     CAMERA_ENV,
@@ -40,6 +40,7 @@ from tahsc.rig.probe import (
     real_rig_problems,
 )
 from tahsc.rig.simulated_subject import SimulatedSubject
+from tahsc.rig.synthetic_camera import SyntheticCamera
 
 from tahsc.vocabulary import Outcome, RigKind, Samples
 
@@ -276,7 +277,6 @@ class RigParticipant:
         teleop = self.episode.teleop
         if c.kind is RigKind.EMULATED:
             from tahsc.rig.emulated import EmulatedRig
-            from tahsc.rig.synthetic_camera import SyntheticCamera
 
             demos = sim = None
             if self.subject is not None:
@@ -291,7 +291,6 @@ class RigParticipant:
             self._user = rig.user
             return rig
         from tahsc.rig.camera import WebcamCamera
-        from tahsc.rig.demos import default_demos
         from tahsc.rig.dobot import DobotConfig, DobotSlave, WorkspaceBox
         from tahsc.rig.real import RealRig, RigGeometry, task_workspace
         from tahsc.rig.realtime import RealTimeClock

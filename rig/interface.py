@@ -102,6 +102,46 @@ class Camera(Protocol):
         ...
 
 
+# What some devices offer beyond the interface above; a rig uses it where its device has it
+# (`isinstance(device, Rearmable)`), instead of probing attribute names.
+@runtime_checkable
+class Closeable(Protocol):
+    """A device that holds something to release (a port, a servo thread, a capture)."""
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Rearmable(Protocol):
+    """A master side with a latch (watchdog trip, stylus e-stop) that `rearm` clears."""
+
+    def rearm(self) -> None: ...
+
+
+@runtime_checkable
+class WarningCounter(Protocol):
+    """A master side that counts the warnings it carried on through (the Touch's HD_WARM_MOTORS)."""
+
+    def warnings(self) -> dict[str, int]: ...
+
+
+@runtime_checkable
+class ServoStatus(Protocol):
+    """A master side with its own servo loop, whose largest gap it reports (the Touch)."""
+
+    def status(self) -> Any: ...
+
+
+@runtime_checkable
+class SceneCamera(Protocol):
+    """A camera that renders the task's scene (`rig.synthetic_camera.SyntheticCamera`): told where
+    the ball of the episode's direction is."""
+
+    def frame(self) -> np.ndarray: ...
+
+    def set_scene(self, direction: int, progress: float = 0.0, *, new_episode: bool = False) -> None: ...
+
+
 @runtime_checkable
 class SeededCamera(Protocol):
     """A camera with random state (`rig.synthetic_camera.SyntheticCamera`): its appearance and

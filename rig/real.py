@@ -40,6 +40,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+
 from tahsc.rig.camera import WebcamCamera
 from tahsc.rig.demos import DemoSet
 from tahsc.rig.dobot import DobotSlave, WorkspaceBox
@@ -47,16 +48,22 @@ from tahsc.rig.dobot.alarms import alarm_meaning, alarm_name
 from tahsc.rig.dobot.kinematics import MagicianGeometry, inverse_kinematics, reach_alarm
 from tahsc.rig.interface import (
     Camera,
+    Closeable,
     EpisodeSetup,
     ForceLimits,
     MasterReading,
     MasterSide,
+    Rearmable,
     RigFault,
+    SceneCamera,
+    ServoStatus,
     SlaveReading,
+    WarningCounter,
 )
 from tahsc.rig.realtime import (
     RIG_SWITCH_INTERVAL_S,
     RealTimeClock,
+    WatchdogMaster,
     episode_timing_info,
     hold_realtime_process,
     release_realtime_process,
@@ -354,6 +361,7 @@ class RealRig:
         self._holds_process = hold_realtime_process(switch_interval_s)
         self.faults: list[str] = []
         """Every fault the guard saw, oldest first (for the session log)."""
+        self._warnings_at_start: dict[str, int] = {}
 
     # -- e-stop ------------------------------------------------------------------------------------
 
@@ -424,8 +432,8 @@ class RealRig:
             self.faults.append(f"stopping the arm: {self.dobot.fault}")
 
     def _check_camera(self) -> None:
-        if self.camera is not None and getattr(self.camera, "connected", True) is False:
-            raise RigFault(f"the camera {getattr(self.camera, 'device', '')!r} was lost during the episode")
+        if isinstance(self.camera, WebcamCamera) and not self.camera.connected:
+            raise RigFault(f"the camera {self.camera.device!r} was lost during the episode")
 
     # -- Rig -------------------------------------------------------------------------------------
 
@@ -435,9 +443,8 @@ class RealRig:
         e-stop button is held)."""
         if self.dobot.fault is not None:
             self.dobot.clear_fault()
-        rearm = getattr(self.touch, "rearm", None)
-        if callable(rearm):
-            rearm()
+        if isinstance(self.touch, Rearmable):
+            self.touch.rearm()
 
     def begin_episode(self, direction: int) -> EpisodeSetup:
         """Recover from the last fault, move the arm to the start pose (and wait), grab the task
@@ -474,13 +481,11 @@ class RealRig:
             pass
         self._stop_arm()
         info = episode_timing_info(self.clock.jitter_stats())
-        status = getattr(self.touch, "status", None)
-        if callable(status):
-            info["touch_max_servo_gap_ms"] = 1e3 * float(status().max_servo_gap_s)
-        watchdog = getattr(self.touch, "watchdog", None)
-        if watchdog is not None:
-            info["loop_watchdog_trips"] = watchdog.trips
-        before = getattr(self, "_warnings_at_start", {})
+        if isinstance(self.touch, ServoStatus):
+            info["touch_max_servo_gap_ms"] = 1e3 * float(self.touch.status().max_servo_gap_s)
+        if isinstance(self.touch, WatchdogMaster):
+            info["loop_watchdog_trips"] = self.touch.watchdog.trips
+        before = self._warnings_at_start
         new = {k: n - before.get(k, 0) for k, n in self._master_warnings().items()
                if n > before.get(k, 0)}
         if new:  # the device warned and carried on (e.g. HD_WARM_MOTORS), docs/rig.md
@@ -495,13 +500,13 @@ class RealRig:
         self._closed = True
         if self._holds_process:
             release_realtime_process()
-        for step in (self.touch.zero_force, self.dobot.close,
-                     getattr(self.touch, "close", None), getattr(self.camera, "close", None)):
-            if callable(step):
-                try:
-                    step()
-                except Exception:  # noqa: BLE001 - close everything that can be closed
-                    pass
+        steps = [self.touch.zero_force, self.dobot.close]
+        steps += [dev.close for dev in (self.touch, self.camera) if isinstance(dev, Closeable)]
+        for step in steps:
+            try:
+                step()
+            except Exception:  # noqa: BLE001 - close everything that can be closed
+                pass
 
     def __enter__(self) -> RealRig:
         return self
@@ -511,11 +516,10 @@ class RealRig:
 
     def _master_warnings(self) -> dict[str, int]:
         """The master device's warnings so far (`TouchDevice.warnings`), {} if it has none."""
-        warnings = getattr(self.touch, "warnings", None)
-        if not callable(warnings):
+        if not isinstance(self.touch, WarningCounter):
             return {}
         try:
-            return dict(warnings())
+            return dict(self.touch.warnings())
         except Exception:  # noqa: BLE001 - diagnostics never fail an episode
             return {}
 
@@ -523,9 +527,8 @@ class RealRig:
 
     def _prepare_scene(self, direction: int) -> None:
         """Called before the first frame is grabbed (a synthetic camera places its ball here)."""
-        set_scene = getattr(self.camera, "set_scene", None)
-        if callable(set_scene):
-            set_scene(direction, 0.0, new_episode=True)
+        if isinstance(self.camera, SceneCamera):
+            self.camera.set_scene(direction, 0.0, new_episode=True)
 
     def _before_start(self, direction: int, start_master_mm: np.ndarray, info: dict) -> None:
         """Called last, just before the clock restarts."""

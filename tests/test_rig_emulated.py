@@ -16,6 +16,7 @@ from tahsc.rig.dobot.alarms import Alarm
 from tahsc.rig.emulated import EmulatedRig
 from tahsc.rig.interface import Rig
 from tahsc.rig.real import RigGeometry, first_unreachable, task_workspace
+from tahsc.vocabulary import Samples
 
 TIMING_KEYS = {"loop_jitter_p50_ms", "loop_jitter_p99_ms", "loop_jitter_max_ms", "loop_overruns", "loop_ticks"}
 
@@ -109,7 +110,7 @@ def test_an_unassisted_epoch_reaches_both_goals(rig):
         goal = geo.start_goal(direction)[3]
         assert np.allclose(geo.to_arm(goal), geo.arm_mm(geo.start_goal(direction)[1]))
         # the episode ended on the reading that reached the goal (task frame) ...
-        last = res.samples[-1, 10:13]
+        last = res.samples[-1, Samples.MANIP_POS]
         assert np.linalg.norm(last - goal) < geo.goal_tolerance_mm, (last, goal)
         # ... and the arm was force-stopped then: from the force stop it only braked
         emu = rig.emulator

@@ -9,10 +9,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tahsc.files import atomic_write
+
 
 def save_task_image(frame: np.ndarray, path: str | os.PathLike) -> Path:
     """Write `frame` (HxWx3 uint8 BGR) as a lossless PNG at `path` (parents created). The file
-    appears whole or not at all (written beside it, then renamed), so a crash leaves no half image."""
+    appears whole or not at all (`tahsc.files.atomic_write`), so a crash leaves no half image."""
     image = np.asarray(frame)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"task image must be HxWx3 uint8 BGR, got shape {image.shape} dtype {image.dtype}")
@@ -22,13 +24,7 @@ def save_task_image(frame: np.ndarray, path: str | os.PathLike) -> Path:
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
         raise OSError(f"OpenCV could not encode the task image for {str(path)!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(encoded.tobytes())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, encoded.tobytes())
     return path
 
 

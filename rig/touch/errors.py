@@ -14,12 +14,14 @@ class TouchUnavailable(RigFault):
 class HDError(RigFault):
     """An error reported by OpenHaptics' hdGetError, with its hdGetErrorString text.
 
-    Attributes: `code` (HD_ error code), `internal_code` (the device's own code), `handle` (HHD of
-    the device), `operation` (what the driver was doing), `text` (hdGetErrorString).
+    Attributes: `code` (HD_ error code), `name` (its HD_ name, `rig.touch.hd_api.error_name`),
+    `internal_code` (the device's own code), `handle` (HHD of the device), `operation` (what the
+    driver was doing), `text` (hdGetErrorString).
     """
 
     def __init__(
-        self, operation: str, code: int, internal_code: int, handle: int, text: str, hint: str
+        self, operation: str, code: int, internal_code: int, handle: int, text: str, hint: str,
+        name: str = "unknown HD error",
     ) -> None:
         self.operation = operation
         self.code = code
@@ -27,11 +29,10 @@ class HDError(RigFault):
         self.handle = handle
         self.text = text
         self.hint = hint
-        from tahsc.rig.touch.hd_api import error_name  # the names live with the constants
-
+        self.name = name
         super().__init__(
             f"OpenHaptics error during {operation}: {text} "
-            f"({error_name(code)} = 0x{code:04x}, device code {internal_code}). {hint}"
+            f"({name} = 0x{code:04x}, device code {internal_code}). {hint}"
         )
 
 

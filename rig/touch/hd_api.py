@@ -7,6 +7,7 @@ HD/hdScheduler.h). Nothing here loads a library at import time: `HDLibrary.load(
 from __future__ import annotations
 
 import ctypes
+import ctypes.util  # find_library runs ldconfig when called, not on import
 import os
 
 from tahsc.rig.touch.errors import HDError, TouchUnavailable
@@ -165,8 +166,6 @@ def find_hd_library(path: str | os.PathLike[str] | None = None) -> str:
     env = os.environ.get(LIBHD_ENV)
     if env:
         return env
-    import ctypes.util  # only when needed: it may run ldconfig
-
     found = ctypes.util.find_library("HD")
     if found:
         return found
@@ -228,7 +227,7 @@ class HDLibrary:
         if more:
             hint += f" ({more} earlier HD error(s) were also pending.)"
         return HDError(operation, int(info.errorCode), int(info.internalErrorCode), int(info.hHD),
-                       self.error_text(info.errorCode), hint)
+                       self.error_text(info.errorCode), hint, name=error_name(int(info.errorCode)))
 
     def check(self, operation: str) -> None:
         """Raise HDError if OpenHaptics reported an error (during `operation`, for the message)."""
