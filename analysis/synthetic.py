@@ -14,7 +14,7 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pandas as pd
 
-from tahsc.vocabulary import Outcome
+from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS, Outcome, Samples
 
 
 @dataclass(frozen=True)
@@ -131,15 +131,15 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
                         "x_mm_s": 120.0, "started_at": clock.isoformat(), "task_image": "",
                     })
                     manip = pos * 1.2 + np.array([200.0, 0.0, -30.0])
-                    chunks.append({
-                        "episode_id": np.full(n, episode_id), "step": np.arange(n), "time_s": t,
-                        "haptic_x_mm": pos[:, 0], "haptic_y_mm": pos[:, 1],
-                        "haptic_z_mm": pos[:, 2], "haptic_vx_mm_s": vel[:, 0],
-                        "haptic_vy_mm_s": vel[:, 1], "haptic_vz_mm_s": vel[:, 2],
-                        "force_x_n": force[:, 0], "force_y_n": force[:, 1],
-                        "force_z_n": force[:, 2], "manip_x_mm": manip[:, 0],
-                        "manip_y_mm": manip[:, 1], "manip_z_mm": manip[:, 2], "reward": reward,
-                    })
+                    values = np.empty((n, len(SAMPLE_VALUE_COLUMNS)))
+                    values[:, Samples.TIME] = t
+                    values[:, Samples.HAPTIC_POS] = pos
+                    values[:, Samples.HAPTIC_VEL] = vel
+                    values[:, Samples.FORCE] = force
+                    values[:, Samples.MANIP_POS] = manip
+                    values[:, Samples.REWARD] = reward
+                    chunks.append({"episode_id": np.full(n, episode_id), "step": np.arange(n),
+                                   **dict(zip(SAMPLE_VALUE_COLUMNS, values.T))})
                     if not failed:
                         break
         for stage, conditions in (("pre", order), ("post", post_order)):
