@@ -1,6 +1,7 @@
 """`python -m bench`: prints the platform's speed figures. One torch thread throughout.
 
-Set BENCH_SKIP=repro,camera,report,app,... to skip parts (repro = the default 5-seed reproduction,
+Set BENCH_SKIP=repro,camera,report,app,... to skip parts (runtimes = the VGG16 base through ONNX
+Runtime and OpenCV against torch, ~1-2 min; repro = the default 5-seed reproduction,
 ~2-3 min; camera = the camera task source, 3 seeds, ~3-4 min; ceiling = the personalization ceiling
 at spreads 0 and 1, ~2 min; fit = the subject fit's parameter recovery over 12 subjects, ~3-7 min;
 power = the quick power analysis, ~15-20 min).
@@ -8,6 +9,7 @@ power = the quick power analysis, ~15-20 min).
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -130,20 +132,34 @@ def command(args: list[str]) -> tuple[float, int]:
     return time.perf_counter() - t, code
 
 
-def main() -> int:
-    section("DDPG updates (batch 64, 400-300 networks, one thread) and action latency")
-    r = bench_updates()
-    RESULTS["ddpg"] = r
-    print(f"TAHSC DDPG: {r['updates_per_s']:.0f} updates/s; act p50 {r['act_p50_us']:.1f} us, p99 {r['act_p99_us']:.1f} us (target p99 < 100 us)")
-    if "sb3_updates_per_s" in r:
-        print(f"SB3 DDPG train(): {r['sb3_updates_per_s']:.0f} updates/s; predict() p50 {r['sb3_predict_p50_us']:.1f} us, p99 {r['sb3_predict_p99_us']:.1f} us")
-        print(f"ratio updates/s TAHSC / SB3: {r['updates_per_s'] / r['sb3_updates_per_s']:.2f}x (target >= 1.5x, stretch 3x)")
-    else:
-        print("stable-baselines3 not installed: `pip install -e .[bench]`")
+SECTIONS = ("updates", "store", "vision", "runtimes", "loop", "app", "report", "repro", "camera",
+            "ceiling", "fit", "power")
+"""The sections, in the order they run; BENCH_SKIP takes these names."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="sections: " + ", ".join(SECTIONS))
+    parser.parse_args(argv)
+    unknown = SKIP - set(SECTIONS)
+    if unknown:
+        raise SystemExit(f"BENCH_SKIP names no section {', '.join(sorted(unknown))}; the sections: "
+                         + ", ".join(SECTIONS))
+    if "updates" not in SKIP:
+        section("DDPG updates (batch 64, 400-300 networks, one thread) and action latency")
+        r = bench_updates()
+        RESULTS["ddpg"] = r
+        print(f"TAHSC DDPG: {r['updates_per_s']:.0f} updates/s; act p50 {r['act_p50_us']:.1f} us, p99 {r['act_p99_us']:.1f} us (target p99 < 100 us)")
+        if "sb3_updates_per_s" in r:
+            print(f"SB3 DDPG train(): {r['sb3_updates_per_s']:.0f} updates/s; predict() p50 {r['sb3_predict_p50_us']:.1f} us, p99 {r['sb3_predict_p99_us']:.1f} us")
+            print(f"ratio updates/s TAHSC / SB3: {r['updates_per_s'] / r['sb3_updates_per_s']:.2f}x (target >= 1.5x, stretch 3x)")
+        else:
+            print("stable-baselines3 not installed: `pip install -e .[bench]`")
 
     if "store" not in SKIP:
         section("Store: commit one 300-sample episode (SQLite, WAL, synchronous=FULL)")
-        from tahsc.subjects.bench import bench_commit_episode
+        from bench.store import bench_commit_episode
 
         with tempfile.TemporaryDirectory() as d:
             r = bench_commit_episode(d)
@@ -152,29 +168,30 @@ def main() -> int:
 
     if "vision" not in SKIP:
         section("Task detector: first-frame VGG16 features (160x160, one thread)")
+        from bench.vision import bench_backends
 
-        from tahsc.controller.task_detector import bench_feature_extraction
-
-        from tahsc.controller.vgg16 import VGG16Base, nnpack_works
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            r = bench_feature_extraction(verbose=False)
-            # every kernel choice, interleaved with a second "auto" run, so a lab sees which is
-            # fastest on its CPU (TaskDetector(conv_backend=...) picks one)
-            others = {}
-            for backend in ("mkldnn", "nnpack", "winograd", "auto"):
-                if backend == "nnpack" and not nnpack_works():
-                    continue
-                others[backend] = round(bench_feature_extraction(conv_backend=backend, verbose=False)["p50_ms"], 1)
-        r["plan"] = ",".join(VGG16Base("auto").layer_plan())
+        # every kernel choice, interleaved with a second "auto" run, so a lab sees which is
+        # fastest on its CPU (TaskDetector(conv_backend=...) picks one)
+        r = bench_backends()
+        others = r.pop("p50_ms_by_backend")
         RESULTS["vision"] = dict(r, p50_ms_by_backend=others)
         print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in r.items()}, "(target < 150 ms)")
         print("p50 ms by conv_backend:", others)
 
+    if "runtimes" not in SKIP:
+        section("The frozen VGG16 base through torch, ONNX Runtime and OpenCV dnn (interleaved, one thread)")
+        from bench.vgg16_runtimes import PATHS, available, cold, steady, summary
+
+        paths = available(PATHS)
+        r = {"load_before": [round(v, 2) for v in os.getloadavg()], "steady": steady(paths, rounds=12),
+             "cold": cold(paths, reps=3)}
+        r["load_after"] = [round(v, 2) for v in os.getloadavg()]
+        RESULTS["runtimes"] = r
+        print(summary(r), "(target: steady p50 < 150 ms; features within 1e-4 of the scale)")
+
     if "loop" not in SKIP:
         section("Control loop at 100 Hz with the emulated rig (simulated user + pty Dobot), no training")
-        from tahsc.rig.emulated import bench_loop_jitter
+        from bench.loop import bench_loop_jitter
 
         r = bench_loop_jitter(5.0)
         RESULTS["loop"] = {k: v for k, v in r.items() if isinstance(v, (int, float, str))}
@@ -190,7 +207,7 @@ def main() -> int:
 
     if "report" not in SKIP:
         section("Report of a 20-subject simulated study")
-        from tahsc.analysis.bench import bench_report
+        from bench.report import bench_report
 
         r = bench_report(20)
         RESULTS["report"] = {k: v for k, v in r.items() if isinstance(v, (int, float, str))}

@@ -9,7 +9,6 @@ tasks that the first frame cannot decide.
 from __future__ import annotations
 
 import os
-import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Hashable
@@ -45,7 +44,7 @@ HOW_TO_GET_WEIGHTS = (
     "torchvision; torch.save(torchvision.models.vgg16(weights='IMAGENET1K_V1').features.state_dict(), "
     "'vgg16_features_imagenet.pt')\" (58 MB), copy the file here and pass its path as weights_path "
     f"or set {WEIGHTS_ENV_VAR}; or convert Keras' vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5 "
-    "with `python -m controller.vgg16 convert-keras IN.h5 OUT.pt`."
+    "with `python -m tahsc.controller.vgg16 convert-keras IN.h5 OUT.pt`."
 )
 
 
@@ -114,7 +113,7 @@ class TaskDetector:
         if conv_backend == "auto" and env_backend:
             if env_backend not in ("auto", "nnpack", "mkldnn", "winograd"):
                 raise ValueError(f"{BACKEND_ENV_VAR}={env_backend!r}: must be auto, nnpack, mkldnn or "
-                                 "winograd (see make bench for which is fastest here), or unset")
+                                 "winograd (`python -m bench.vision` shows which is fastest here), or unset")
             conv_backend = env_backend  # type: ignore[assignment]
         self.base = VGG16Base(conv_backend=conv_backend, seed=seed)
         if weights_path is None:
@@ -193,46 +192,6 @@ class TaskDetector:
         self._cache.clear()
 
 
-def bench_feature_extraction(
-    n_frames: int = 30, *, conv_backend: ConvBackend = "auto", warmup: int = 3,
-    frame_size: tuple[int, int] = (640, 480), seed: int = 0, verbose: bool = True,
-) -> dict:
-    """Time the first-frame feature extraction (resize + preprocess + VGG16 + pooling) on one
-    thread, frames of `frame_size` (width, height). Returns wall-clock ms per frame (p50_ms, p99_ms,
-    mean_ms, min_ms) and the thread's CPU ms (cpu_p50_ms, cpu_p99_ms): on a shared machine the wall
-    time includes waiting for the core, the CPU time is what the extraction itself costs."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RandomFeaturesWarning)
-        detector = TaskDetector(conv_backend=conv_backend, seed=seed, num_threads=1)
-    rng = np.random.default_rng(seed)
-    frames = [rng.integers(0, 256, (frame_size[1], frame_size[0], 3), dtype=np.uint8) for _ in range(4)]
-    for i in range(warmup):
-        detector.features(frames[i % 4])
-    wall_ms, cpu_ms = [], []
-    for i in range(n_frames):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        detector.features(frames[i % 4])
-        wall_ms.append((time.perf_counter() - t0) * 1e3)
-        cpu_ms.append((time.thread_time() - c0) * 1e3)
-    t, c = np.asarray(wall_ms), np.asarray(cpu_ms)
-    result = {
-        "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-        "mean_ms": float(t.mean()), "min_ms": float(t.min()),
-        "cpu_p50_ms": float(np.percentile(c, 50)), "cpu_p99_ms": float(np.percentile(c, 99)),
-        "n_frames": int(n_frames),
-        "threads": torch.get_num_threads(), "conv_backend": detector.base.conv_backend,
-        "input_px": TASK_IMAGE_SIZE_PX, "frame_size": tuple(frame_size),
-    }
-    if verbose:
-        print(
-            f"task detector first-frame features ({frame_size[0]}x{frame_size[1]} -> "
-            f"{TASK_IMAGE_SIZE_PX}x{TASK_IMAGE_SIZE_PX}, {result['conv_backend']}, "
-            f"{result['threads']} thread): p50 {result['p50_ms']:.1f} ms, p99 {result['p99_ms']:.1f} ms "
-            f"(CPU p50 {result['cpu_p50_ms']:.1f} ms)"
-        )
-    return result
-
-
 def detector_seed_for_policy(meta: dict, where: str) -> int:
     """The `seed` to rebuild, with `TaskDetector(seed=...)`, the detector a camera policy was trained
     on, from the policy's metadata (a study's `task_detector` identity or a `tahsc sim train`
@@ -267,6 +226,3 @@ def detector_seed_for_policy(meta: dict, where: str) -> int:
         return int(seed or 0)
     raise ValueError(f"{where}: unknown VGG16 weights source {source!r} in its metadata")
 
-
-if __name__ == "__main__":
-    bench_feature_extraction()

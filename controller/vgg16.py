@@ -12,8 +12,8 @@ scaling), as the paper's Keras VGG16 did. Weights come from a local file, never 
 - a file written by `save_vgg16_weights` (the state dict plus its input convention), e.g. one
   converted from Keras' `vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5` by `convert_keras_h5`.
 
-Command line: `python -m controller.vgg16 convert-keras IN.h5 OUT.pt` and
-`python -m controller.vgg16 check FILE.pt`.
+Command line: `python -m tahsc.controller.vgg16 convert-keras IN.h5 OUT.pt` and
+`python -m tahsc.controller.vgg16 check FILE.pt`.
 """
 
 from __future__ import annotations
@@ -591,7 +591,7 @@ def convert_keras_h5(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     except ImportError as e:
         raise ImportError(
             "converting Keras .h5 weights needs h5py (pip install h5py), or convert on another "
-            "machine with `python -m controller.vgg16 convert-keras IN.h5 OUT.pt`"
+            "machine with `python -m tahsc.controller.vgg16 convert-keras IN.h5 OUT.pt`"
         ) from e
     import numpy as np
 
@@ -627,7 +627,7 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m controller.vgg16", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m tahsc.controller.vgg16", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     conv = sub.add_parser("convert-keras", help="Keras notop .h5 -> a torch weights file (caffe input)")
     conv.add_argument("h5")

@@ -11,7 +11,6 @@ from tahsc.controller.task_detector import (
     WEIGHTS_ENV_VAR,
     RandomFeaturesWarning,
     TaskDetector,
-    bench_feature_extraction,
     preprocess,
 )
 from tahsc.controller.task_head import TaskHead
@@ -131,12 +130,6 @@ def test_conv_backends_agree(frames):
     fast = make_detector(conv_backend="nnpack").features(frames[0])
     plain = make_detector(conv_backend="mkldnn").features(frames[0])
     np.testing.assert_allclose(fast, plain, rtol=1e-4, atol=1e-4 * float(np.abs(plain).max()))
-
-
-def test_bench_reports_ms_per_frame():
-    out = bench_feature_extraction(n_frames=2, warmup=1, frame_size=(320, 240), verbose=False)
-    assert out["threads"] == 1 and out["p50_ms"] > 0 and out["p99_ms"] >= out["p50_ms"]
-    assert out["cpu_p50_ms"] > 0
 
 
 def test_task_head_gives_a_bounded_code_and_trains():
