@@ -47,14 +47,13 @@ from scipy import optimize, stats
 
 from tahsc.controller.episode import EpisodeConfig, run_episode
 from tahsc.controller.noise import ARProcess
+from tahsc.files import atomic_write, code_version
 from tahsc.protocol.plan import ROLE_SUBJECT, plan_slots, subject_index, subject_plan
 from tahsc.protocol.schema import Protocol, load_protocol, parse_protocol, shipped_protocol
 from tahsc.rig.demos import DemoSet, DemoStyle, TaskGeometry, speed_profile
 from tahsc.rig.sim import SimConfig
 from tahsc.rig.simulated_subject import Population, SimulatedSubject, SubjectTraits
-from tahsc.subjects import NotFoundError, Store
-from tahsc.subjects.base import code_version
-from tahsc.subjects.files import atomic_write
+from tahsc.subjects import NotFoundError, Store, open_store
 from tahsc.subjects.tables import episodes_table, samples_table
 
 FIT_FORMAT = "tahsc-subject-fit/1"
@@ -729,9 +728,11 @@ def read_recordings(store: Store, study: str, code: str) -> tuple[Recordings, li
 
 
 def fit_subject(data_dir: str | Path, study: str, code: str, *, seed: int = 0,
-                replicates: int = TWIN_REPLICATES, now: datetime | None = None) -> SubjectFit:
-    """Fit subject `code` of `study` in the store at `data_dir` (read only; nothing is written)."""
-    with Store.open(data_dir, read_only=True) as store:  # a missing store: refused, nothing created
+                replicates: int = TWIN_REPLICATES, now: datetime | None = None,
+                db_url: str | None = None) -> SubjectFit:
+    """Fit subject `code` of `study` in the store at `data_dir` (its rows in the database
+    `db_url`, default the SQLite file there; read only, nothing is written)."""
+    with open_store(data_dir, db_url, read_only=True) as store:  # missing: refused, nothing created
         rec, paths = read_recordings(store, study, code)
     fitted, _ = fit_traits(rec, index=subject_index(code))
     check = twin_check(fitted.traits, rec, replicates=replicates, seed=seed)

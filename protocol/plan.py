@@ -20,6 +20,15 @@ ROLE_POLICY_ZERO = "policy-zero"
 """Subject 0: familiarization and the training stage; their policy becomes policy-zero."""
 ROLE_SUBJECT = "subject"
 """Every other subject: all four stages."""
+TEST_STAGES = ("pre", "post")
+"""The stages whose blocks test (and whose blocks a NASA-TLX follows)."""
+
+
+def role_of(protocol: Protocol, code: str) -> str:
+    """The subject's role in a study of `protocol`: ROLE_POLICY_ZERO for Subject 0 (the
+    protocol's `[policy_zero] subject`), ROLE_SUBJECT for everyone else. The one place the role
+    is decided (the engine, the study set-up, the app and the command line ask here)."""
+    return ROLE_POLICY_ZERO if code == protocol.policy_zero.subject else ROLE_SUBJECT
 
 
 @dataclass(frozen=True)
@@ -160,6 +169,56 @@ def subject_plan(protocol: Protocol, role: str, index: int, seed: int) -> list[d
     return plan
 
 
+def plan_for(protocol: Protocol, code: str, seed: int) -> list[dict[str, Any]]:
+    """The plan a new session of subject `code` follows in a study of `protocol` with study seed
+    `seed`: `subject_plan` with the subject's role and index (what the engine opens a session
+    with; a running session follows the plan stored in its state instead)."""
+    return subject_plan(protocol, role_of(protocol, code), subject_index(code), seed)
+
+
+@dataclass(frozen=True)
+class BlockProgress:
+    """One block of a subject's plan and how far the subject is through it."""
+
+    stage_index: int
+    stage: str
+    block: int
+    """Block index within the stage, in run order (0-based)."""
+    condition: str
+    epochs: int
+    train: bool
+    slots: int
+    """Episode slots in the block."""
+    done: int
+    """Of them, done."""
+    first_slot: int | None
+    """The index of the block's first slot (None: a block without slots)."""
+
+    @property
+    def complete(self) -> bool:
+        return self.slots > 0 and self.done == self.slots
+
+    def state(self, cursor: int) -> str:
+        """"done", "current" (begun, or next when the cursor is at its first slot) or "to do"."""
+        if self.done == self.slots:
+            return "done"
+        return "current" if (self.done or self.first_slot == cursor) else "to do"
+
+
+def block_progress(plan: list[dict[str, Any]], cursor: int) -> list[BlockProgress]:
+    """Every block of `plan`, in run order, with the slots done when the next slot to fill is
+    `cursor` (the session's position)."""
+    slots = plan_slots(plan)
+    out = []
+    for si, stage in enumerate(plan):
+        for bi, b in enumerate(stage["blocks"]):
+            idx = [s.index for s in slots if s.stage_index == si and s.block == bi]
+            out.append(BlockProgress(si, stage["stage"], bi, b["condition"], int(b["epochs"]),
+                                     bool(b["train"]), len(idx), sum(1 for i in idx if i < cursor),
+                                     idx[0] if idx else None))
+    return out
+
+
 def block_candidate(block: dict[str, Any]) -> int | None:
     """The policy-zero candidate a block of Subject 0's plan trains (None: not a candidate run,
     i.e. `[policy_zero] seeds = 1` or another subject's block)."""
@@ -199,7 +258,7 @@ def practice_episodes(plan: list[dict[str, Any]], slot_index: int) -> int:
 def condition_order(plan: list[dict[str, Any]]) -> list[str]:
     """The conditions of the test stages' blocks in the order the subject meets them (what the
     session records as its counterbalanced `condition_order`)."""
-    return [b["condition"] for s in plan if s["stage"] in ("pre", "post") for b in s["blocks"]]
+    return [b["condition"] for s in plan if s["stage"] in TEST_STAGES for b in s["blocks"]]
 
 
 def plan_slots(plan: list[dict[str, Any]]) -> list[Slot]:

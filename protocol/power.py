@@ -40,12 +40,12 @@ from tahsc.analysis.power import (analytic_power, analytic_sensitivity, check_re
                             power_figure, power_table, resample_tests, save_figure, smallest_n,
                             subject_values)
 from tahsc.analysis.primary import PRIMARY_MEASURE, primary_test, resolve_primary
+from tahsc.files import atomic_write
 from tahsc.protocol.schema import Protocol, load_protocol, parse_protocol
 from tahsc.protocol.study import (create_simulated_study, load_population_from, plan_file,
                             run_simulated_study, simulated_studies, study_progress)
 from tahsc.rig.simulated_subject import DEFAULT_SPREAD
-from tahsc.subjects import Store
-from tahsc.subjects.files import atomic_write
+from tahsc.subjects import open_store
 from tahsc.subjects.tables import episodes_table
 
 POOL_FORMAT = "tahsc-power-pool/1"
@@ -205,7 +205,7 @@ def pool_slots(directory: str | Path, shards: list[Shard]) -> tuple[int, int]:
     done = total = 0
     for shard in shards:
         plan = simulated_studies(Path(directory) / shard.name)[0]
-        with Store.open(Path(directory) / shard.name) as store:
+        with open_store(Path(directory) / shard.name) as store:  # a shard's own SQLite file
             d, t = study_progress(store, POOL_STUDY, list(plan["subjects"]))
         done, total = done + d, total + t
     return done, total
@@ -292,7 +292,7 @@ def pool_episodes(directory: str | Path, shards: list[Shard]) -> pd.DataFrame:
     shard's name (``shard-01/S03``) so each person has one code across shards."""
     tables = []
     for shard in shards:
-        with Store.open(Path(directory) / shard.name) as store:
+        with open_store(Path(directory) / shard.name) as store:  # a shard's own SQLite file
             table = episodes_table(store, POOL_STUDY)
         table["subject"] = shard.name + "/" + table["subject"].astype(str)
         tables.append(table)

@@ -16,30 +16,34 @@ import importlib
 import json
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from tahsc.protocol.engine import EpisodeRecord, SubjectEngine
 from tahsc.protocol.participant import RigConfig, RigParticipant, SimulatedParticipant
+from tahsc.files import atomic_write
 from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
     counterbalance_rows,
+    plan_for,
     plan_slots,
     policy_zero_candidate,
+    role_of,
     subject_index,
     subject_plan,
 )
 from tahsc.protocol.schema import Protocol, ProtocolError, load_protocol, parse_protocol
 from tahsc.protocol.seeds import derive_seed
 from tahsc.rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
-from tahsc.subjects import NotFoundError, Store
-from tahsc.subjects.files import atomic_write
+from tahsc.subjects import NotFoundError, Store, open_store
+from tahsc.vocabulary import RigKind
 
 PLAN_FORMAT = "tahsc-simulated-study/1"
-STUDY_RIGS = ("sim", "emulated")
+STUDY_RIGS = (RigKind.SIMULATOR, RigKind.EMULATED)
 """Where a simulated study's subjects run: the simulator, or the emulated real-time rig."""
 Progress = Callable[[str, EpisodeRecord | None, int, int], None]
 """progress(subject, record, slots done in the study, slots in the study)."""
@@ -180,23 +184,28 @@ def create_simulated_study(
     *,
     seed: int | None = None,
     study: str | None = None,
-    rig: str = "sim",
+    rig: str = RigKind.SIMULATOR,
     spread: float | None = None,
     population_from: str | Path | None = None,
+    store: Store | None = None,
 ) -> dict[str, Any]:
     """Register a simulated study in `data_dir`: the protocol (validated first: a bad file writes
     nothing), its seed, Subject 0 and `n_subjects` more, and the rig they run on (`sim`, or
     `emulated`: the emulated real-time rig). `spread` (None: the protocol's `[simulation]
     spread`) is written into the protocol the study stores; `population_from`: a directory of
     fitted subjects (`tahsc subject fit`) the population is drawn around, recorded in the plan.
+    `store`: the store of `data_dir` the caller has open (`subjects.open_store`, e.g. with the
+    rows on PostgreSQL); otherwise the SQLite store in `data_dir` is opened.
     Returns the plan (also saved as `simulated-study-<name>.json` next to the database): the
     subject codes, the spread, and per subject their counterbalancing rows and policy-zero
     candidate."""
     if isinstance(n_subjects, bool) or not isinstance(n_subjects, int) or n_subjects < 0:
         raise ValueError(f"the number of subjects must be an integer >= 0, got {n_subjects!r}")
-    if rig not in STUDY_RIGS:
+    kind = RigKind.parse(rig) if isinstance(rig, str) else rig
+    if kind not in STUDY_RIGS:
         raise ValueError(f"a simulated study runs on one of {', '.join(STUDY_RIGS)}, not {rig!r}")
-    if rig != "sim":
+    rig = kind
+    if rig != RigKind.SIMULATOR:
         problems = RigConfig(kind=rig).problems()
         if problems:
             raise RuntimeError(f"the {rig} rig cannot run here: {'; '.join(problems)}")
@@ -215,19 +224,19 @@ def create_simulated_study(
                          f"with `tahsc study resume --data {data_dir}` or pick another --data")
     around = () if population_from is None else load_population_from(population_from)
     codes = subject_codes(protocol, n_subjects)
-    with Store.open(data_dir) as store:
+    with _store_of(data_dir, store) as store:
         store.add_study(name, text, seed, exist_ok=True)
         plan = {"format": PLAN_FORMAT, "study": name, "seed": seed, "subjects": codes,
                 "protocol_file": str(text_path), "created_at": datetime.now(UTC).isoformat()}
-        if rig != "sim":  # a plan without "rig" runs on the simulator
-            plan["rig"] = rig
+        if rig != RigKind.SIMULATOR:  # a plan without "rig" runs on the simulator
+            plan["rig"] = rig.value
         plan["spread"] = protocol_spread(protocol)
         if around:
             plan["population_from"] = str(population_from)
             plan["around"] = [t.to_dict() for t in around]
         plan["policy_zero_seeds"] = protocol.policy_zero.seeds
         plan["assignments"] = subject_assignments(protocol, seed, codes)
-        _atomic_write_json(plan_file(data_dir, name), plan)
+        atomic_write(plan_file(data_dir, name), json.dumps(plan, indent=2).encode())
         _add_missing_subjects(store, name, codes)
     return plan
 
@@ -240,7 +249,7 @@ def subject_assignments(protocol: Protocol, seed: int, codes: list[str]) -> dict
     out: dict[str, dict[str, Any]] = {}
     for code in codes:
         index = subject_index(code)
-        if code == protocol.policy_zero.subject:
+        if role_of(protocol, code) == ROLE_POLICY_ZERO:
             out[code] = {"role": ROLE_POLICY_ZERO, "trains_candidates": protocol.policy_zero.seeds}
             continue
         plan = subject_plan(protocol, ROLE_SUBJECT, index, seed)
@@ -269,8 +278,7 @@ def study_progress(store: Store, study: str, codes: list[str]) -> tuple[int, int
     seed = int(store.get_study(study)["seed"])
     done = total = 0
     for code in codes:
-        role = ROLE_POLICY_ZERO if code == protocol.policy_zero.subject else ROLE_SUBJECT
-        n = len(plan_slots(subject_plan(protocol, role, subject_index(code), seed)))
+        n = len(plan_slots(plan_for(protocol, code, seed)))
         total += n
         try:
             sessions = [s for s in store.list_sessions(code, study=study) if s["status"] != "aborted"]
@@ -304,9 +312,7 @@ def run_simulated_study(
                                 f"in {data_dir}; create one with `tahsc study run --simulated`")
     for plan in plans:
         _check_same_population(plan, spread, population_from)
-    if store is not None:
-        return [_run_one(store, plan, progress, should_stop) for plan in plans]
-    with Store.open(data_dir) as opened:
+    with _store_of(data_dir, store) as opened:
         return [_run_one(opened, plan, progress, should_stop) for plan in plans]
 
 
@@ -337,12 +343,15 @@ def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
         progress("", None, done, total)
     t0 = time.perf_counter()
     statuses = {}
-    rig = plan.get("rig", "sim")
+    try:
+        rig = RigKind.parse(plan.get("rig", RigKind.SIMULATOR))
+    except ValueError:
+        rig = None
     if rig not in STUDY_RIGS:
-        raise ValueError(f"simulated study {name!r}: unknown rig {rig!r} in its plan file")
+        raise ValueError(f"simulated study {name!r}: unknown rig {plan.get('rig')!r} in its plan file")
     around = plan_around(plan)
     for code in codes:
-        if rig == "sim":
+        if rig == RigKind.SIMULATOR:
             participant: Any = make_participant(protocol, int(row["seed"]), code, around=around)
         else:
             participant = make_rig_participant(protocol, int(row["seed"]), code,
@@ -365,9 +374,20 @@ def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
         statuses[code] = engine.status
         if engine.status != "finished":
             break
-    return {"study": name, "subjects": codes, "statuses": statuses, "rig": rig,
+    return {"study": name, "subjects": codes, "statuses": statuses, "rig": rig.value,
             "complete": all(statuses.get(c) == "finished" for c in codes),
             "policy_zero": store.policy_zero(name), "wall_s": time.perf_counter() - t0}
+
+
+@contextmanager
+def _store_of(data_dir: str | Path, store: Store | None) -> Iterator[Store]:
+    """`store` when the caller has the store of `data_dir` open, else that store opened (the
+    SQLite file, or the database $TAHSC_DB_URL names: `subjects.open_store`) and closed after."""
+    if store is not None:
+        yield store
+        return
+    with open_store(data_dir) as opened:
+        yield opened
 
 
 def _add_missing_subjects(store: Store, study: str, codes: list[str]) -> None:
@@ -375,10 +395,6 @@ def _add_missing_subjects(store: Store, study: str, codes: list[str]) -> None:
     for code in codes:
         if code not in have:
             store.add_subject(study, code)
-
-
-def _atomic_write_json(path: Path, obj: dict[str, Any]) -> None:
-    atomic_write(path, json.dumps(obj, indent=2).encode())
 
 
 __all__ = ["ProtocolError", "STUDY_RIGS", "create_simulated_study", "load_population_from",

@@ -1,13 +1,17 @@
-"""What the app's pages show, read from the store (never from engine objects), and the report and
-export files the Analysis page offers. Plain functions of a `subjects.Store`; no Streamlit, no
-state. The reports and exports call the same functions as the command line (`study.study_cmds`,
-`analysis.report.build_report`)."""
+"""What the app's pages show, as tables read from the store (never from engine objects), and the
+report and export files the Analysis page offers. Plain functions of an open `subjects.Store`;
+no Streamlit, no state. Every operation and every position in a plan is `study.services`, the
+same the command line calls; this module only lays them out for a page."""
 
 from __future__ import annotations
 
+import importlib.util
 import io
+import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import zipfile
 from datetime import UTC, datetime
@@ -16,10 +20,13 @@ from typing import Any
 
 import pandas as pd
 
-from tahsc.protocol.plan import (ROLE_POLICY_ZERO, ROLE_SUBJECT, Slot, plan_slots, subject_index,
-                           subject_plan)
-from tahsc.protocol.schema import Protocol, parse_protocol
+from tahsc.analysis.metrics import epoch_metrics
+from tahsc.protocol.plan import ROLE_POLICY_ZERO, Slot, block_progress
+from tahsc.protocol.schema import Protocol
+from tahsc.study.services import (Position, export_tables, subject_position, tlx_due,
+                                  write_study_report)
 from tahsc.subjects import Store
+from tahsc.subjects.tables import episodes_table, questionnaires_table
 
 AGE_BANDS = ("18-24", "25-29", "30-34", "35-39", "40-44", "45-49", "50-54", "55-59", "60-64", "65+")
 TLX_SCALES = {
@@ -32,19 +39,9 @@ TLX_SCALES = {
     "frustration": "Frustration: how insecure, discouraged, irritated, stressed and annoyed "
                    "were you?",
 }
-TEST_STAGES = ("pre", "post")
 
 
 # ---- studies and protocols ---------------------------------------------------------------------
-def study_protocol(store: Store, study: str) -> tuple[Protocol, int]:
-    row = store.get_study(study)
-    return parse_protocol(row["protocol_toml"], f"study {study!r} protocol"), int(row["seed"])
-
-
-def role_of(protocol: Protocol, code: str) -> str:
-    return ROLE_POLICY_ZERO if code == protocol.policy_zero.subject else ROLE_SUBJECT
-
-
 def protocol_blocks(protocol: Protocol) -> pd.DataFrame:
     """The protocol's stages and blocks as a table (for Settings)."""
     rows = [{"stage": "familiarization", "block": 1, "condition": "none",
@@ -60,42 +57,7 @@ def protocol_blocks(protocol: Protocol) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-# ---- where a subject is ------------------------------------------------------------------------
-def current_session(store: Store, study: str, code: str) -> dict[str, Any] | None:
-    """The subject's session that counts: running or paused, else the last finished one (an
-    aborted session is history; a new one starts the plan over)."""
-    sessions = store.list_sessions(code, study=study)
-    live = [s for s in sessions if s["status"] in ("running", "paused")]
-    if live:
-        return live[-1]
-    done = [s for s in sessions if s["status"] == "finished"]
-    return done[-1] if done else None
-
-
-def subject_position(store: Store, study: str, code: str) -> dict[str, Any]:
-    """Where the subject is in their plan, from the store alone: status, slots done / total,
-    the next slot, and the plan (computed as the engine does when no session exists yet)."""
-    protocol, seed = study_protocol(store, study)
-    session = current_session(store, study, code)
-    if session is not None and session["engine_state"].get("plan"):
-        state = session["engine_state"]
-        plan = state["plan"]
-        cursor = int(state.get("cursor", 0))
-        status = session["status"]
-        x = state.get("x_mm_s")
-    else:
-        plan = subject_plan(protocol, role_of(protocol, code), subject_index(code), seed)
-        cursor, status, x = 0, "not started", None
-    slots = plan_slots(plan)
-    nxt = slots[cursor] if cursor < len(slots) else None
-    return {"subject": code, "role": role_of(protocol, code), "status": status,
-            "session": None if session is None else session["number"],
-            "session_id": None if session is None else session["id"],
-            "rig": None if session is None else session["rig"],
-            "done": min(cursor, len(slots)), "total": len(slots), "next": nxt,
-            "plan": plan, "slots": slots, "x_mm_s": x}
-
-
+# ---- where a subject is (study.services.subject_position) -------------------------------------
 def describe_slot(slot: Slot | dict[str, Any] | None, plan: list[dict[str, Any]]) -> str:
     """"pre · block 2 of 2 (policy-zero) · epoch 1 of 3 · train · episode 1 of 2 (to the goal)"."""
     if slot is None:
@@ -109,52 +71,18 @@ def describe_slot(slot: Slot | dict[str, Any] | None, plan: list[dict[str, Any]]
             f"({way})")
 
 
-def plan_table(position: dict[str, Any]) -> pd.DataFrame:
+def plan_table(position: Position) -> pd.DataFrame:
     """One row per block of the subject's plan: slots done / total and done / current / to do."""
-    rows = []
-    done = position["done"]
-    for si, stage in enumerate(position["plan"]):
-        for bi, b in enumerate(stage["blocks"]):
-            idx = [s.index for s in position["slots"] if s.stage_index == si and s.block == bi]
-            n_done = sum(1 for i in idx if i < done)
-            state = ("done" if n_done == len(idx) else "current" if (n_done or idx[0] == done)
-                     else "to do")
-            rows.append({"stage": stage["stage"], "block": bi + 1, "condition": b["condition"],
-                         "epochs": b["epochs"], "train": bool(b["train"]),
-                         "episodes": f"{n_done} / {len(idx)}", "state": state})
+    rows = [{"stage": b.stage, "block": b.block + 1, "condition": b.condition, "epochs": b.epochs,
+             "train": b.train, "episodes": f"{b.done} / {b.slots}", "state": b.state(position.done)}
+            for b in block_progress(position.plan, position.done)]
     return pd.DataFrame(rows, columns=["stage", "block", "condition", "epochs", "train",
                                        "episodes", "state"])
 
 
-def done_test_blocks(position: dict[str, Any]) -> list[tuple[str, str]]:
-    """(stage, condition) of the pre/post blocks the subject has completed."""
-    out = []
-    for si, stage in enumerate(position["plan"]):
-        if stage["stage"] not in TEST_STAGES:
-            continue
-        for bi, b in enumerate(stage["blocks"]):
-            idx = [s.index for s in position["slots"] if s.stage_index == si and s.block == bi]
-            if idx and max(idx) < position["done"]:
-                out.append((stage["stage"], b["condition"]))
-    return list(dict.fromkeys(out))
-
-
 def questionnaires(store: Store, study: str, code: str | None = None) -> pd.DataFrame:
-    from tahsc.subjects.tables import questionnaires_table
-
     q = questionnaires_table(store, study)
     return q if code is None else q[q["subject"] == code].reset_index(drop=True)
-
-
-def tlx_due(store: Store, study: str, code: str) -> list[tuple[str, str]]:
-    """The NASA-TLX forms the subject still owes: one per completed test block's (stage,
-    condition) without a questionnaire yet, filled in or declined."""
-    position = subject_position(store, study, code)
-    q = questionnaires(store, study, code)
-    have = set(zip(q["stage"], q["condition"])) | {
-        (d["stage"], d["condition"]) for d in store.list_declined_questionnaires(study)
-        if d["subject"] == code}
-    return [cell for cell in done_test_blocks(position) if cell not in have]
 
 
 def subjects_overview(store: Store, study: str) -> pd.DataFrame:
@@ -163,21 +91,25 @@ def subjects_overview(store: Store, study: str) -> pd.DataFrame:
     for s in store.list_subjects(study):
         pos = subject_position(store, study, s["code"])
         sessions = store.list_sessions(s["code"], study=study)
-        nxt = pos["next"]
+        nxt = pos.next
         rows.append({
             "subject": s["code"],
-            "role": "trains policy-zero" if pos["role"] == ROLE_POLICY_ZERO else "subject",
+            "role": role_label(pos),
             "consent_at": "" if s["consent_at"] is None else
             s["consent_at"].astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "age_band": s["age_band"] or "", "handedness": s["handedness"] or "",
-            "sex": s["sex"] or "", "sessions": len(sessions), "status": pos["status"],
-            "progress": pos["done"] / pos["total"] if pos["total"] else 0.0,
-            "episodes": f"{pos['done']} / {pos['total']}",
+            "sex": s["sex"] or "", "sessions": len(sessions), "status": pos.status,
+            "progress": pos.done / pos.total if pos.total else 0.0,
+            "episodes": f"{pos.done} / {pos.total}",
             "next": "" if nxt is None else f"{nxt.stage} · {nxt.condition} · epoch {nxt.epoch}",
         })
     return pd.DataFrame(rows, columns=["subject", "role", "consent_at", "age_band", "handedness",
                                        "sex", "sessions", "status", "progress", "episodes",
                                        "next"])
+
+
+def role_label(position: Position) -> str:
+    return "trains policy-zero" if position.role == ROLE_POLICY_ZERO else "subject"
 
 
 def held_policy(store: Store, study: str, code: str) -> str:
@@ -199,8 +131,6 @@ def study_status(store: Store, study: str) -> pd.DataFrame:
     slots done / total, the next slot), their last episode (when, stage, condition, outcome),
     the policy they hold and the NASA-TLX forms they owe (`tahsc study status`, and the
     Subjects page's overview computes the same positions)."""
-    from tahsc.subjects.tables import episodes_table
-
     episodes = episodes_table(store, study)
     consent_at = {s["code"]: s["consent_at"] for s in store.list_subjects(study)}
     rows = []
@@ -217,12 +147,12 @@ def study_status(store: Store, study: str) -> pd.DataFrame:
         due = tlx_due(store, study, code)
         rows.append({
             "subject": code,
-            "role": "trains policy-zero" if pos["role"] == ROLE_POLICY_ZERO else "subject",
+            "role": role_label(pos),
             "consent": "not recorded" if when is None else
             when.astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "status": pos["status"], "session": pos["session"] or "", "rig": pos["rig"] or "",
-            "episodes": f"{pos['done']} / {pos['total']}",
-            "next": describe_slot(pos["next"], pos["plan"]),
+            "status": pos.status, "session": pos.session or "", "rig": pos.rig or "",
+            "episodes": f"{pos.done} / {pos.total}",
+            "next": describe_slot(pos.next, pos.plan),
             "last_episode": last, "policy": held_policy(store, study, code),
             "tlx_due": ", ".join(f"{st} {c}" for st, c in due),
         })
@@ -237,8 +167,6 @@ def policy_label(p: dict[str, Any]) -> str:
 
 def policy_test_results(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per policy and subject: the test epochs run with it (pre/post blocks) and their means."""
-    from tahsc.analysis.metrics import epoch_metrics
-
     cols = ["policy_id", "subject", "test_epochs", "time_per_epoch_s", "reward", "success_rate",
             "mean_speed_mm_s", "mean_force_n"]
     if episodes is None or episodes.empty:
@@ -258,8 +186,6 @@ def policy_test_results(episodes: pd.DataFrame) -> pd.DataFrame:
 def policies_overview(store: Store, study: str, episodes: pd.DataFrame | None = None) -> pd.DataFrame:
     """One row per policy: subject, version, policy-zero, lineage, checksum, training episodes,
     and the mean test results over every subject tested with it."""
-    from tahsc.subjects.tables import episodes_table
-
     policies = store.list_policies(study=study)
     episodes = episodes_table(store, study) if episodes is None else episodes
     results = policy_test_results(episodes)
@@ -309,8 +235,6 @@ def compare_policies(store: Store, study: str, a: str, b: str) -> tuple[pd.DataF
     """Two policies side by side: (their test results per subject tested with either, one row
     per subject and measure; their metadata that differs: training episodes, lineage,
     hyperparameters)."""
-    from tahsc.subjects.tables import episodes_table
-
     results = policy_test_results(episodes_table(store, study))
     pa, pb = store.get_policy(a), store.get_policy(b)
     la, lb = policy_label(pa), policy_label(pb)
@@ -336,66 +260,21 @@ def compare_policies(store: Store, study: str, a: str, b: str) -> tuple[pd.DataF
     return tests, pd.DataFrame(diffs, columns=["field", la, lb])
 
 
-def export_policy_bytes(store: Store, policy_id: str) -> tuple[str, bytes]:
-    """(file name, bytes) of the store's export file for one policy (`Store.export_policy`)."""
-    p = store.get_policy(policy_id)
-    name = f"policy-{p['study']}-{p['subject']}-v{p['version']}-{policy_id[:8]}.zip"
-    with tempfile.TemporaryDirectory() as tmp:
-        path = store.export_policy(policy_id, Path(tmp) / name)
-        return name, path.read_bytes()
-
-
-def import_policy_bytes(store: Store, data: bytes, filename: str, subject: str, study: str) -> str:
-    """Import an uploaded export file (`Store.import_policy`, which verifies before it writes)."""
-    safe = Path(filename).name or "policy.zip"
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / safe
-        path.write_bytes(data)
-        return store.import_policy(path, subject, study=study)
-
-
 # ---- reports and exports -----------------------------------------------------------------------
 def report_dir(data_dir: str | os.PathLike[str], study: str, subject: str | None) -> Path:
     return Path(data_dir) / "reports" / study / (subject or "all-subjects")
 
 
-def build_study_report(data_dir: str | os.PathLike[str], study: str,
-                       subject: str | None = None, *, store: Store | None = None) -> dict[str, Path]:
-    """The study's report (or one subject's) into `report_dir(...)`, replaced whole when done.
-    The study's is `tahsc report`'s (`study.report_cmds.write_study_report`); one subject's is
-    the same call of `analysis.report.build_report` on that subject's rows."""
-    from tahsc.analysis.report import build_report
-    from tahsc.study.report_cmds import write_study_report
-    from tahsc.subjects.tables import episodes_table, questionnaires_table, samples_table
-
-    out = report_dir(data_dir, study, subject)
+def build_study_report(store: Store, study: str, subject: str | None = None) -> dict[str, Path]:
+    """The study's report (or one subject's: `study.services.write_study_report`, as `tahsc
+    report`) into `report_dir(...)` of the store's data directory, replaced whole when done."""
+    out = report_dir(store.data_dir, study, subject)
     tmp = out.with_name(out.name + ".building")
     shutil.rmtree(tmp, ignore_errors=True)
-    from tahsc.study.store_cmds import open_for_reading
-
-    with open_for_reading(data_dir, store) as store:  # a report only reads
-        episodes = episodes_table(store, study)
-        if subject is not None:
-            episodes = episodes[episodes["subject"] == subject].reset_index(drop=True)
-        if episodes.empty:
-            raise ValueError(f"no episodes{' of ' + subject if subject else ''} in study "
-                             f"{study!r} yet: run a block first")
-        if subject is not None:
-            tlx = questionnaires_table(store, study)
-            tlx = tlx[tlx["subject"] == subject].reset_index(drop=True)
-            samples = samples_table(store, episodes["episode_id"].tolist())
-            policies = pd.DataFrame(store.list_policies(study=study)).rename(
-                columns={"id": "policy_id"})
-            protocol_text = store.get_study(study)["protocol_toml"]
-    if subject is None:
-        write_study_report(str(data_dir), tmp, study, store=store)
-    else:
-        build_report(episodes, samples, tmp, protocol_text=protocol_text, policies=policies,
-                     questionnaires=tlx if len(tlx) else None,
-                     title=f"TAHSC study {study!r}, subject {subject}")
+    write_study_report(store, tmp, study, subject=subject, require_episodes=True)
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
-    return existing_report(data_dir, study, subject) or {}
+    return existing_report(store.data_dir, study, subject) or {}
 
 
 def existing_report(data_dir: str | os.PathLike[str], study: str,
@@ -412,18 +291,15 @@ def existing_report(data_dir: str | os.PathLike[str], study: str,
     return {k: v for k, v in paths.items() if v.exists()}
 
 
-def build_export_zip(data_dir: str | os.PathLike[str], study: str, fmt: str, *,
-                     store: Store | None = None) -> Path:
-    """The study's tables as `tahsc export --format csv|bids` writes them, zipped into
-    `<data_dir>/exports/<study>-<fmt>.zip`."""
-    from tahsc.study.study_cmds import export_tables
-
-    exports = Path(data_dir) / "exports"
+def build_export_zip(store: Store, study: str, fmt: str) -> Path:
+    """The study's tables as `tahsc export --format csv|bids` writes them (`study.services.
+    export_tables`), zipped into `<data_dir>/exports/<study>-<fmt>.zip`."""
+    exports = Path(store.data_dir) / "exports"
     exports.mkdir(parents=True, exist_ok=True)
     target = exports / f"{study}-{fmt}.zip"
     with tempfile.TemporaryDirectory(dir=exports) as tmp:
         root = Path(tmp) / f"{study}-{fmt}"
-        export_tables(str(data_dir), str(root), fmt, study, store=store)
+        export_tables(store, root, fmt, study)
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             for path in sorted(root.rglob("*")):
@@ -443,8 +319,6 @@ def file_age(path: Path) -> str:
 
 # ---- device checks ----------------------------------------------------------------------------
 def rig_check_available() -> bool:
-    import importlib.util
-
     return importlib.util.find_spec("tahsc.study.rig_cmds") is not None
 
 
@@ -453,10 +327,6 @@ def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = Non
     """`tahsc rig check --rig <kind> --json` in a child process (a device library that crashes
     takes the child down, not the app). Returns {"returncode", "report" (the JSON, or None),
     "output" (what it printed)}."""
-    import json
-    import subprocess
-    import sys
-
     if kind not in ("emulated", "real"):
         raise ValueError(f"rig must be emulated or real, got {kind!r}")
     cmd = [sys.executable, "-m", "tahsc.study.cli", "rig", "check", "--rig", kind, "--json",
@@ -476,10 +346,9 @@ def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = Non
 
 
 __all__ = [
-    "AGE_BANDS", "TLX_SCALES", "build_export_zip", "build_study_report", "compare_policies",
-    "current_session", "describe_slot", "done_test_blocks", "existing_report",
-    "export_policy_bytes", "import_policy_bytes", "plan_table", "policies_overview",
-    "policy_label", "policy_test_results", "protocol_blocks", "questionnaires", "report_dir",
-    "rig_check", "rig_check_available", "STATUS_COLUMNS", "held_policy", "study_protocol",
-    "study_status", "subject_position", "subjects_overview", "tlx_due",
+    "AGE_BANDS", "STATUS_COLUMNS", "TLX_SCALES", "build_export_zip", "build_study_report",
+    "compare_policies", "describe_slot", "existing_report", "file_age", "held_policy",
+    "plan_table", "policies_overview", "policy_label", "policy_test_results", "protocol_blocks",
+    "questionnaires", "report_dir", "rig_check", "rig_check_available", "role_label",
+    "study_status", "subjects_overview",
 ]

@@ -1,6 +1,6 @@
 """What several command modules share: the command groups (a module that adds `tahsc study power`
-or `tahsc subject fit` finds the `study` / `subject` group another module created) and the
-`--protocol` argument. The standard library only, so `--help` stays fast."""
+or `tahsc subject fit` finds the `study` / `subject` group another module created), the
+`--protocol` argument and the `--db` option. The standard library only, so `--help` stays fast."""
 
 from __future__ import annotations
 
@@ -17,6 +17,14 @@ def command_group(sub: argparse._SubParsersAction, name: str) -> argparse._SubPa
         if isinstance(action, argparse._SubParsersAction):
             return action
     raise KeyError(f"tahsc {name} has no sub-commands")
+
+
+def db_option(parser: argparse.ArgumentParser) -> None:
+    """`--db URL`: where a study's rows are (docs/store.md, "Where the rows live")."""
+    parser.add_argument(
+        "--db", default=None, metavar="URL",
+        help="the study database, e.g. postgresql://lab@db.local/tahsc (default: $TAHSC_DB_URL, "
+             "else the SQLite file study.sqlite in --data); the files stay in --data")
 
 
 def protocol_path(value: str) -> Path:

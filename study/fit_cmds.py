@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from tahsc.study.cli_groups import command_group
+from tahsc.study.cli_groups import command_group, db_option
 
 if TYPE_CHECKING:
     from tahsc.protocol.fit import SubjectFit
@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fit.add_argument("--seed", type=int, default=0, help="seed of the twin check's simulations (default 0)")
     fit.add_argument("--replicates", type=int, default=None,
                      help="twin check: times the twin runs the recorded unassisted schedule (default 10)")
+    db_option(fit)
     fit.set_defaults(func=_cmd_subject_fit)
 
 
@@ -60,12 +61,14 @@ def describe(fit: SubjectFit) -> str:
 
 
 def _cmd_subject_fit(args: argparse.Namespace) -> int:
-    from tahsc.protocol.fit import TWIN_REPLICATES, fit_subject, save_fit
+    from tahsc.protocol.fit import TWIN_REPLICATES, fit_subject, save_fit  # deferred: scipy, torch
+    from tahsc.subjects import database_url
 
     replicates = TWIN_REPLICATES if args.replicates is None else args.replicates
     if replicates < 1:
         raise ValueError(f"--replicates must be >= 1, got {replicates}")
-    fit = fit_subject(args.data, args.study, args.code, seed=args.seed, replicates=replicates)
+    fit = fit_subject(args.data, args.study, args.code, seed=args.seed, replicates=replicates,
+                      db_url=database_url(args.db))
     print(describe(fit))
     print(f"wrote {save_fit(fit, args.data)}")
     return 0

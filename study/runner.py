@@ -33,6 +33,11 @@ from typing import Any
 
 import numpy as np
 
+from tahsc.study.services import tlx_due
+from tahsc.subjects import database_url, open_store
+from tahsc.subjects.check import medium_read_only
+from tahsc.vocabulary import OUTCOMES, RigKind
+
 log = logging.getLogger("tahsc.app")
 
 LEASE_S = 10.0
@@ -40,7 +45,6 @@ LEASE_S = 10.0
 may take over without asking (the first was closed or refreshed)."""
 MAX_LIVE_ROWS = 5000
 HISTORY = 50
-OUTCOMES = ("successful", "unsuccessful", "failed")
 
 
 class RunnerError(RuntimeError):
@@ -129,14 +133,16 @@ def make_participant_for(rig: str, store: Any, study: str, subject: str) -> Any:
 
     row = store.get_study(study)
     protocol = parse_protocol(row["protocol_toml"], f"study {study!r} protocol")
-    if rig == "simulated":
+    kind = RigKind.parse(rig)
+    if kind == RigKind.SIMULATOR:
         return make_participant(protocol, int(row["seed"]), subject)
-    config = RigConfig(kind="emulated") if rig == "emulated" else RigConfig.real_from_env()
+    config = RigConfig(kind=kind) if kind == RigKind.EMULATED else RigConfig.real_from_env()
     return make_rig_participant(protocol, int(row["seed"]), subject, config)
 
 
-STORE_RIGS = {"sim": "simulated", "emulated": "emulated", "real": "real"}
-"""The rig name a session is stored with -> the rig option that drives it."""
+STORE_RIGS = {RigKind.SIMULATOR: "simulated", RigKind.EMULATED: "emulated", RigKind.REAL: "real"}
+"""The rig kind a session is stored with (`RigKind`: "sim", ...) -> the app's rig option that
+drives it (the app says "simulated"; `RigKind.parse` takes either)."""
 
 
 def _close_rig(engine: Any) -> None:
@@ -313,8 +319,6 @@ class SubjectRun:
         """Refuse a block while the previous test block's NASA-TLX is pending (the subject
         would rate it after doing another), and a block at the real rig for a subject whose
         consent is not recorded (Subject 0 included: on the real rig they are a person too)."""
-        from tahsc.study.app_data import tlx_due
-
         due = tlx_due(self.store, self.study, self.subject)
         if due:
             cells = ", ".join(f"{stage} · {condition}" for stage, condition in due)
@@ -402,8 +406,7 @@ class SubjectRun:
 
     # ---- the worker ---------------------------------------------------------------------------
     def _engine_for_run(self) -> Any:
-        from tahsc.protocol.engine import SubjectEngine
-        from tahsc.subjects.owner import owner_state
+        from tahsc.protocol.engine import SubjectEngine  # deferred: torch (warmed up meanwhile)
 
         engine = self._engine
         if engine is None or engine.status == "aborted":
@@ -415,20 +418,15 @@ class SubjectRun:
             self._engine = engine
         if engine.status in ("idle", "paused"):
             active = self.store.active_session(self.subject, study=self.study)
-            takeover = False
-            if active is not None:
-                if active["rig"] != engine.participant.rig_name:
-                    raise RunnerError(
-                        f"session {active['number']} of {self.subject} was started on the "
-                        f"{active['rig']!r} rig; continue it there, or abort it to start over here")
-                if active["status"] == "running":
-                    state = owner_state(active["owner_host"], active["owner_pid"],
-                                        active["owner_pid_start"], active["heartbeat_at"],
-                                        datetime.now(UTC), float("inf"))
-                    # This process owns it but no engine here drives it (the runner only keeps
-                    # one per subject): an engine of ours died; take its session over.
-                    takeover = state == "self" and engine.status == "idle"
-            engine.start(takeover=takeover)
+            if active is not None and active["rig"] != engine.participant.rig_name:
+                raise RunnerError(
+                    f"session {active['number']} of {self.subject} was started on the "
+                    f"{active['rig']!r} rig; continue it there, or abort it to start over here")
+            # The runner keeps one engine per subject, so a fresh engine here means no engine of
+            # this process drives the subject's session: if the store says this process runs
+            # it, an engine of ours died, and this one takes it over (the engine decides who
+            # owns it: `SubjectEngine.start`; another live owner is refused there).
+            engine.start(takeover=engine.status == "idle")
         return engine
 
     def _publish(self, engine: Any) -> None:
@@ -709,13 +707,12 @@ def _warm_up_torch() -> None:
 class Runner:
     """Every subject run and background job of one data directory, and the e-stop latch."""
 
-    def __init__(self, data_dir: str | os.PathLike[str]):
-        from tahsc.subjects import Store
-        from tahsc.subjects.check import medium_read_only
-
+    def __init__(self, data_dir: str | os.PathLike[str], db_url: str | None = None):
+        """db_url: the database of the study's rows (None: the SQLite file in `data_dir`)."""
         self.data_dir = Path(data_dir)
         # an archived study on a read-only medium opens read-only: its Analysis page works
-        self.store = Store.open(self.data_dir, read_only=medium_read_only(self.data_dir))
+        self.store = open_store(self.data_dir, db_url,
+                                read_only=db_url is None and medium_read_only(self.data_dir))
         self._lock = threading.Lock()
         self._runs: dict[tuple[str, str], SubjectRun] = {}
         self._jobs: dict[str, Job] = {}
@@ -799,11 +796,15 @@ class Runner:
 
 
 class AppContext:
-    """The app's process-wide state: the data directory, the current study, and one `Runner`
-    per data directory (so every tab of one server sees the same sessions)."""
+    """The app's process-wide state: the data directory, the database of its rows, the current
+    study, and one `Runner` per data directory (so every tab of one server sees the same
+    sessions)."""
 
-    def __init__(self, data_dir: str | os.PathLike[str]):
+    def __init__(self, data_dir: str | os.PathLike[str], db_url: str | None = None):
+        """db_url: the study database (None: $TAHSC_DB_URL, else the SQLite file in the data
+        directory; `subjects.database_url`)."""
         self.data_dir = Path(data_dir).expanduser().resolve()
+        self.db_url = database_url(db_url)
         self.study: str | None = None
         self._runners: dict[Path, Runner] = {}
         self._lock = threading.Lock()
@@ -819,7 +820,7 @@ class AppContext:
             raise FileNotFoundError(f"the data directory {self.data_dir} does not exist")
         with self._lock:
             if path not in self._runners:
-                self._runners[path] = Runner(path)
+                self._runners[path] = Runner(path, self.db_url)
             return self._runners[path]
 
     def all_runners(self) -> list[Runner]:

@@ -1,16 +1,18 @@
-"""`tahsc store backup / verify / restore` and `tahsc study status`: wiring only; the backups and
-checks are `subjects.backup` and `subjects.check`, the status table `study.app_data.study_status`.
-Registered by `study.study_cmds.register` (docs/store.md)."""
+"""`tahsc store backup / verify / restore` and `tahsc study status`: argument parsing and printing
+only; the backups and checks are `subjects.backup` and `subjects.check`, the status table
+`study.app_data.study_status` over `study.services`. Registered by `study.study_cmds.register`
+(docs/store.md). Backups, verify and restore work on the SQLite file of a data directory; a
+store on PostgreSQL is backed up with the server's own tools (docs/store.md, "PostgreSQL")."""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterator
-from contextlib import contextmanager
+import os
 from pathlib import Path
-from typing import Any
 
-from tahsc.study.cli_groups import command_group
+from tahsc.study.cli_groups import command_group, db_option
+
+DB_URL_ENV = "TAHSC_DB_URL"  # tahsc.subjects.DB_URL_ENV, named here so `--help` stays fast
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     backup.add_argument("--data", required=True, help="the study's data directory")
     backup.add_argument("--to", default=None,
                         help="the backup file to write (default: <data>/backups/study-<UTC time>-manual.sqlite)")
+    db_option(backup)
     backup.set_defaults(func=_cmd_backup)
     verify = ssub.add_parser("verify", help="check a store or a backup file thoroughly (reads only)")
     where = verify.add_mutually_exclusive_group(required=True)
@@ -46,11 +49,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "medium works).")
     status.add_argument("--data", required=True, help="the study's data directory")
     status.add_argument("--study", default=None, help="which study, when the data directory holds several")
+    db_option(status)
     status.set_defaults(func=_cmd_status)
 
 
+def _sqlite_only(args: argparse.Namespace, what: str) -> None:
+    """Refuse a backup command when the study's rows are on a database server."""
+    url = (getattr(args, "db", None) or os.environ.get(DB_URL_ENV) or "").strip()
+    if url and not url.startswith("sqlite"):
+        raise ValueError(f"`tahsc store {what}` copies the SQLite file of a data directory; this "
+                         f"study's rows are in the database --db / ${DB_URL_ENV} names. Back "
+                         "it up with the server's tools (pg_dump -Fc, or pg_basebackup with WAL "
+                         "archiving) and copy the data directory's files too: docs/store.md, "
+                         "\"PostgreSQL\"")
+
+
 def _cmd_backup(args: argparse.Namespace) -> int:
-    from tahsc.subjects.backup import backup_store
+    _sqlite_only(args, "backup")
+    from tahsc.subjects.backup import backup_store  # deferred: the store's stack is seconds (--help)
 
     info = backup_store(args.data, args.to)
     print(f"backup: {info.path} ({info.size_bytes / 1e6:.1f} MB, {info.episodes} episodes, "
@@ -64,7 +80,7 @@ def _cmd_backup(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from tahsc.subjects.backup import verify
+    from tahsc.subjects.backup import verify  # deferred: the store's stack is seconds (--help)
 
     report = verify(args.data if args.data is not None else Path(args.file))
     what = "backup" if report.is_backup else "store"
@@ -81,7 +97,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_restore(args: argparse.Namespace) -> int:
-    from tahsc.subjects.backup import restore_backup
+    from tahsc.subjects.backup import restore_backup  # deferred: the store's stack (--help)
 
     done = restore_backup(args.source, args.data)
     if done["moved_aside"] is not None:
@@ -91,46 +107,14 @@ def _cmd_restore(args: argparse.Namespace) -> int:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    import pandas as pd
-
+    from tahsc.study import services  # deferred: imports torch (the protocol's settings)
     from tahsc.study.app_data import study_status
-    from tahsc.subjects import Store
 
-    with Store.open(args.data, read_only=True) as store:
-        studies = [s["name"] for s in store.list_studies()]
-        study = pick_study(args.data, studies, args.study)
+    with services.open_study_store(args.data, args.db, read_only=True) as store:
+        study = services.pick_study(store, args.study)
         table = study_status(store, study)
         withdrawn = len(store.list_withdrawals(study))
     print(f"study {study} in {args.data}: {len(table)} subject{'s' if len(table) != 1 else ''}"
           + (f", {withdrawn} withdrew" if withdrawn else ""))
-    with pd.option_context("display.max_colwidth", 80, "display.width", 250):
-        print(table.to_string(index=False) if len(table) else "no subject registered yet")
+    print(table.to_string(index=False, max_colwidth=80) if len(table) else "no subject registered yet")
     return 0
-
-
-def pick_study(data: str, studies: list[str], study: str | None) -> str:
-    """The study a read-only command works on: the one named, or the only one."""
-    if not studies:
-        raise ValueError(f"{data} holds a study store with no study in it; nothing to read")
-    if study is None:
-        if len(studies) > 1:
-            raise ValueError(f"{data} holds several studies ({', '.join(studies)}): choose one "
-                             "with --study")
-        return studies[0]
-    if study not in studies:
-        raise ValueError(f"{data} has no study {study!r} (it has {', '.join(studies)})")
-    return study
-
-
-@contextmanager
-def open_for_reading(data: str | Path, store: Any = None) -> Iterator[Any]:
-    """The store of `data` for a command that only reads: `store` when the caller has it open
-    already (the app: one store per process, never a second, read-only connection beside a
-    writing one), else opened read-only (checked; nothing created) and closed after."""
-    if store is not None:
-        yield store
-        return
-    from tahsc.subjects import Store
-
-    with Store.open(data, read_only=True) as opened:
-        yield opened

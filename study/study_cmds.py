@@ -1,5 +1,5 @@
-"""`tahsc study run / resume`, `tahsc export`, `tahsc demo` and `tahsc subject withdraw`: wiring only; the engine is
-`protocol`, the store `subjects`, the tables and reports `analysis`."""
+"""`tahsc study run / resume`, `tahsc export`, `tahsc demo` and `tahsc subject withdraw`: argument
+parsing and printing only; every operation is `study.services` (docs/study.md)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tahsc.study.cli_groups import protocol_path
+from tqdm import tqdm
+
+from tahsc.study import store_cmds
+from tahsc.study.cli_groups import db_option, protocol_path
 
 DEMO_SUBJECTS = 2
 
@@ -83,9 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_cmd_demo)
 
-    from tahsc.study import store_cmds  # `tahsc store ...` and `tahsc study status`
-
-    store_cmds.register(sub)
+    for p in (run, resume, export, withdraw, demo):
+        db_option(p)
+    store_cmds.register(sub)  # `tahsc store ...` and `tahsc study status`
 
 
 def _population_options(p: argparse.ArgumentParser) -> None:
@@ -98,48 +101,17 @@ def _population_options(p: argparse.ArgumentParser) -> None:
 
 
 def _population_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """`--spread` / `--population-from` for create_simulated_study, only the ones given; a clear
-    error when this build's protocol.study does not take them yet."""
-    import inspect
-
-    from tahsc.protocol.study import create_simulated_study
-
-    given = {k: v for k, v in (("spread", args.spread), ("population_from", args.population_from))
-             if v is not None}
-    if args.spread is not None and not args.spread >= 0:
-        raise ValueError(f"--spread must be a number >= 0, got {args.spread}")
-    if args.population_from is not None and not Path(args.population_from).is_dir():
-        raise FileNotFoundError(f"--population-from {args.population_from}: no such directory "
-                                "(it should hold the subjects `tahsc subject fit` wrote)")
-    takes = inspect.signature(create_simulated_study).parameters
-    missing = [k for k in given if k not in takes]
-    if missing:
-        flags = " and ".join("--" + k.replace("_", "-") for k in missing)
-        raise RuntimeError(f"{flags}: this build cannot draw simulated subjects that way yet "
-                           "(its study set-up has no such setting); run without it")
-    return given
+    """`--spread` / `--population-from`, only the ones given (checked by the service)."""
+    return {k: v for k, v in (("spread", args.spread), ("population_from", args.population_from))
+            if v is not None}
 
 
 # ---- helpers ---------------------------------------------------------------------------------
 def _one_thread() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
+    import torch  # deferred: torch costs start-up time (`tahsc --help`)
 
     torch.set_num_threads(1)
-
-
-
-
-def _existing_store(data: str, *, read_only: bool = False) -> Any:
-    """The store in `data`, checked on open; a directory without one is an error and nothing is
-    created there (`read_only`: for the commands that only read)."""
-    from tahsc.subjects import Store
-
-    store = Store.open(data, read_only=True)
-    if read_only:
-        return store
-    store.close()
-    return Store.open(data)
 
 
 class _Bar:
@@ -152,8 +124,6 @@ class _Bar:
         if self.quiet:
             return
         if self.bar is None:
-            from tqdm import tqdm
-
             self.bar = tqdm(total=total, initial=done, unit="episode", desc="study", dynamic_ncols=True)
         self.bar.n = done
         if record is not None:
@@ -170,38 +140,21 @@ class Interrupted(Exception):
     """Ctrl-C during a run: the episode in flight was discarded, the session paused."""
 
 
-def _run(data: str, study: str | None, quiet: bool) -> list[dict[str, Any]]:
-    """Run (or continue) the simulated studies in `data`, with the progress bar and an automatic
-    backup at the end of every block (`subjects.backup.BlockBackups`) and of the run. Ctrl-C
-    raises Interrupted once the engine has paused the session (the episode in flight is not
-    recorded)."""
-    from tahsc.protocol.study import run_simulated_study, simulated_studies
-    from tahsc.subjects import Store
-    from tahsc.subjects.backup import BlockBackups
+def _run(store: Any, study: str | None, quiet: bool) -> list[dict[str, Any]]:
+    """`services.run_studies` with the progress bar; a failed automatic backup is a warning.
+    Ctrl-C raises Interrupted once the engine has paused the session (the episode in flight is
+    not recorded)."""
+    from tahsc.study import services  # deferred: the engine imports torch
 
-    if not simulated_studies(data):
-        return run_simulated_study(data, study=study)  # refuses, naming what to do; opens nothing
     bar = _Bar(quiet)
-    with Store.open(data) as store:
-        # one store for the run and its backups: a second, read-only connection beside the
-        # writing one in one process met SQLite "disk I/O error"s under load (docs/store.md)
-        backups = BlockBackups(data, store=store,
-                               warn=lambda m: print(f"tahsc: warning: {m}", file=sys.stderr))
-
-        def progress(code: str, record: Any, done: int, total: int) -> None:
-            bar(code, record, done, total)
-            if record is not None:
-                backups.episode((code, record.slot.stage_index, record.slot.block))
-
-        try:
-            summaries = run_simulated_study(data, study=study, progress=progress, store=store)
-        except KeyboardInterrupt:
-            bar.close()
-            raise Interrupted() from None
-        finally:
-            bar.close()
-        backups.end()
-    return summaries
+    try:
+        return services.run_studies(
+            store, study, progress=bar,
+            warn=lambda m: print(f"tahsc: warning: {m}", file=sys.stderr))
+    except KeyboardInterrupt:
+        raise Interrupted() from None
+    finally:
+        bar.close()
 
 
 def _interrupted(data: str) -> int:
@@ -239,58 +192,36 @@ def _cmd_study_run(args: argparse.Namespace) -> int:
     if args.subjects < 0:
         raise ValueError(f"--subjects must be >= 0, got {args.subjects}")
     _one_thread()
-    from tahsc.protocol.study import create_simulated_study
+    from tahsc.study import services  # deferred: the engine imports torch
 
-    population = _population_kwargs(args)
-    plan = create_simulated_study(args.data, protocol_path(args.protocol), args.subjects,
-                                  seed=args.seed, study=args.study, rig=rig, **population)
-    try:
-        _print_summaries(_run(args.data, plan["study"], args.quiet), args.data)
-    except Interrupted:
-        return _interrupted(args.data)
+    with services.open_study_store(args.data, args.db) as store:
+        plan = services.create_study(store, protocol_path(args.protocol), args.subjects,
+                                     seed=args.seed, study=args.study, rig=rig,
+                                     **_population_kwargs(args))
+        try:
+            _print_summaries(_run(store, plan["study"], args.quiet), args.data)
+        except Interrupted:
+            return _interrupted(args.data)
     return 0
 
 
 def _cmd_study_resume(args: argparse.Namespace) -> int:
-    _existing_store(args.data).close()
     _one_thread()
-    try:
-        _print_summaries(_run(args.data, args.study, args.quiet), args.data)
-    except Interrupted:
-        return _interrupted(args.data)
+    from tahsc.study import services  # deferred: the engine imports torch
+
+    with services.open_study_store(args.data, args.db, must_exist=True) as store:
+        try:
+            _print_summaries(_run(store, args.study, args.quiet), args.data)
+        except Interrupted:
+            return _interrupted(args.data)
     return 0
 
 
-def export_tables(data: str, out: str, fmt: str = "csv", study: str | None = None, *,
-                  store: Any = None) -> dict[str, Any]:
-    """Write the store's tidy tables to `out` as CSV, or as a BIDS dataset (analysis.bids);
-    read through `store` when the caller has it open, else opened read-only."""
-    from tahsc.study.store_cmds import open_for_reading, pick_study
-    from tahsc.subjects.tables import episodes_table, export_csv, samples_table
-
-    with open_for_reading(data, store) as store:
-        studies = [s["name"] for s in store.list_studies()]
-        if study is not None or not studies:  # a named study must be there; no study: an error
-            pick_study(data, studies, study)
-        if fmt == "csv":
-            return export_csv(store, out, study=study)
-        try:
-            from tahsc.analysis.bids import write_bids
-        except ModuleNotFoundError as e:
-            if not (e.name or "").startswith("tahsc.analysis"):
-                raise
-            raise RuntimeError("--format bids needs analysis.bids, which this build does not have; "
-                               "use --format csv") from None
-        import pandas as pd
-
-        episodes = episodes_table(store, study)
-        samples = samples_table(store, episodes["episode_id"].tolist())
-        policies = pd.DataFrame(store.list_policies(study=study)).rename(columns={"id": "policy_id"})
-        return write_bids(episodes, samples, out, policies=policies)
-
-
 def _cmd_export(args: argparse.Namespace) -> int:
-    written = export_tables(args.data, args.out, args.format, args.study)
+    from tahsc.study import services  # deferred: the engine imports torch
+
+    with services.open_study_store(args.data, args.db, read_only=True) as store:
+        written = services.export_tables(store, args.out, args.format, args.study)
     if args.format == "csv":
         print("wrote " + ", ".join(str(p) for k, p in written.items() if not k.endswith("sidecar")))
     else:
@@ -298,43 +229,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def withdraw_subject(store: Any, study: str, code: str, reason: str | None = None) -> dict[str, Any]:
-    """Withdraw `code` from `study` (the CLI's and the app's path): `Store.withdraw_subject`
-    (rows in one transaction, then files), then the code leaves the simulated study's plan file
-    (`simulated-study-<study>.json`, if any) so `tahsc study resume` does not register it again.
-    Also refused: the protocol's Subject 0 while others have sessions and no policy-zero exists
-    yet (their pre stage would wait for a policy-zero that never comes)."""
-    import json
-
-    from tahsc.protocol.schema import parse_protocol
-    from tahsc.protocol.study import plan_file
-    from tahsc.subjects import WithdrawalRefusedError
-    from tahsc.subjects.files import atomic_write
-
-    try:
-        subject_zero = parse_protocol(store.get_study(study)["protocol_toml"]).policy_zero.subject
-    except Exception:  # a study registered without a parseable protocol (tests, imports)
-        subject_zero = None
-    if code == subject_zero and store.policy_zero(study) is None and code not in store.withdrawn_codes(study):
-        others = sorted({s["subject"] for s in store.list_sessions(study=study)} - {code})
-        if others:
-            raise WithdrawalRefusedError(
-                f"{code} is Subject 0 of study {study!r} (their policy becomes policy-zero) and "
-                f"subjects {', '.join(others)} have sessions waiting for it. Withdraw them first "
-                "(or the whole study), or mark another policy as policy-zero. Nothing was deleted.")
-    report = store.withdraw_subject(study, code, reason=reason)
-    path = plan_file(store.data_dir, study)
-    if path.exists():
-        plan = json.loads(path.read_text())
-        if code in plan.get("subjects", []):
-            plan["subjects"] = [c for c in plan["subjects"] if c != code]
-            atomic_write(path, json.dumps(plan, indent=2).encode())
-            report["files"] = [*report["files"], f"{path.name} (entry {code})"]
-    return report
-
-
 def _cmd_subject_withdraw(args: argparse.Namespace) -> int:
-    with _existing_store(args.data) as store:
+    from tahsc.study import services  # deferred: the engine imports torch
+
+    with services.open_study_store(args.data, args.db, must_exist=True) as store:
         if not args.yes:
             print(f"Withdraw subject {args.code} of study {args.study}: ALL their data (sessions, "
                   "episodes, samples, questionnaires, policies, checkpoints, files) will be "
@@ -346,7 +244,7 @@ def _cmd_subject_withdraw(args: argparse.Namespace) -> int:
             if answer != args.code:
                 print("not confirmed: nothing was deleted")
                 return 1
-        report = withdraw_subject(store, args.study, args.code, args.reason)
+        report = services.withdraw_subject(store, args.study, args.code, args.reason)
         n = len(store.list_withdrawals(args.study))
     rows = ", ".join(f"{k} {v}" for k, v in report["deleted"].items() if v)
     if report["already_withdrawn"]:
@@ -362,9 +260,9 @@ def _cmd_subject_withdraw(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     _one_thread()
-    from tahsc.protocol.schema import load_protocol
-    from tahsc.protocol.study import create_simulated_study, plan_file
-    from tahsc.study.report_cmds import write_study_report
+    from tahsc.protocol.schema import load_protocol  # deferred: imports torch
+    from tahsc.protocol.study import plan_file
+    from tahsc.study import services
 
     out = Path(args.out)
     data, export_dir, report_dir = out / "data", out / "export", out / "report"
@@ -373,18 +271,22 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     name = protocol.name
     population = _population_kwargs(args)
     t0 = time.perf_counter()
-    if plan_file(data, name).exists():
-        print(f"{data} already holds the demo study {name!r}: continuing it (delete {out} for a fresh one)")
-    else:
-        create_simulated_study(data, protocol_file, args.subjects, seed=args.seed, **population)
-    try:
-        summaries = _run(str(data), name, args.quiet)
-    except Interrupted:
-        return _interrupted(str(data))
-    _print_summaries(summaries, str(data))
-    written = export_tables(str(data), str(export_dir), "csv", name)
-    _print_condition_table(export_dir / "episodes.csv")
-    paths = write_study_report(str(data), report_dir, name)
+    with services.open_study_store(data, args.db) as store:
+        if plan_file(data, name).exists():
+            print(f"{data} already holds the demo study {name!r}: continuing it (delete {out} for a fresh one)")
+        else:
+            services.create_study(store, protocol_file, args.subjects, seed=args.seed, **population)
+        try:
+            summaries = _run(store, name, args.quiet)
+        except Interrupted:
+            return _interrupted(str(data))
+        _print_summaries(summaries, str(data))
+        written = services.export_tables(store, export_dir, "csv", name)
+        table = services.condition_table(export_dir / "episodes.csv")
+        if table is not None:
+            print("mean epoch time of the subjects (test episodes, s):")
+            print(table.round(3).to_string())
+        paths = services.write_study_report(store, report_dir, name)
     print(f"report: {paths['html']}")
     seed = args.seed if args.seed is not None else protocol.seed
     zero, *others = summaries[0]["subjects"]
@@ -406,16 +308,3 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(f"  report      {report_dir}: " + ", ".join(sorted(p.name for p in files))
           + f"; figures/ ({len(figures)} PNG)")
     return 0
-
-
-def _print_condition_table(episodes_csv: Path) -> None:
-    """Mean epoch time (two episodes) per stage and condition, test episodes only."""
-    import pandas as pd
-
-    e = pd.read_csv(episodes_csv)
-    e = e[(e.outcome != "failed") & (e.phase == "test")]
-    if e.empty:
-        return
-    table = (e.groupby(["stage", "condition"]).duration_s.mean() * 2).rename("epoch_time_s")
-    print("mean epoch time of the subjects (test episodes, s):", file=sys.stdout)
-    print(table.round(3).to_string())

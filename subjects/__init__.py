@@ -15,11 +15,13 @@ from .errors import (
 )
 from .policies import read_policy_export
 from .samples import SAMPLE_COLUMNS, SAMPLE_VALUE_COLUMNS
+from .opening import DB_URL_ENV, database_url, open_store
 from .schema import SCHEMA_VERSION
 from .store import Store
 from .withdraw import WithdrawalIncompleteError, WithdrawalRefusedError
 
 __all__ = [
+    "DB_URL_ENV",
     "SAMPLE_COLUMNS",
     "SAMPLE_VALUE_COLUMNS",
     "SCHEMA_VERSION",
@@ -35,6 +37,8 @@ __all__ = [
     "StoreError",
     "WithdrawalIncompleteError",
     "WithdrawalRefusedError",
+    "database_url",
+    "open_store",
     "next_subject_code",
     "read_policy_export",
     "validate_subject_code",

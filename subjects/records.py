@@ -13,10 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from tahsc.vocabulary import OUTCOMES
+
 STAGES = ("familiarization", "pre", "training", "post")
 CONDITIONS = ("none", "policy-zero", "own")
 PHASES = ("train", "test")
-OUTCOMES = ("successful", "unsuccessful", "failed")
 DIRECTIONS = (1, -1)
 SESSION_STATUSES = ("running", "paused", "finished", "aborted")
 HANDEDNESS = ("left", "right", "ambidextrous")

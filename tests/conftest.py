@@ -9,9 +9,13 @@ a core with a training run. A plain `pytest` runs everything in one process, as 
 
 from __future__ import annotations
 
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from protocol_kit import PG_ADMIN_URL
 
 SERIAL_FILES = frozenset({
     "browser/test_browser.py",
@@ -54,3 +58,23 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             continue
         if rel in SERIAL_FILES:
             item.add_marker(pytest.mark.serial)
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    """The URL of a fresh scratch database on the TAHSC_TEST_PG_URL server, dropped after."""
+    from sqlalchemy import create_engine, text  # only where a PostgreSQL test runs
+    from sqlalchemy.engine import make_url
+
+    if not PG_ADMIN_URL:
+        pytest.skip("set TAHSC_TEST_PG_URL (make test-postgres starts a local server)")
+    name = f"tahsc_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield make_url(PG_ADMIN_URL).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE "{name}" WITH (FORCE)'))
+        admin.dispose()

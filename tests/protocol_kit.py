@@ -9,79 +9,82 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+PG_ADMIN_URL = os.environ.get("TAHSC_TEST_PG_URL")
+"""A PostgreSQL server where the tests may create and drop scratch databases (`.ci/run` and
+`make test-postgres` start a throwaway one: `.ci/postgres.sh`); unset, the PostgreSQL tests skip
+(`needs_postgres`; conftest.py's `pg_url` fixture gives a fresh database on it)."""
+
 KEY = ["subject", "stage", "block", "epoch", "phase", "episode"]
 """The columns that identify an episode slot."""
 
-_TINY = """
-name = "tiny"
-seed = {seed}
-[familiarization]
-epochs = 1
-demos_per_direction = 3
-calibration_episodes = 2
-[simulation]
-duration_scale = 0.5
-[[stages]]
-name = "pre"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "policy-zero"
-  epochs = 1
-[[stages]]
-name = "training"
-  [[stages.blocks]]
-  condition = "own"
-  train = true
-  epochs = 2
-  test_every = 2
-[[stages]]
-name = "post"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "own"
-  epochs = 1
-"""
+Block = tuple[str, int, int]
+"""A block of a test protocol: (condition, epochs, test_every); test_every 0: a test block,
+else a training block testing every that many epochs."""
+Stage = tuple[str, str | None, tuple[Block, ...]]
+"""A stage of a test protocol: (name, order or None, blocks)."""
+
+PAPER_STAGES: tuple[Stage, ...] = (
+    ("pre", "counterbalanced", (("none", 1, 0), ("policy-zero", 1, 0))),
+    ("training", None, (("own", 2, 2),)),
+    ("post", "counterbalanced", (("none", 1, 0), ("own", 1, 0))),
+)
+"""The paper's four stages (with familiarization) in miniature."""
+PERSONALIZATION_STAGES: tuple[Stage, ...] = (
+    ("training", None, (("own", 1, 1),)),
+    ("post", "counterbalanced", (("none", 1, 0), ("policy-zero", 1, 0), ("own", 1, 0))),
+)
+"""The personalization design in miniature: training, then a post-test of all three conditions."""
+TRAINING_ONLY: tuple[Stage, ...] = (("training", None, (("own", 1, 1),)),)
+
+
+def protocol_toml(name: str, seed: int, *, stages: tuple[Stage, ...] = PAPER_STAGES,
+                  fam_epochs: int = 1, demos_per_direction: int = 3,
+                  calibration_episodes: int = 2, policy_zero_seeds: int | None = None,
+                  spread: float | None = None, primary: str | None = None,
+                  small_networks: bool = False, max_repeats: int | None = None) -> str:
+    """The TOML text of a small test protocol (docs/protocol.md): the one builder of the tests'
+    protocols. Episodes at half the simulator's duration; `small_networks`: 32x32 networks and
+    batches of 16 (fast training)."""
+    lines = [f'name = "{name}"', f"seed = {seed}", "[familiarization]", f"epochs = {fam_epochs}",
+             f"demos_per_direction = {demos_per_direction}",
+             f"calibration_episodes = {calibration_episodes}"]
+    if policy_zero_seeds is not None:
+        lines += ["[policy_zero]", f"seeds = {policy_zero_seeds}"]
+    lines += ["[simulation]", "duration_scale = 0.5"]
+    if spread is not None:
+        lines.append(f"spread = {spread}")
+    if primary is not None:
+        lines += ["[analysis]", f'primary = "{primary}"']
+    if max_repeats is not None:
+        lines += ["[hyperparameters]", f"max_repeats = {max_repeats}"]
+    if small_networks:
+        lines += ["[hyperparameters.ddpg]", "hidden = [32, 32]", "batch_size = 16"]
+    for stage, order, blocks in stages:
+        lines += ["[[stages]]", f'name = "{stage}"']
+        if order is not None:
+            lines.append(f'order = "{order}"')
+        for condition, epochs, test_every in blocks:
+            lines += ["  [[stages.blocks]]", f'  condition = "{condition}"']
+            if test_every:
+                lines.append("  train = true")
+            lines.append(f"  epochs = {epochs}")
+            if test_every:
+                lines.append(f"  test_every = {test_every}")
+    return "\n".join(lines) + "\n"
 
 
 def tiny_protocol(seed: int) -> str:
-    """The tiny protocol's TOML text with the given study seed."""
-    return _TINY.replace("{seed}", str(seed))
-
-
-_RIG_MICRO = """
-name = "{name}"
-seed = {seed}
-[familiarization]
-epochs = {fam}
-demos_per_direction = 1
-calibration_episodes = 1
-[simulation]
-duration_scale = 0.5
-{extra}[hyperparameters.ddpg]
-hidden = [32, 32]
-batch_size = 16
-[[stages]]
-name = "training"
-  [[stages.blocks]]
-  condition = "own"
-  train = true
-  epochs = 1
-  test_every = 1
-"""
+    """The tiny protocol (the paper's four stages, one or two epochs each, short demos) with the
+    given study seed."""
+    return protocol_toml("tiny", seed)
 
 
 def rig_micro_protocol(name: str, seed: int, fam_epochs: int = 1, max_repeats: int | None = None) -> str:
     """The real-time rig tests' protocol: familiarization (1 demo per direction, 1 calibration
     episode), then one training epoch and its testing epoch, with small networks."""
-    extra = "" if max_repeats is None else f"[hyperparameters]\nmax_repeats = {max_repeats}\n"
-    return (_RIG_MICRO.replace("{name}", name).replace("{seed}", str(seed))
-            .replace("{fam}", str(fam_epochs)).replace("{extra}", extra))
+    return protocol_toml(name, seed, stages=TRAINING_ONLY, fam_epochs=fam_epochs,
+                         demos_per_direction=1, calibration_episodes=1, small_networks=True,
+                         max_repeats=max_repeats)
 
 
 # ---- crash safety: a child process that runs the simulated study and dies on purpose ---------

@@ -37,54 +37,16 @@ from tahsc.protocol.study import (
 )
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, crash
+from protocol_kit import KEY, PERSONALIZATION_STAGES, crash, protocol_toml
 
 torch.set_num_threads(1)
 
-# the personalization design in miniature: no pre-test, one training epoch, a post-test of all
-# three conditions (counterbalanced), K = 3 candidates, small networks, short demos
-TINY_P = """
-name = "tinyp"
-seed = {seed}
-[familiarization]
-epochs = 1
-demos_per_direction = 2
-calibration_episodes = 1
-[policy_zero]
-seeds = {k}
-[simulation]
-duration_scale = 0.5
-{spread}
-[analysis]
-primary = "post:own vs post:policy-zero"
-[hyperparameters.ddpg]
-hidden = [32, 32]
-batch_size = 16
-[[stages]]
-name = "training"
-  [[stages.blocks]]
-  condition = "own"
-  train = true
-  epochs = 1
-  test_every = 1
-[[stages]]
-name = "post"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "policy-zero"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "own"
-  epochs = 1
-"""
-
-
 def tinyp(seed: int = 2, k: int = 3, spread: float | None = None) -> str:
-    return (TINY_P.replace("{seed}", str(seed)).replace("{k}", str(k))
-            .replace("{spread}", "" if spread is None else f"spread = {spread}"))
+    """The personalization design in miniature: no pre-test, one training epoch, a post-test of
+    all three conditions (counterbalanced), K = `k` candidates, small networks, short demos."""
+    return protocol_toml("tinyp", seed, stages=PERSONALIZATION_STAGES, demos_per_direction=2,
+                         calibration_episodes=1, policy_zero_seeds=k, spread=spread,
+                         primary="post:own vs post:policy-zero", small_networks=True)
 
 
 def make_study(tmp: Path, text: str, n_subjects: int, **kwargs) -> Path:

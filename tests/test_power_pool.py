@@ -15,43 +15,13 @@ from tahsc.protocol.power import (PoolSpec, PowerRequest, build_pool, plan_shard
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import simulated_studies
 from tahsc.study.cli import main
+from protocol_kit import PERSONALIZATION_STAGES, protocol_toml
 
-TINY_PZ = """
-name = "tiny-pz"
-seed = 0
-[familiarization]
-epochs = 1
-demos_per_direction = 3
-calibration_episodes = 2
-[policy_zero]
-seeds = 2
-[simulation]
-duration_scale = 0.5
-[analysis]
-primary = "post:own vs post:policy-zero"
-[hyperparameters.ddpg]
-hidden = [32, 32]
-batch_size = 16
-[[stages]]
-name = "training"
-  [[stages.blocks]]
-  condition = "own"
-  train = true
-  epochs = 2
-  test_every = 2
-[[stages]]
-name = "post"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "policy-zero"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "own"
-  epochs = 1
-"""
+TINY_PZ = protocol_toml("tiny-pz", 0, stages=(("training", None, (("own", 2, 2),)),
+                                             PERSONALIZATION_STAGES[1]),
+                        policy_zero_seeds=2, primary="post:own vs post:policy-zero",
+                        small_networks=True)
+"""The personalization design with two training epochs and K = 2 candidates."""
 M = 3
 
 

@@ -1,43 +1,28 @@
-"""The same store on PostgreSQL, by URL. Skipped unless TAHSC_TEST_PG_URL names a server where
-the test may create (and then drop) a scratch database, e.g.
+"""The same store on PostgreSQL, by URL. Runs when TAHSC_TEST_PG_URL names a server where the
+test may create (and then drop) a scratch database (tests/conftest.py `pg_url`): `.ci/run` and
+`make test-postgres` start a throwaway local one (`.ci/postgres.sh`), e.g. by hand
 
-    TAHSC_TEST_PG_URL='postgresql+psycopg://postgres@/postgres?host=/tmp/pg' \
-        pytest tests/test_subjects_postgres.py
+    eval "$(sh .ci/postgres.sh start)"; pytest tests/test_subjects_postgres.py
+    sh .ci/postgres.sh stop "$TAHSC_TEST_PG_DIR"
 
-(needs a PostgreSQL driver: `pip install "psycopg[binary]"`).
+(the driver is psycopg, the `postgres` extra that `make install` installs).
 """
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import pytest
-from sqlalchemy import create_engine, text, update
-from sqlalchemy.engine import make_url
+from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
+from protocol_kit import PG_ADMIN_URL
 from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store, schema
 from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import episodes_table, samples_table
 
-ADMIN_URL = os.environ.get("TAHSC_TEST_PG_URL")
-pytestmark = pytest.mark.skipif(not ADMIN_URL, reason="set TAHSC_TEST_PG_URL to test on PostgreSQL")
-
-
-@pytest.fixture
-def pg_url():
-    name = f"tahsc_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield make_url(ADMIN_URL).set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE "{name}" WITH (FORCE)'))
-        admin.dispose()
+pytestmark = pytest.mark.skipif(not PG_ADMIN_URL, reason="set TAHSC_TEST_PG_URL "
+                                "(make test-postgres starts a local server)")
 
 
 def test_round_trip_on_postgresql(pg_url: str, tmp_path: Path) -> None:

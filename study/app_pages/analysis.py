@@ -32,8 +32,7 @@ job = runner.job(job_name)
 building = job is not None and job.running
 c = st.columns([1, 3])
 if c[0].button("Build the report", key="build-report", type="primary", disabled=building):
-    runner.submit(job_name, lambda: build_study_report(ctx.data_dir, study, subject,
-                                                       store=runner.store))
+    runner.submit(job_name, lambda: build_study_report(runner.store, study, subject))
     st.rerun()
 
 with c[1]:
@@ -104,8 +103,7 @@ with st.container(border=True):
         with col:
             if st.button(f"Prepare the {fmt.upper()} export", key=f"prep-{fmt}",
                          disabled=job is not None and job.running):
-                runner.submit(name, lambda fmt=fmt: build_export_zip(ctx.data_dir, study, fmt,
-                                                                     store=runner.store))
+                runner.submit(name, lambda fmt=fmt: build_export_zip(runner.store, study, fmt))
                 st.rerun()
             job_status(runner, name, f"Preparing the {fmt.upper()} export")
             if target.is_file() and (job is None or not job.running):

@@ -3,9 +3,9 @@ test results; mark policy-zero; compare two; export and import policy files."""
 
 import streamlit as st
 
-from tahsc.study.app_data import (compare_policies, export_policy_bytes, import_policy_bytes,
-                            policies_overview, policy_label)
+from tahsc.study.app_data import compare_policies, policies_overview, policy_label
 from tahsc.study.app_state import flash, frame, pin_field, pin_ok
+from tahsc.study.services import export_policy_bytes, import_policy_bytes
 
 f = frame()
 ctx, store, study = f.ctx, f.store, f.study

@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import streamlit as st
 
-from tahsc.study.app_data import (TLX_SCALES, describe_slot, plan_table, questionnaires,
-                            subject_position, tlx_due)
+from tahsc.study.app_data import TLX_SCALES, describe_slot, plan_table, questionnaires, role_label
 from tahsc.study.app_state import describe_error, flash, frame, pin_field, pin_ok, show_error, tab_id
 from tahsc.study.runner import STORE_RIGS, rig_options
+from tahsc.study.services import Position, subject_position, tlx_due
 from tahsc.subjects import SAMPLE_VALUE_COLUMNS
 from tahsc.subjects.tables import episodes_table
 
@@ -120,13 +120,13 @@ def _episode_view(samples: np.ndarray | None, title: str) -> None:
                       y_label="speed (mm/s)", color="#1565c0", height=150)
 
 
-def _where(pos: dict) -> None:
-    nxt = pos["next"]
+def _where(pos: Position) -> None:
+    nxt = pos.next
     if nxt is None:
         return
     cols = st.columns(4)
-    stages = [s["stage"] for s in pos["plan"]]
-    blocks = pos["plan"][nxt.stage_index]["blocks"]
+    stages = [s["stage"] for s in pos.plan]
+    blocks = pos.plan[nxt.stage_index]["blocks"]
     cols[0].metric("Stage", nxt.stage, f"{nxt.stage_index + 1} of {len(stages)}",
                    delta_color="off", delta_arrow="off")
     cols[1].metric("Block", f"{nxt.block + 1} of {len(blocks)}", nxt.condition,
@@ -145,7 +145,7 @@ def panel() -> None:
     pos = subject_position(store, study, subject)
     phase = view["phase"] if view else "idle"
 
-    signature = (phase, pos["done"], pos["status"], len(view["history"]) if view else 0, viewer)
+    signature = (phase, pos.done, pos.status, len(view["history"]) if view else 0, viewer)
     key = f"session-sig-{subject}"
     changed = st.session_state.get(key) not in (None, signature)
     st.session_state[key] = signature
@@ -164,17 +164,17 @@ def panel() -> None:
         st.error(note["text"])
         note["shown"] = True
 
-    status = pos["status"] if phase in ("idle", "paused", "error", "finished", "aborted") \
+    status = pos.status if phase in ("idle", "paused", "error", "finished", "aborted") \
         else phase.replace("_", " ")
     head = st.columns([2, 3])
-    head[0].markdown(f"**{subject}** · {'trains policy-zero' if pos['role'] == 'policy-zero' else 'subject'}"
+    head[0].markdown(f"**{subject}** · {role_label(pos)}"
                      f" · status **{status}**"
-                     + (f" · session {pos['session']} on `{pos['rig']}`" if pos["session"] else "")
-                     + (f" · x = {pos['x_mm_s']:.0f} mm/s" if pos["x_mm_s"] else ""))
-    head[1].progress(pos["done"] / max(pos["total"], 1),
-                     text=f"{pos['done']} of {pos['total']} episodes of the plan")
+                     + (f" · session {pos.session} on `{pos.rig}`" if pos.session else "")
+                     + (f" · x = {pos.x_mm_s:.0f} mm/s" if pos.x_mm_s else ""))
+    head[1].progress(pos.done / max(pos.total, 1),
+                     text=f"{pos.done} of {pos.total} episodes of the plan")
     _where(pos)
-    st.caption("Next: " + describe_slot(pos["next"], pos["plan"]))
+    st.caption("Next: " + describe_slot(pos.next, pos.plan))
 
     if view and view["error"]:
         st.error(view["error"])
@@ -182,7 +182,7 @@ def panel() -> None:
         (st.warning if "stop" in view["message"].lower() else st.info)(view["message"])
 
     disabled = viewer
-    if rig_verdict and pos["status"] != "finished":  # reachable during a block too
+    if rig_verdict and pos.status != "finished":  # reachable during a block too
         _label_options(run, view, disabled)
     if phase in ("running", "stopping", "opening"):
         live = view["live"]
@@ -193,7 +193,7 @@ def panel() -> None:
             m[1].metric("Assistive force", f"{np.linalg.norm(live[-1][7:10]):.2f} N")
             m[2].metric("Tip speed", f"{np.linalg.norm(live[-1][4:7]):.0f} mm/s")
             m[3].metric("Steps", f"{len(live)}")
-        if phase == "opening" or (not simulated and pos["x_mm_s"] is None):
+        if phase == "opening" or (not simulated and pos.x_mm_s is None):
             st.info("Opening the session: recording the demonstrations (unassisted), then "
                     "calibrating x…" if not simulated else
                     "Opening the session (demonstrations, calibration of x)…")
@@ -222,10 +222,10 @@ def panel() -> None:
                     help="Ball dropped, device problem, subject distracted: kept, flagged, not "
                          "learned from, and the episode is repeated.")
         _episode_view(view["last_samples"], "The episode just run")
-    elif pos["status"] == "finished" or phase == "finished":
+    elif pos.status == "finished" or phase == "finished":
         st.success(f"{subject} has finished the protocol.")
     else:
-        nxt = pos["next"]
+        nxt = pos.next
         starting = nxt is not None and nxt.epoch == 1 and nxt.episode == 0 and (
             nxt.phase == ("train" if nxt.train_block else "test"))
         label = ("Start" if starting else "Continue") + " the block"
@@ -343,10 +343,10 @@ with st.expander("Recent episodes"):
 
 with st.expander("Abort the session (PIN)"):
     pos = subject_position(store, study, subject)
-    if pos["status"] not in ("running", "paused"):
+    if pos.status not in ("running", "paused"):
         st.caption(f"{subject} has no running or paused session.")
     else:
-        if pos["next"] is not None and pos["next"].stage == "training":
+        if pos.next is not None and pos.next.stage == "training":
             st.warning("This aborts a training stage: the policy being trained is not stored, and "
                        "a new session starts the plan over.")
         else:
@@ -360,7 +360,7 @@ with st.expander("Abort the session (PIN)"):
             elif pin_ok(ctx, pin):
                 try:
                     run = runner.get_run(study, subject) or runner.ensure_run(
-                        study, subject, STORE_RIGS.get(pos["rig"], rig), check_rig=False)
+                        study, subject, STORE_RIGS.get(pos.rig, rig), check_rig=False)
                     run.abort(tab, reason.strip())
                     run.join(10.0)
                 except Exception as e:

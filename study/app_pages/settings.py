@@ -9,11 +9,12 @@ import pandas as pd
 import streamlit as st
 
 from tahsc.protocol.schema import ProtocolError, load_protocol, shipped_protocol
-from tahsc.protocol.study import create_simulated_study, plan_file
-from tahsc.study.app_data import protocol_blocks, rig_check, rig_check_available, study_protocol
+from tahsc.protocol.study import plan_file
+from tahsc.study.app_data import protocol_blocks, rig_check, rig_check_available
 from tahsc.study.app_state import describe_error, flash, frame, pin_ok
 from tahsc.study.pin import PinError, pin_is_set, set_pin
 from tahsc.study.runner import rig_options
+from tahsc.study.services import create_study, store_label, study_protocol
 
 f = frame(needs_store=False)
 ctx = f.ctx
@@ -65,6 +66,8 @@ if f.runner is None:
             st.error(f"Cannot open the study store in `{ctx.data_dir}`: {describe_error(e)}")
     st.stop()
 store = f.runner.store
+st.caption(f"The study's rows: {store_label(store)}"
+           + ("" if store.db_file is not None else " (from $TAHSC_DB_URL)"))
 
 # ---- study and protocol ------------------------------------------------------------------------
 with st.container(border=True):
@@ -132,8 +135,7 @@ with st.container(border=True):
                 raise ValueError(f"This data directory already holds the study {wanted!r}: pick "
                                  "it above as the current study, or give the new one another "
                                  "name.")
-            plan = create_simulated_study(ctx.data_dir, path, 0, seed=seed,
-                                          study=study_name.strip() or None)
+            plan = create_study(store, path, 0, seed=seed, study=study_name.strip() or None)
         except ValueError as e:
             st.error(describe_error(e) if "invalid literal" not in str(e) else
                      f"The seed must be a whole number >= 0, got {seed_text!r}.")

@@ -8,6 +8,7 @@ import streamlit as st
 
 from tahsc.study.app_data import AGE_BANDS, subjects_overview
 from tahsc.study.app_state import flash, frame, pin_field, pin_ok, utc_stamp
+from tahsc.study.services import withdraw_subject
 from tahsc.subjects import next_subject_code, validate_subject_code
 
 NOT_GIVEN = "(not given)"
@@ -133,8 +134,6 @@ with st.container(border=True):
             if not sure:
                 st.error("Tick the confirmation first: nothing was deleted.")
             elif pin_ok(ctx, pin):
-                from tahsc.study.study_cmds import withdraw_subject
-
                 try:
                     report = withdraw_subject(store, study, who, reason or None)
                 except (ValueError, RuntimeError) as e:  # refusals: StoreError is a RuntimeError
