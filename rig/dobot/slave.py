@@ -41,6 +41,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -181,13 +182,31 @@ class DobotSlave:
     Args:
         config: port, workspace, timing; see `DobotConfig`.
         clock: time source in s for reading stamps and timeouts (the rig's clock).
+        open_port: opens the serial port (`DobotLink`'s); None = pyserial.
+        threaded: True (the rig): an I/O thread runs a cycle every `segment_period_s`. False:
+            no thread; whoever drives the slave calls `step()` for each cycle, and the waits of
+            `home` / `move_to` step it themselves. With `rig.dobot.inprocess` (the emulator as
+            an in-process port on a manual clock) the driver's logic runs without the
+            scheduler (docs/rig.md, "Tests on a busy machine").
+        sleep: how a wait of `home` / `move_to` lets time pass (a manual clock's `advance`
+            when not threaded).
     """
 
     def __init__(
-        self, config: DobotConfig | None = None, *, clock: Callable[[], float] = time.perf_counter
+        self,
+        config: DobotConfig | None = None,
+        *,
+        clock: Callable[[], float] = time.perf_counter,
+        open_port: Callable[[str, int, float], Any] | None = None,
+        threaded: bool = True,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.config = config or DobotConfig()
         self._clock = clock
+        self._threaded = bool(threaded)
+        self._sleep = sleep
+        self._next_alarm_poll = -math.inf
+        self._last_start = -math.inf
         self._lock = threading.Lock()
         self._cycle_lock = threading.Lock()  # one I/O cycle, or one force stop, at a time
         self._fault: RigFault | None = None
@@ -222,11 +241,13 @@ class DobotSlave:
         self.cycles = 0
         self.cycle_times_s: list[float] = []
         """Duration of each I/O cycle's serial exchange (last 5000), in s."""
+        link_options: dict[str, Any] = {} if open_port is None else {"open_port": open_port}
         self._link = DobotLink(
             self.config.port,
             baudrate=self.config.baudrate,
             reply_timeout_s=self.config.reply_timeout_s,
             clock=clock,
+            **link_options,
         )
         try:
             self._connect()
@@ -537,7 +558,30 @@ class DobotSlave:
             finally:
                 self._stop_thread()
 
+    def step(self) -> None:
+        """One I/O cycle now, as the I/O thread runs one every `segment_period_s` (a slave made
+        with threaded=False). Nothing once the arm has faulted (until `clear_fault`)."""
+        if self._threaded:
+            raise RuntimeError("step() drives a DobotSlave made with threaded=False; this one has "
+                               "its I/O thread")
+        with self._lock:
+            if self._fault is not None or self._closed:
+                return
+        self._io_cycle()
+
+    def wake_at(self, next_cycle: float) -> float:
+        """When the cycle after this one should run: at `next_cycle` (one `segment_period_s`
+        after the last), or, when the held command runs out before that cycle's exchange would
+        be over, at that moment instead, so that the arm is stopped then, not an exchange later.
+        The I/O thread sleeps until then; a stepped slave's driver steps it then."""
+        hold_deadline = self._hold_deadline() + 1e-4
+        exchange = max(self.cycle_times_s[-5:], default=self.config.segment_period_s / 2) + 1e-3
+        return hold_deadline if hold_deadline < next_cycle + exchange else next_cycle
+
     def _start_thread(self) -> None:
+        self._next_alarm_poll = self._last_start = self._clock()
+        if not self._threaded:
+            return
         self._stop_evt.clear()
         self._thread = threading.Thread(target=self._run, name="dobot-io", daemon=True)
         self._thread.start()
@@ -548,36 +592,35 @@ class DobotSlave:
             self._thread.join(timeout=2.0 + self.config.reply_timeout_s)
         self._thread = None
 
+    def _io_cycle(self) -> bool:
+        """One cycle (pose, index, the next segment; the alarms and queue space every
+        `alarm_poll_period_s`). False: it faulted (the arm is stopped, `fault` set)."""
+        period = self.config.segment_period_s
+        start = self._clock()
+        self._cycle_s += 0.2 * (min(start - self._last_start, 5 * period) - self._cycle_s)
+        self._last_start = start
+        poll = start >= self._next_alarm_poll
+        if poll:
+            self._next_alarm_poll = start + self.config.alarm_poll_period_s
+        try:
+            with self._cycle_lock:
+                self._cycle(poll)
+        except RigFault as exc:
+            self._on_fault(exc)
+            return False
+        except Exception as exc:  # a bug must not leave the arm streaming
+            self._on_fault(RigFault(f"the Dobot I/O thread failed: {exc!r}"))
+            return False
+        return True
+
     def _run(self) -> None:
         period = self.config.segment_period_s
-        next_cycle = self._clock()
-        next_alarm_poll = next_cycle
-        last_start = next_cycle
+        next_cycle = self._last_start
         while not self._stop_evt.is_set():
-            start = self._clock()
-            self._cycle_s += 0.2 * (min(start - last_start, 5 * period) - self._cycle_s)
-            last_start = start
-            poll = start >= next_alarm_poll
-            if poll:
-                next_alarm_poll = start + self.config.alarm_poll_period_s
-            try:
-                with self._cycle_lock:
-                    self._cycle(poll)
-            except RigFault as exc:
-                self._on_fault(exc)
-                return
-            except Exception as exc:  # a bug must not leave the arm streaming
-                self._on_fault(RigFault(f"the Dobot I/O thread failed: {exc!r}"))
+            if not self._io_cycle():
                 return
             next_cycle += period
-            # when the held command runs out before the next cycle's exchange would be over, wake
-            # at that moment instead, so that the arm is stopped then, not an exchange later
-            wake = next_cycle
-            hold_deadline = self._hold_deadline() + 1e-4
-            exchange = max(self.cycle_times_s[-5:], default=period / 2) + 1e-3
-            if hold_deadline < next_cycle + exchange:
-                wake = hold_deadline
-            delay = wake - self._clock()
+            delay = self.wake_at(next_cycle) - self._clock()
             if delay > 0:
                 self._stop_evt.wait(delay)
             elif next_cycle - self._clock() < -period:
@@ -714,6 +757,8 @@ class DobotSlave:
                         f"the Dobot on {self.config.port!r} did not finish {what} within "
                         f"{timeout_s:.1f} s; it was force-stopped"
                     )
-                time.sleep(self.config.segment_period_s)
+                self._sleep(self.config.segment_period_s)
+                if not self._threaded:
+                    self.step()
             pose = self._link.get_pose()
             self._resync(pose, index)
