@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from tahsc.controller.task_head import TaskHead
+
 
 def radial_squash(u: torch.Tensor) -> torch.Tensor:
     """a = u tanh(|u|) / |u|: smooth, direction-preserving, |a| < 1 (docs/decisions.md, "Force limiting")."""
@@ -32,8 +34,6 @@ class TaskInput(nn.Module):
 
     def __init__(self, n_pos: int, feature_dim: int, task_dim: int = 1):
         super().__init__()
-        from tahsc.controller.task_head import TaskHead
-
         self.n_pos = n_pos
         self.head = TaskHead(feature_dim, task_dim)
         # start from a code of zero: the standardised features vary mostly with lighting and

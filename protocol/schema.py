@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import tomllib
 import typing
-from dataclasses import fields, is_dataclass
+from dataclasses import fields, is_dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -364,8 +364,6 @@ def _type_name(hint: Any) -> str:
 
 
 def _replace(obj: Any, **values: Any) -> Any:
-    from dataclasses import replace
-
     return replace(obj, **values)
 
 
