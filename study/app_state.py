@@ -16,7 +16,7 @@ from typing import Any
 import streamlit as st
 
 from tahsc.study.pin import PinError, check_pin, pin_is_set, set_pin
-from tahsc.study.runner import AppContext, Runner
+from tahsc.study.runner import AppContext, Runner, operator_message
 
 log = logging.getLogger("tahsc.app")
 DEFAULT_DATA = "data"
@@ -56,8 +56,6 @@ def describe_error(e: BaseException) -> str:
     """The operator's words for an error: the message of one the app expects (they name what is
     wrong and what to do), a damaged store said without command-line advice, and anything else
     as an unexpected problem (never a class name; the details go to the app's log)."""
-    from tahsc.study.runner import operator_message
-
     return operator_message(e)
 
 

@@ -7,9 +7,11 @@ import json
 import sys
 from pathlib import Path
 
+from tahsc.study.sim_check import CHECK_SEED, describe, sim_check  # the standard library only
+
 
 def _cmd_sim_train(args: argparse.Namespace) -> int:
-    from tahsc.study.sim_train import sim_train
+    from tahsc.study.sim_train import sim_train  # deferred: torch costs start-up time (--help)
 
     summary = sim_train(
         out=Path(args.out), seeds=args.seeds, epochs=args.epochs, processes=args.processes,
@@ -22,8 +24,6 @@ def _cmd_sim_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim_check(args: argparse.Namespace) -> int:
-    from tahsc.study.sim_check import describe, sim_check
-
     figures = sim_check(args.policy, episodes=args.episodes, epochs=args.epochs, seed=args.seed,
                         demos=args.demos, user_model=args.user_model)
     print(describe(figures))
@@ -35,8 +35,6 @@ def _cmd_sim_check(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from tahsc.study.sim_check import CHECK_SEED  # the standard library only: --help stays fast
-
     p = argparse.ArgumentParser(prog="tahsc", description="TAHSC haptic shared control: simulation, studies, reports.")
     sub = p.add_subparsers(dest="command", required=True)
 

@@ -32,10 +32,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from tahsc.protocol.engine import EngineError, SubjectEngine, simulator_label
+from tahsc.protocol.participant import RecordingStopped, RigConfig
+from tahsc.protocol.schema import ProtocolError, parse_protocol
+from tahsc.protocol.study import make_participant, make_rig_participant
+from tahsc.study.pin import PinError
 from tahsc.study.services import tlx_due
-from tahsc.subjects import database_url, open_store
+from tahsc.subjects import StoreError, database_url, open_store
+from tahsc.subjects.backup import backup_store
 from tahsc.subjects.check import medium_read_only
+from tahsc.subjects.errors import StoreDamagedError
 from tahsc.vocabulary import OUTCOMES, RigKind
 
 log = logging.getLogger("tahsc.app")
@@ -64,12 +72,6 @@ def operator_message(e: BaseException) -> str:
     """An error in the operator's words: the message of one the app expects (they say what is
     wrong and what to do), a damaged store without command-line advice, anything else as an
     unexpected problem. Never a class name; the traceback goes to the app's log."""
-    from tahsc.protocol.engine import EngineError
-    from tahsc.protocol.schema import ProtocolError
-    from tahsc.study.pin import PinError
-    from tahsc.subjects import StoreError
-    from tahsc.subjects.errors import StoreDamagedError
-
     if isinstance(e, StoreDamagedError):
         return (f"The study store {e.path} is damaged: {e.problem}. Nothing more was written to "
                 "it. Stop the session here; whoever looks after the study's data restores the "
@@ -97,7 +99,6 @@ def rig_options() -> list[RigOption]:
     real: a person at the Touch + Dobot, configured from the environment
     (`RigConfig.real_from_env`: $TAHSC_DOBOT_PORT, $TAHSC_LIBHD, $TAHSC_CAMERA); available only
     when the presence probes find the devices, else listed with what is missing."""
-    from tahsc.protocol.participant import RigConfig
 
     emulated = RigConfig(kind="emulated").problems()
     real_config = RigConfig.real_from_env()
@@ -127,9 +128,6 @@ def make_participant_for(rig: str, store: Any, study: str, subject: str) -> Any:
         raise RunnerError(f"unknown rig {rig!r}; one of {', '.join(o.name for o in rig_options())}")
     if not option.available:
         raise RunnerError(f"the {rig} rig is {option.note}")
-    from tahsc.protocol.participant import RigConfig
-    from tahsc.protocol.schema import parse_protocol
-    from tahsc.protocol.study import make_participant, make_rig_participant
 
     row = store.get_study(study)
     protocol = parse_protocol(row["protocol_toml"], f"study {study!r} protocol")
@@ -406,7 +404,6 @@ class SubjectRun:
 
     # ---- the worker ---------------------------------------------------------------------------
     def _engine_for_run(self) -> Any:
-        from tahsc.protocol.engine import SubjectEngine  # deferred: torch (warmed up meanwhile)
 
         engine = self._engine
         if engine is None or engine.status == "aborted":
@@ -470,7 +467,6 @@ class SubjectRun:
                 self._stop.wait(min(delay, 0.1))
 
     def _labeller(self, result: Any) -> str:
-        from tahsc.protocol.engine import simulator_label
 
         token = uuid.uuid4().hex[:12]
         with self._cv:
@@ -528,8 +524,6 @@ class SubjectRun:
             # one torch thread, as the CLI: DDPG updates and the camera's VGG16 on two threads
             # stall at random on 2-core lab PCs, and the control loop's latency must not depend on
             # another thread (torch's setting is per process; the app does no other torch work)
-            import torch
-
             torch.set_num_threads(1)  # per thread under OpenMP: this worker's
             self.torch_threads = torch.get_num_threads()
             engine = self._engine_for_run()
@@ -545,7 +539,6 @@ class SubjectRun:
                            on_episode=self._on_episode, on_step=self._on_step)
             self._after_run(engine)
         except Exception as e:
-            from tahsc.protocol.participant import RecordingStopped
 
             stopped = isinstance(e, RecordingStopped)
             if not stopped:
@@ -663,7 +656,6 @@ def back_up_in_background(store: Any, done: Callable[[Any, str | None], None]) -
     data_dir = store.data_dir
 
     def work() -> None:
-        from tahsc.subjects.backup import backup_store
 
         with _BACKUP_LOCK:
             try:
@@ -695,8 +687,6 @@ def _warm_up_torch() -> None:
 
     def warm() -> None:
         try:
-            import torch
-
             torch.optim.Adam([torch.zeros(1, requires_grad=True)])
         except Exception:  # only a head start: the engine imports for real when it needs to
             log.debug("torch warm-up failed", exc_info=True)

@@ -15,6 +15,7 @@ from tahsc.controller.episode import EpisodeConfig, run_episode
 from tahsc.rig.demos import DemoStyle, default_demos, generate_demos
 from tahsc.rig.sim import SimConfig, SimRig
 from tahsc.rig.simulated_subject import PracticedSimRig, SimulatedSubject, SubjectTraits
+from tahsc.vocabulary import Samples
 
 # Regression fixture: the sha256 of Subject 0's fixed-seed trace below, produced by the code
 # BEFORE the population traits existed (commit c75a59a's rig/ and controller/, extracted with
@@ -129,6 +130,6 @@ def test_the_same_forces_give_the_same_episode_whatever_produced_them() -> None:
     demos = s.demonstrations(3)
     field = lambda o: np.array([0.5, 0.3 * np.cos(30 * o[3]), 0.4])  # noqa: E731
     first = run_episode(s.make_rig(demos, seed=9), 1, field, EpisodeConfig())
-    forces = iter(first.samples[:, 7:10])
+    forces = iter(first.samples[:, Samples.FORCE])
     replay = run_episode(s.make_rig(demos, seed=9), 1, lambda o: next(forces), EpisodeConfig())
     np.testing.assert_array_equal(first.samples, replay.samples)

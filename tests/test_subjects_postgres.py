@@ -20,6 +20,7 @@ from protocol_kit import PG_ADMIN_URL
 from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store, schema
 from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import episodes_table, samples_table
+from tahsc.vocabulary import Samples
 
 pytestmark = pytest.mark.skipif(not PG_ADMIN_URL, reason="set TAHSC_TEST_PG_URL "
                                 "(make test-postgres starts a local server)")
@@ -39,7 +40,7 @@ def test_round_trip_on_postgresql(pg_url: str, tmp_path: Path) -> None:
             store.add_episode(synthetic_episode_meta(sid), samples[:, :5])
         assert episodes_table(store)["episode_id"].tolist() == [eid]
         got = samples_table(store, [eid])
-        assert len(got) == 300 and got["haptic_x_mm"].tolist() == samples[:, 1].tolist()
+        assert len(got) == 300 and got["haptic_x_mm"].tolist() == samples[:, Samples.HAPTIC_POS][:, 0].tolist()
         pid = store.add_policy("S00", b"weights", {"hyperparameters": {"gamma": 0.99}},
                                trained_on_episode_ids=[eid])
         store.mark_policy_zero(pid)
@@ -58,20 +59,19 @@ def test_round_trip_on_postgresql(pg_url: str, tmp_path: Path) -> None:
         assert again.get_session(sid)["status"] == "running"
 
 
-def test_commit_time_on_postgresql(pg_url: str, tmp_path: Path) -> None:
-    # bench_commit_episode measures SQLite; the same measurement by hand, on PostgreSQL
-    import statistics
-    import time
-
+def test_many_episodes_commit_whole_on_postgresql(pg_url: str, tmp_path: Path) -> None:
+    # a session's worth of commits, each with its samples (how long one takes is a benchmark's
+    # figure, not a test's: bench/, the store's commit time)
     with Store(url=pg_url, data_dir=tmp_path) as store:
         store.add_study("bench", "", seed=0)
         code = store.add_subject("bench")
         sid = store.open_session(code, rig="sim")
         samples = synthetic_samples(300)
-        times = []
-        for i in range(30):
-            t0 = time.perf_counter()
-            store.add_episode(synthetic_episode_meta(sid, epoch=1 + i // 2, episode=i % 2), samples)
-            times.append((time.perf_counter() - t0) * 1000)
-        print(f"PostgreSQL add_episode median {statistics.median(times):.1f} ms")
-        assert statistics.median(times) < 100
+        ids = [store.add_episode(synthetic_episode_meta(sid, epoch=1 + i // 2, episode=i % 2),
+                                 samples) for i in range(30)]
+        table = episodes_table(store)
+        assert table["episode_id"].tolist() == ids
+        assert table["epoch"].tolist() == [1 + i // 2 for i in range(30)]
+        got = samples_table(store, ids)
+        assert len(got) == 30 * 300
+        assert got[got["episode_id"] == ids[-1]]["reward"].tolist() == samples[:, Samples.REWARD].tolist()
