@@ -8,10 +8,12 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from tahsc.rig.dobot import commands as cmd
 from tahsc.rig.dobot.alarms import Alarm
-from tahsc.rig.dobot.commands import CPMode, CPParams
+from tahsc.rig.dobot.commands import CPMode, CPParams, decode_alarms
 from tahsc.rig.dobot.emulator import HOME_POSE_MM, DobotEmulator, EmulatorConfig
 from tahsc.rig.dobot.link import DobotLink, DobotTimeout
+from tahsc.rig.dobot.protocol import decode
 from tahsc.rig.interface import RigFault
 
 START_MM = (220.0, 0.0, 30.0)
@@ -108,7 +110,6 @@ def model(**config) -> tuple[DobotEmulator, ManualClock]:
 
 def ask(emu: DobotEmulator, clock: ManualClock, request) -> bytes:
     """Send one request at the clock's time; the answer's params."""
-    from tahsc.rig.dobot.protocol import decode
 
     answer = emu.request(request.to_bytes(), at=clock.t)
     assert answer is not None, f"no answer to {request.name}"
@@ -125,20 +126,18 @@ def run_until(emu: DobotEmulator, clock: ManualClock, done, step_s: float = 0.00
 
 
 def test_force_stop_aborts_at_once_and_comes_to_rest_at_its_deceleration() -> None:
-    from tahsc.rig.dobot import commands as c
-
     emu, clock = model()
     d = emu.config.force_stop_decel_mm_s2
-    first = c.decode_index(ask(emu, clock, c.cp_cmd_request(0.0, 100.0, 0.0, 150.0)))
-    ask(emu, clock, c.cp_cmd_request(0.0, 20.0, 0.0, 150.0))
+    first = cmd.decode_index(ask(emu, clock, cmd.cp_cmd_request(0.0, 100.0, 0.0, 150.0)))
+    ask(emu, clock, cmd.cp_cmd_request(0.0, 20.0, 0.0, 150.0))
     run_until(emu, clock, lambda: emu.speed_mm_s() >= 150.0)
     v, p = emu.speed_mm_s(), emu.pose_mm()
-    ask(emu, clock, c.queue_force_stop_request())
+    ask(emu, clock, cmd.queue_force_stop_request())
     clock.t += 0.002
     # aborted at once, but not a dead stop: the tip is still braking 2 ms later
     assert 0.0 < emu.speed_mm_s() < v
     assert emu.queue_length() == 1  # the second segment stays queued, not executed
-    assert c.decode_index(ask(emu, clock, c.current_index_request())) == first  # counts as done
+    assert cmd.decode_index(ask(emu, clock, cmd.current_index_request())) == first  # counts as done
     clock.t += v / d + 0.01
     rest = emu.pose_mm()
     assert emu.speed_mm_s() == 0.0
@@ -149,35 +148,33 @@ def test_force_stop_aborts_at_once_and_comes_to_rest_at_its_deceleration() -> No
     clock.t += 0.05
     assert np.allclose(emu.pose_mm(), rest, atol=1e-12), "the queue stays stopped"
     # after clear + start, a relative segment starts from where the arm came to rest
-    ask(emu, clock, c.queue_clear_request())
+    ask(emu, clock, cmd.queue_clear_request())
     assert emu.queue_length() == 0
-    ask(emu, clock, c.queue_start_request())
-    index = c.decode_index(ask(emu, clock, c.cp_cmd_request(0.0, 0.0, 5.0, 50.0)))
-    run_until(emu, clock, lambda: c.decode_index(ask(emu, clock, c.current_index_request())) >= index)
+    ask(emu, clock, cmd.queue_start_request())
+    index = cmd.decode_index(ask(emu, clock, cmd.cp_cmd_request(0.0, 0.0, 5.0, 50.0)))
+    run_until(emu, clock, lambda: cmd.decode_index(ask(emu, clock, cmd.current_index_request())) >= index)
     assert np.allclose(emu.pose_mm(), rest + (0.0, 0.0, 5.0), atol=1e-9)
 
 
 def test_stop_exec_finishes_the_current_command_and_clear_keeps_it() -> None:
-    from tahsc.rig.dobot import commands as c
-
     emu, clock = model()
-    first = c.decode_index(ask(emu, clock, c.cp_cmd_request(0.0, 10.0, 0.0, 50.0)))
-    ask(emu, clock, c.cp_cmd_request(0.0, 10.0, 0.0, 50.0))
+    first = cmd.decode_index(ask(emu, clock, cmd.cp_cmd_request(0.0, 10.0, 0.0, 50.0)))
+    ask(emu, clock, cmd.cp_cmd_request(0.0, 10.0, 0.0, 50.0))
     clock.t += 0.05
-    ask(emu, clock, c.queue_stop_request())  # 241: the current command is finished, the next waits
-    index_now = lambda: c.decode_index(ask(emu, clock, c.current_index_request()))  # noqa: E731
+    ask(emu, clock, cmd.queue_stop_request())  # 241: the current command is finished, the next waits
+    index_now = lambda: cmd.decode_index(ask(emu, clock, cmd.current_index_request()))  # noqa: E731
     run_until(emu, clock, lambda: index_now() >= first)
     clock.t += 0.05
     assert np.allclose(emu.pose_mm(), np.add(START_MM, (0.0, 10.0, 0.0)), atol=1e-9)
     assert emu.speed_mm_s() == 0.0 and emu.queue_length() == 1
-    ask(emu, clock, c.queue_clear_request())
-    ask(emu, clock, c.queue_start_request())
+    ask(emu, clock, cmd.queue_clear_request())
+    ask(emu, clock, cmd.queue_start_request())
     # 245 while a command executes: it goes on to its end, the ones queued behind it are dropped
-    index = c.decode_index(ask(emu, clock, c.cp_cmd_request(0.0, 0.0, 10.0, 50.0)))
-    ask(emu, clock, c.cp_cmd_request(0.0, 0.0, 10.0, 50.0))
+    index = cmd.decode_index(ask(emu, clock, cmd.cp_cmd_request(0.0, 0.0, 10.0, 50.0)))
+    ask(emu, clock, cmd.cp_cmd_request(0.0, 0.0, 10.0, 50.0))
     clock.t += 0.05
     assert emu.queue_length() == 2
-    ask(emu, clock, c.queue_clear_request())
+    ask(emu, clock, cmd.queue_clear_request())
     run_until(emu, clock, lambda: index_now() >= index)
     clock.t += 0.05
     assert np.allclose(emu.pose_mm(), np.add(START_MM, (0.0, 10.0, 10.0)), atol=1e-9)
@@ -185,15 +182,13 @@ def test_stop_exec_finishes_the_current_command_and_clear_keeps_it() -> None:
 
 
 def test_a_ptp_move_runs_at_the_set_speed_on_the_injected_clock() -> None:
-    from tahsc.rig.dobot import commands as c
-
     emu, clock = model()
-    ask(emu, clock, c.ptp_coordinate_params_request(c.PTPCoordinateParams(100.0, 100.0, 400.0, 400.0)))
-    ask(emu, clock, c.ptp_common_params_request(c.PTPCommonParams(50.0, 100.0)))  # 50 mm/s
+    ask(emu, clock, cmd.ptp_coordinate_params_request(cmd.PTPCoordinateParams(100.0, 100.0, 400.0, 400.0)))
+    ask(emu, clock, cmd.ptp_common_params_request(cmd.PTPCommonParams(50.0, 100.0)))  # 50 mm/s
     target = (220.0, 40.0, 30.0)  # 40 mm along +y
-    index = c.decode_index(ask(emu, clock, c.ptp_cmd_request(c.PTPCmd(c.PTPMode.MOVL_XYZ, *target, 0.0))))
+    index = cmd.decode_index(ask(emu, clock, cmd.ptp_cmd_request(cmd.PTPCmd(cmd.PTPMode.MOVL_XYZ, *target, 0.0))))
     speeds, path = [], []
-    while c.decode_index(ask(emu, clock, c.current_index_request())) < index:
+    while cmd.decode_index(ask(emu, clock, cmd.current_index_request())) < index:
         clock.t += 0.001
         speeds.append(emu.speed_mm_s())
         path.append(emu.pose_mm())
@@ -205,15 +200,13 @@ def test_a_ptp_move_runs_at_the_set_speed_on_the_injected_clock() -> None:
     assert np.allclose(pts[:, [0, 2]], [220.0, 30.0], atol=1e-6), "MOVL: a straight line"
     assert np.allclose(emu.pose_mm(), target, atol=1e-9)
     # the real joint limits: a target the rear arm cannot reach is refused, and nothing moves
-    index = c.decode_index(ask(emu, clock, c.ptp_cmd_request(c.PTPCmd(c.PTPMode.MOVJ_XYZ, 150.0, 0.0, 140.0, 0.0))))
+    index = cmd.decode_index(ask(emu, clock, cmd.ptp_cmd_request(cmd.PTPCmd(cmd.PTPMode.MOVJ_XYZ, 150.0, 0.0, 140.0, 0.0))))
     clock.t += 0.1
-    assert Alarm.PLAN_INV_LIMIT in cmd_alarms(ask(emu, clock, c.get_alarms_request()))
+    assert Alarm.PLAN_INV_LIMIT in cmd_alarms(ask(emu, clock, cmd.get_alarms_request()))
     assert np.allclose(emu.pose_mm(), target, atol=1e-12)
 
 
 def cmd_alarms(params: bytes) -> frozenset[int]:
-    from tahsc.rig.dobot.commands import decode_alarms
-
     return decode_alarms(params)
 
 

@@ -266,34 +266,28 @@ def test_parser_finds_every_frame_however_the_stream_is_cut(
 
 
 def test_clear_alarms_is_id_20_with_rw_set_as_the_dll_sends_it() -> None:
-    from tahsc.rig.dobot import commands as c
-
     # ProtocolAlarmsState = 20; ClearAllAlarmsState sends it with rw = 1, no params
-    assert c.clear_alarms_request().to_bytes().hex(" ") == "aa aa 02 14 01 eb"
-    assert c.get_alarms_request().to_bytes().hex(" ") == "aa aa 02 14 00 ec"
+    assert cmd.clear_alarms_request().to_bytes().hex(" ") == "aa aa 02 14 01 eb"
+    assert cmd.get_alarms_request().to_bytes().hex(" ") == "aa aa 02 14 00 ec"
 
 
 def test_ptp_layouts_match_the_dll_structs() -> None:
-    import struct
-
-    from tahsc.rig.dobot import commands as c
-
     # PTPCmd: uint8 ptpMode; float x, y, z, r (17 bytes, packed)
-    req = c.ptp_cmd_request(c.PTPCmd(c.PTPMode.MOVL_XYZ, 200.0, -10.0, 30.0, 5.0))
+    req = cmd.ptp_cmd_request(cmd.PTPCmd(cmd.PTPMode.MOVL_XYZ, 200.0, -10.0, 30.0, 5.0))
     assert req.cmd_id == 84 and req.write and req.queued
     assert req.params == bytes([2]) + struct.pack("<4f", 200.0, -10.0, 30.0, 5.0)
-    assert c.decode_ptp_cmd(req.params) == c.PTPCmd(c.PTPMode.MOVL_XYZ, 200.0, -10.0, 30.0, 5.0)
+    assert cmd.decode_ptp_cmd(req.params) == cmd.PTPCmd(cmd.PTPMode.MOVL_XYZ, 200.0, -10.0, 30.0, 5.0)
     with pytest.raises(FrameError, match="ptpMode 10"):
-        c.decode_ptp_cmd(bytes([10]) + bytes(16))
+        cmd.decode_ptp_cmd(bytes([10]) + bytes(16))
     with pytest.raises(ValueError, match="non-finite"):
-        c.ptp_cmd_request(c.PTPCmd(c.PTPMode.MOVJ_XYZ, float("nan"), 0.0, 0.0, 0.0))
-    coord = c.PTPCoordinateParams(100.0, 50.0, 300.0, 60.0)
-    assert c.encode_ptp_coordinate_params(coord) == struct.pack("<4f", 100.0, 50.0, 300.0, 60.0)
-    assert c.decode_ptp_coordinate_params(c.encode_ptp_coordinate_params(coord)) == coord
-    joint = c.PTPJointParams((1.0, 2.0, 3.0, 4.0), (5.0, 6.0, 7.0, 8.0))
-    assert c.encode_ptp_joint_params(joint) == struct.pack("<8f", *range(1, 9))
-    assert c.decode_ptp_joint_params(c.encode_ptp_joint_params(joint)) == joint
-    assert c.encode_ptp_jump_params(c.PTPJumpParams(20.0, 80.0)) == struct.pack("<2f", 20.0, 80.0)
-    assert c.encode_ptp_common_params(c.PTPCommonParams(50.0, 25.0)) == struct.pack("<2f", 50.0, 25.0)
-    assert [int(m) for m in c.PTPMode] == list(range(10))
-    assert c.decode_home_params(c.encode_home_params(1.0, 2.0, 3.0, 4.0)) == (1.0, 2.0, 3.0, 4.0)
+        cmd.ptp_cmd_request(cmd.PTPCmd(cmd.PTPMode.MOVJ_XYZ, float("nan"), 0.0, 0.0, 0.0))
+    coord = cmd.PTPCoordinateParams(100.0, 50.0, 300.0, 60.0)
+    assert cmd.encode_ptp_coordinate_params(coord) == struct.pack("<4f", 100.0, 50.0, 300.0, 60.0)
+    assert cmd.decode_ptp_coordinate_params(cmd.encode_ptp_coordinate_params(coord)) == coord
+    joint = cmd.PTPJointParams((1.0, 2.0, 3.0, 4.0), (5.0, 6.0, 7.0, 8.0))
+    assert cmd.encode_ptp_joint_params(joint) == struct.pack("<8f", *range(1, 9))
+    assert cmd.decode_ptp_joint_params(cmd.encode_ptp_joint_params(joint)) == joint
+    assert cmd.encode_ptp_jump_params(cmd.PTPJumpParams(20.0, 80.0)) == struct.pack("<2f", 20.0, 80.0)
+    assert cmd.encode_ptp_common_params(cmd.PTPCommonParams(50.0, 25.0)) == struct.pack("<2f", 50.0, 25.0)
+    assert [int(m) for m in cmd.PTPMode] == list(range(10))
+    assert cmd.decode_home_params(cmd.encode_home_params(1.0, 2.0, 3.0, 4.0)) == (1.0, 2.0, 3.0, 4.0)

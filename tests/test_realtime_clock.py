@@ -3,13 +3,17 @@ resync policy, and a short real run on this (shared, loaded) machine."""
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 
 import numpy as np
+import pandas as pd
 import pytest
 
-from tahsc.rig.interface import Clock, RigFault
+from tahsc.analysis.stats import holm_adjust
+from tahsc.rig.emulated import EmulatedRig
+from tahsc.rig.interface import Clock, ForceLimits, MasterReading, RigFault, SlaveReading
 from tahsc.rig.realtime import (
     RIG_SWITCH_INTERVAL_S,
     RealTimeClock,
@@ -158,7 +162,6 @@ def test_a_real_second_at_100_hz():
 
 class _Counting:
     def __init__(self):
-        from tahsc.rig.interface import ForceLimits, MasterReading, SlaveReading
         self.limits = ForceLimits(1.0, 1.0)
         self.calls: list[str] = []
         self._m, self._s = MasterReading, SlaveReading
@@ -212,10 +215,6 @@ def test_tuning_is_off_by_default_and_restored():
 
 
 def test_an_open_rig_holds_a_short_switch_interval_and_a_frozen_heap_until_the_last_close():
-    import gc
-
-    from tahsc.rig.emulated import EmulatedRig
-
     before = sys.getswitchinterval()
     assert before > RIG_SWITCH_INTERVAL_S and gc.get_freeze_count() == 0
     assert hold_realtime_process(None) is False and sys.getswitchinterval() == before
@@ -240,12 +239,6 @@ def test_an_open_rig_holds_a_short_switch_interval_and_a_frozen_heap_until_the_l
 def test_a_report_built_while_a_rig_is_open_leaves_its_heap_frozen():
     """The app builds reports in the process that holds an open rig: Holm's adjustment freezes
     the heap for its own loop, and must not unfreeze the rig's (gc.freeze does not nest)."""
-    import gc
-
-    import pandas as pd
-
-    from tahsc.analysis.stats import holm_adjust
-    from tahsc.rig.emulated import EmulatedRig
 
     table = pd.DataFrame({"family": ["a", "a", "b", "b"], "p": [0.01, 0.04, 0.2, 0.03]})
     rig = EmulatedRig("simulated", seed=0)

@@ -13,9 +13,13 @@ from tahsc.controller.episode import EpisodeConfig, run_episode
 from tahsc.rig.demos import default_demos
 from tahsc.rig.dobot import WorkspaceBox
 from tahsc.rig.dobot.alarms import Alarm
+from tahsc.rig.dobot.kinematics import MagicianGeometry
 from tahsc.rig.emulated import EmulatedRig
 from tahsc.rig.interface import Rig
 from tahsc.rig.real import RigGeometry, first_unreachable, task_workspace
+from tahsc.rig.simulated_subject import Population, SimulatedSubject
+from tahsc.rig.touch import TouchConfig
+from tahsc.rig.touch.stub import find_c_compiler
 from tahsc.vocabulary import Samples
 
 TIMING_KEYS = {"loop_jitter_p50_ms", "loop_jitter_p99_ms", "loop_jitter_max_ms", "loop_overruns", "loop_ticks"}
@@ -73,8 +77,6 @@ def test_the_papers_map_does_not_fit_a_real_magician_and_the_check_names_where()
 def test_simulated_subjects_paths_fit_with_a_margin(spread):
     """Every sample of 20 simulated subjects' demonstrations (both directions) is reachable with
     5 deg to spare on every joint under the rig's arm map."""
-    from tahsc.rig.dobot.kinematics import MagicianGeometry
-    from tahsc.rig.simulated_subject import Population, SimulatedSubject
 
     narrowed = MagicianGeometry(j1_range_deg=(-85.0, 85.0), j2_range_deg=(5.0, 80.0),
                                 j3_range_deg=(-5.0, 90.0))
@@ -210,11 +212,8 @@ def test_a_latched_loop_watchdog_fails_the_stalled_episode():
 
 
 def test_the_touch_stub_as_master():
-    from tahsc.rig.touch.stub import find_c_compiler
-
     if find_c_compiler() is None:
         pytest.skip("no C compiler to build the libHD stub (install gcc)")
-    from tahsc.rig.touch import TouchConfig
 
     # a longer servo watchdog than the Touch's 50 ms, so a loaded machine's stall does not trip it
     rig = EmulatedRig("touch-stub", move_speed_mm_s=150.0, touch_config=TouchConfig(watchdog_timeout_s=0.25))

@@ -11,17 +11,20 @@ import threading
 
 import numpy as np
 import pytest
+from protocol_kit import rig_micro_protocol
 
 from tahsc.protocol.engine import SubjectEngine
-from protocol_kit import rig_micro_protocol
 from tahsc.protocol.participant import Participant
-from tahsc.rig.assembly import RigConfig, RigParticipant
 from tahsc.protocol.plan import plan_slots
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import make_rig_participant, simulated_subject
+from tahsc.rig.assembly import RigConfig, RigParticipant
 from tahsc.rig.demos import DemoSet
 from tahsc.rig.dobot.alarms import Alarm
 from tahsc.rig.dobot.commands import CommandId
+from tahsc.rig.emulated import emulated_devices
+from tahsc.rig.real import RigGeometry
+from tahsc.rig.touch.stub import StubControl
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
 
@@ -145,7 +148,6 @@ def test_the_demonstrations_are_recorded_from_the_rig(session):
 
 def _arm_goal(session, direction):
     """The emulated rig's arm-side goal: from the subject's own demos, under the protocol's map."""
-    from tahsc.rig.real import RigGeometry
 
     intended = simulated_subject(session["protocol"], 3, "S00").demonstrations(1)
     return RigGeometry.from_demos(intended).start_goal(direction)[3]
@@ -193,8 +195,6 @@ def test_the_real_rig_waits_for_the_stylus_and_gives_up_recording(tmp_path):
     """RealRig on the Touch stub (its stylus follows a fixed path away from the start) and the
     Dobot emulator: every recording attempt waits for the stylus at the start point, then fails;
     after max_attempts the recording gives up with what to do; close() zeroes the force."""
-    from tahsc.rig.emulated import emulated_devices
-    from tahsc.rig.touch.stub import StubControl
 
     with emulated_devices(touch_stub=True) as env:
         if env["libhd"] is None:

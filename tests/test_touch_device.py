@@ -3,6 +3,7 @@ compiler: the binding, the servo callback and its safety layer run for real on a
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 import subprocess
 import sys
@@ -22,7 +23,13 @@ from tahsc.rig.touch import (
     WatchdogTripped,
     find_hd_library,
 )
-from tahsc.rig.touch.hd_api import HD_COMM_ERROR, HD_DEVICE_ALREADY_INITIATED, HD_DEVICE_FAULT
+from tahsc.rig.touch.hd_api import (
+    HD_COMM_ERROR,
+    HD_DEVICE_ALREADY_INITIATED,
+    HD_DEVICE_FAULT,
+    HD_WARM_MOTORS,
+    is_warning,
+)
 from tahsc.rig.touch.stub import StubControl, build_stub, find_c_compiler
 
 LIMIT_N = 0.88  # the stub's nominal continuous force
@@ -97,8 +104,6 @@ def test_library_path_from_argument_then_env(monkeypatch):
 
 
 def test_no_library_anywhere_says_what_to_do(monkeypatch):
-    import ctypes.util
-
     monkeypatch.delenv("TAHSC_LIBHD", raising=False)
     monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
     with pytest.raises(TouchUnavailable, match="TAHSC_LIBHD"):
@@ -108,7 +113,6 @@ def test_no_library_anywhere_says_what_to_do(monkeypatch):
 def test_bad_library_path_and_wrong_library_are_clear():
     with pytest.raises(TouchUnavailable, match="cannot load .*TAHSC_LIBHD"):
         TouchDevice(library="/nonexistent/libHD.so")
-    import ctypes.util
 
     libm = ctypes.util.find_library("m")
     with pytest.raises(TouchUnavailable, match="no function hdInitDevice"):
@@ -404,8 +408,6 @@ def test_wrong_shape_is_a_value_error(open_device):
 
 
 def test_a_warm_motors_warning_is_logged_and_the_servo_carries_on(open_device, stub):
-    from tahsc.rig.touch.hd_api import HD_WARM_MOTORS, is_warning
-
     assert is_warning(HD_WARM_MOTORS) and not is_warning(HD_COMM_ERROR)
     device = open_device()
     hold(device, [0.5, 0.0, 0.0], 0.05)
