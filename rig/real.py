@@ -68,6 +68,7 @@ from tahsc.rig.realtime import (
     hold_realtime_process,
     release_realtime_process,
 )
+from tahsc.vocabulary import RigKind
 
 
 class EmergencyStop(RigFault):
@@ -326,7 +327,7 @@ class RealRig:
             gets the GIL back quickly from the app's page renders; None leaves the process alone.
     """
 
-    kind = "real"
+    kind: str = RigKind.REAL.value
 
     def __init__(
         self,

@@ -24,7 +24,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from tahsc.rig.interface import ForceLimits, MasterReading, MasterSide, RigFault, SlaveSide
+from tahsc.rig.interface import ForceLimits, MasterReading, MasterSide, Rearmable, RigFault, SlaveSide
 
 
 def _default_yield() -> None:
@@ -288,9 +288,8 @@ class WatchdogMaster:
     def rearm(self) -> None:
         """Clear a trip; also rearms the wrapped master if it has a `rearm` of its own."""
         self.watchdog.rearm()
-        inner_rearm = getattr(self.inner, "rearm", None)
-        if callable(inner_rearm):
-            inner_rearm()
+        if isinstance(self.inner, Rearmable):
+            self.inner.rearm()
 
     def close(self) -> None:
         """Zero the force and stop the watchdog thread (the wrapped master is not closed)."""

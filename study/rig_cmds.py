@@ -66,12 +66,13 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
     if not (seconds > 0 and rate_hz > 0):
         raise ValueError("--seconds and --rate-hz must be positive")
     camera = None if args.no_camera else args.camera
-    if args.rig == "real" and camera is None and not args.no_camera:
+    kind = RigKind(args.rig)
+    if kind is RigKind.REAL and camera is None and not args.no_camera:
         camera = 0
     task = task_of(args.demos, args.arm_xi, None if args.arm_offset is None else tuple(args.arm_offset))
     common = dict(camera=None if camera is None else _camera_arg(str(camera)), seconds=seconds,
                   period_s=1.0 / rate_hz, require_camera=camera is not None, task=task)
-    if args.rig == "emulated":
+    if kind is RigKind.EMULATED:
         report = check_emulated_rig(libhd=args.libhd, **common)
     else:
         report = check_rig(port=args.port, libhd=args.libhd, **common)
