@@ -18,7 +18,7 @@ from tahsc.controller.noise import ARProcess
 from tahsc.controller.reward import assistive_reward, terminal_reward
 from tahsc.controller.teleop import TeleopConfig, manipulator_velocity
 from tahsc.rig.interface import Rig, RigFault, effective_force_limit, safe_force
-from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS, Samples
+from tahsc.vocabulary import OUTCOMES, SAMPLE_VALUE_COLUMNS, Outcome, Samples
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps one observation to an action in the unit ball (force / f_max)."""
@@ -92,12 +92,12 @@ class EpisodeResult:
         (by the caller) and the episode repeated."""
         if self.labelled:
             raise RuntimeError("episode already labelled")
-        if outcome not in ("successful", "unsuccessful", "failed"):
+        if outcome not in OUTCOMES:
             raise ValueError(f"outcome must be successful, unsuccessful or failed, not {outcome!r}")
         self.outcome = outcome
         self.labelled = True
-        if outcome != "failed" and self.steps > 0:
-            self.rew[-1] += terminal_reward(outcome == "successful")
+        if outcome != Outcome.FAILED and self.steps > 0:
+            self.rew[-1] += terminal_reward(outcome == Outcome.SUCCESSFUL)
             self.absorbing[-1] = 1.0
             self.samples[-1, Samples.REWARD] = self.rew[-1]
         return self
@@ -147,7 +147,7 @@ def run_episode(
     n_obs_hint = 7
     obs_l, act_l, rew_l, nobs_l, samp_l = [], [], [], [], []
     tel = config.teleop
-    outcome, timeout, info = "unsuccessful", False, {}
+    outcome, timeout, info = Outcome.UNSUCCESSFUL.value, False, {}
     f_max = effective_force_limit(config.f_max_n, rig.master.limits)
     if f_max != config.f_max_n:
         info["f_max_effective_n"] = f_max
@@ -168,7 +168,7 @@ def run_episode(
         for step in range(max_steps):
             stop = should_stop() if should_stop is not None else None
             if stop:
-                outcome = "failed"
+                outcome = Outcome.FAILED.value
                 info["stopped"] = stop if isinstance(stop, str) else "operator"
                 break
             a = policy(obs) if policy is not None else np.zeros(3)
@@ -198,12 +198,12 @@ def run_episode(
                 on_step(step, row)
             obs = next_obs
             if float(np.linalg.norm(s.position_mm - goal)) < tol:
-                outcome = "successful"
+                outcome = Outcome.SUCCESSFUL.value
                 break
         else:
-            outcome, timeout = "unsuccessful", True
+            outcome, timeout = Outcome.UNSUCCESSFUL.value, True
     except RigFault as e:
-        outcome = "failed"
+        outcome = Outcome.FAILED.value
         info["fault"] = str(e)
     finally:
         try:
@@ -211,7 +211,7 @@ def run_episode(
             rig.slave.stop()
             info.update(rig.end_episode() or {})
         except RigFault as e:  # the session survives a device that fails while stopping
-            outcome = "failed"
+            outcome = Outcome.FAILED.value
             info["fault_on_stop"] = str(e)
     n = len(rew_l)
     d = n_obs_hint

@@ -163,7 +163,7 @@ class EngineCamera:
         ctx = self.ctx
         if ctx.task_source != TaskSource.CAMERA:
             return
-        if not getattr(ctx.participant, "has_camera", False):
+        if not ctx.participant.has_camera:
             raise EngineError(
                 f"the study {ctx.study!r} takes its task code from the camera ([task] source = "
                 f"\"camera\") but {ctx.subject}'s {ctx.participant.rig_name} rig has no camera "

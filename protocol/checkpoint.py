@@ -7,7 +7,7 @@ stopped, as bytes for `Store.save_checkpoint`, readable with `torch.load(weights
                                       number, the episode waiting to be committed, if any, the
                                       code version that wrote it, and the policy-zero candidate
                                       whose run it holds, for Subject 0 with K > 1 candidates),
-     "pending_samples": float64 tensor (n, 14) of that episode (0 rows if none)}
+     "pending_samples": float64 tensor (n, len(SAMPLE_VALUE_COLUMNS)) of that episode (0 rows if none)}
 
 Non-tensor state travels as one JSON string, so nothing but tensors, dicts and strings is
 unpickled.
@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS
 
 FORMAT = "tahsc-engine-checkpoint/1"
 
@@ -74,7 +76,7 @@ def checkpoint_bytes(ck: Checkpoint) -> bytes:
         "code_version": ck.code_version,
         **({} if ck.candidate is None else {"candidate": int(ck.candidate)}),
     }
-    samples = np.zeros((0, 14)) if ck.pending_samples is None else ck.pending_samples
+    samples = np.zeros((0, len(SAMPLE_VALUE_COLUMNS))) if ck.pending_samples is None else ck.pending_samples
     payload = {
         "format": FORMAT,
         "agent": ck.agent,

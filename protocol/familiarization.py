@@ -13,8 +13,8 @@ from tahsc.files import atomic_write, sha256_hex
 from tahsc.protocol.camera import EngineCamera
 from tahsc.protocol.context import EngineError, SessionContext
 from tahsc.protocol.engine_state import DemosRef, TaskExample
-from tahsc.protocol.participant import RecordingStopped
 from tahsc.rig.demos import DemoSet
+from tahsc.rig.interface import RecordingStopped
 
 
 class Familiarization:
@@ -67,12 +67,11 @@ class Familiarization:
             seen = len(faults) if faults is not None else 0
             examples: list[TaskExample] = []
             try:
-                # the participant's hooks (the app's pause and live view), where it has them
+                # the participant's hooks (the app's pause and live view; None in simulation)
                 x = calibrate_x(rig, ctx.base_config, seed=ctx.s.calibration_seed,
                                 task=self.camera.task(),
                                 on_episode=self.camera.calibration_recorder(attempt, examples),
-                                should_stop=getattr(participant, "should_stop", None),
-                                on_step=getattr(participant, "on_step", None))
+                                should_stop=participant.should_stop, on_step=participant.on_step)
             except CalibrationStopped as e:
                 raise RecordingStopped(f"{e} for {ctx.subject}; nothing was stored: continue the "
                                        "session to calibrate again") from e

@@ -62,7 +62,7 @@ def check_policy_file(path: Path, *, episodes: int, epochs: int, seed: int, demo
     return {
         "policy": str(path),
         "weights_sha256": meta.get("weights_sha256"),
-        "task_source": "camera" if camera else "given",
+        "task_source": (TaskSource.CAMERA if camera else TaskSource.GIVEN).value,
         "simulator_seed": seed,
         "user_model": user_model,
         "x_mm_s": float(meta["x_mm_s"]),

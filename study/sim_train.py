@@ -11,6 +11,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tahsc.vocabulary import TaskSource
+
+TASK_SOURCES: tuple[str, ...] = tuple(s.value for s in TaskSource)
+
 
 def reproduction_figures(curves: pd.DataFrame, unassisted_time_s: float) -> dict:
     """The figures the issue's targets are stated in."""
@@ -44,8 +48,8 @@ def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None
     from tahsc.simstudy.reproduction import CURVE_COLUMNS, SimSetup, run_seeds
 
     ddpg = DDPGConfig(actor_lr=1e-3, critic_lr=1e-4) if paper_lr else DDPGConfig()
-    if task_source not in ("given", "camera"):
-        raise ValueError(f"--task-source must be given or camera, not {task_source!r}")
+    if task_source not in TASK_SOURCES:
+        raise ValueError(f"--task-source must be {' or '.join(TASK_SOURCES)}, not {task_source!r}")
     if task_aux_weight is not None:
         if not (task_aux_weight >= 0 and np.isfinite(task_aux_weight)):
             raise ValueError(f"--task-aux-weight must be a finite number >= 0, got {task_aux_weight}")
@@ -61,7 +65,8 @@ def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None
         bar = tqdm(total=seeds * epochs, unit="epoch", desc=f"training {seeds} seed(s)")
     results = run_seeds(config, seed_list, setup=SimSetup(
         demos_path=demos, sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0},
-        camera=task_source == "camera", frames_dir=str(out / "frames") if task_source == "camera" else None), processes=processes,
+        camera=task_source == TaskSource.CAMERA,
+        frames_dir=str(out / "frames") if task_source == TaskSource.CAMERA else None), processes=processes,
                         on_progress=(lambda s, k, n: bar.update(1)) if bar else None)
     if bar:
         bar.close()
