@@ -205,6 +205,18 @@ class Rig(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
+class FaultLog(Protocol):
+    """A rig that keeps a log of the faults it saw and has an e-stop latch (`rig.real.RealRig`,
+    the emulated rig); the simulator has neither. The engine asks `isinstance(rig, FaultLog)`."""
+
+    faults: list[str]
+    """Every fault, oldest first."""
+
+    @property
+    def estopped(self) -> bool: ...
+
+
 def rig_rng_state(rig: Any) -> dict[str, Any]:
     """A seeded rig's random state (a `Rig` with `rng`, a numpy Generator: the simulator, the
     emulated rig), JSON-ready; with a seeded

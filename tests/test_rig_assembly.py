@@ -10,6 +10,7 @@ import pytest
 from tahsc.controller.episode import EpisodeConfig
 from tahsc.protocol.participant import Participant, SimulatedParticipant
 from tahsc.rig.assembly import RigConfig, RigParticipant, participant
+from tahsc.rig.interface import FaultLog
 from tahsc.rig.probe import CAMERA_ENV, DEMOS_ENV, LIBHD_ENV, PORT_ENV, port_problem
 from tahsc.rig.simulated_subject import Population, SimulatedSubject
 from tahsc.vocabulary import RigKind
@@ -103,6 +104,7 @@ def test_the_simulators_participant_has_the_whole_interface_as_no_ops(subject):
     p.clear_estop()
     p.close()
     rig = p.make_rig(p.record_demonstrations(1))
+    assert not isinstance(rig, FaultLog)  # the simulator keeps no fault log
     state = p.rng_state(rig)
     first = rig.rng.random()
     p.set_rng_state(rig, state)

@@ -15,7 +15,7 @@ from tahsc.rig.dobot import WorkspaceBox
 from tahsc.rig.dobot.alarms import Alarm
 from tahsc.rig.dobot.kinematics import MagicianGeometry
 from tahsc.rig.emulated import EmulatedRig
-from tahsc.rig.interface import Rig
+from tahsc.rig.interface import FaultLog, Rig
 from tahsc.rig.real import RigGeometry, first_unreachable, task_workspace
 from tahsc.rig.simulated_subject import Population, SimulatedSubject
 from tahsc.rig.touch import TouchConfig
@@ -103,7 +103,7 @@ def test_start_and_goal_are_the_demos_arm_side():
 
 
 def test_an_unassisted_epoch_reaches_both_goals(rig):
-    assert isinstance(rig, Rig)
+    assert isinstance(rig, Rig) and isinstance(rig, FaultLog)  # the engine reads its fault log
     for direction in (1, -1):
         t0 = time.perf_counter()
         res = run_episode(rig, direction, None, EpisodeConfig())
