@@ -229,8 +229,7 @@ def _run_shard(args: tuple[str, str, object]) -> dict[str, object]:
             queue.put((name, done))
 
     summary = run_simulated_study(data, study=POOL_STUDY, progress=progress)[0]
-    return {"shard": name, "complete": bool(summary["complete"]),
-            "statuses": summary["statuses"]}
+    return {"shard": name, "complete": summary.complete, "statuses": summary.statuses}
 
 
 def run_pool(directory: str | Path, shards: list[Shard], *, processes: int = 1,
@@ -265,9 +264,9 @@ def run_pool(directory: str | Path, shards: list[Shard], *, processes: int = 1,
 
             summary = run_simulated_study(directory / shard.name, study=POOL_STUDY,
                                           progress=on_progress, should_stop=should_stop)[0]
-            out.append({"shard": shard.name, "complete": bool(summary["complete"]),
-                        "statuses": summary["statuses"]})
-            if not summary["complete"]:
+            out.append({"shard": shard.name, "complete": summary.complete,
+                        "statuses": summary.statuses})
+            if not summary.complete:
                 break
         return out
     if should_stop is not None:

@@ -18,6 +18,7 @@ import re
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,24 @@ STUDY_RIGS = (RigKind.SIMULATOR, RigKind.EMULATED)
 """Where a simulated study's subjects run: the simulator, or the emulated real-time rig."""
 Progress = Callable[[str, EpisodeRecord | None, int, int], None]
 """progress(subject, record, slots done in the study, slots in the study)."""
+
+
+@dataclass(frozen=True)
+class StudySummary:
+    """Where one simulated study stands after `run_simulated_study`."""
+
+    study: str
+    subjects: list[str]
+    """Subject 0, then the simulated subjects, in run order."""
+    statuses: dict[str, str]
+    """Each subject's engine status after the run (subjects after an unfinished one: absent)."""
+    rig: RigKind
+    complete: bool
+    """Every subject finished their plan."""
+    policy_zero: str | None
+    """The study's policy-zero id (None until Subject 0 has trained it)."""
+    wall_s: float
+    """How long this run took."""
 
 
 def plan_file(data_dir: str | Path, study: str) -> Path:
@@ -298,7 +317,7 @@ def run_simulated_study(
     spread: float | None = None,
     population_from: str | Path | None = None,
     store: Store | None = None,
-) -> list[dict[str, Any]]:
+) -> list[StudySummary]:
     """Run (or continue) every simulated study in `data_dir` (or the one named) to its end:
     each subject's session is opened, or resumed where it stopped (sessions whose process died
     are reclaimed). A study runs with the spread and population it was created with; `spread`
@@ -333,7 +352,7 @@ def _check_same_population(plan: dict[str, Any], spread: float | None,
 
 
 def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
-             should_stop: Callable[[], bool] | None) -> dict[str, Any]:
+             should_stop: Callable[[], bool] | None) -> StudySummary:
     name, codes = plan["study"], list(plan["subjects"])
     row = store.get_study(name)
     protocol = parse_protocol(row["protocol_toml"], f"study {name!r} protocol")
@@ -374,9 +393,9 @@ def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
         statuses[code] = engine.status
         if engine.status != "finished":
             break
-    return {"study": name, "subjects": codes, "statuses": statuses, "rig": rig.value,
-            "complete": all(statuses.get(c) == "finished" for c in codes),
-            "policy_zero": store.policy_zero(name), "wall_s": time.perf_counter() - t0}
+    return StudySummary(study=name, subjects=codes, statuses=statuses, rig=rig,
+                        complete=all(statuses.get(c) == "finished" for c in codes),
+                        policy_zero=store.policy_zero(name), wall_s=time.perf_counter() - t0)
 
 
 @contextmanager
@@ -397,7 +416,7 @@ def _add_missing_subjects(store: Store, study: str, codes: list[str]) -> None:
             store.add_subject(study, code)
 
 
-__all__ = ["ProtocolError", "STUDY_RIGS", "create_simulated_study", "load_population_from",
+__all__ = ["ProtocolError", "STUDY_RIGS", "StudySummary", "create_simulated_study", "load_population_from",
            "make_participant", "make_rig_participant", "plan_around", "plan_file", "population",
            "protocol_spread", "run_simulated_study", "simulated_studies", "simulated_subject",
            "study_progress", "subject_assignments", "subject_codes", "with_spread"]

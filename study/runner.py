@@ -39,7 +39,7 @@ from tahsc.protocol.participant import RecordingStopped, RigConfig
 from tahsc.protocol.schema import ProtocolError, parse_protocol
 from tahsc.protocol.study import make_participant, make_rig_participant
 from tahsc.study.pin import PinError
-from tahsc.study.services import tlx_due
+from tahsc.study.services import block_refusal
 from tahsc.subjects import StoreError, database_url, open_store
 from tahsc.subjects.backup import backup_store
 from tahsc.subjects.check import medium_read_only
@@ -314,19 +314,11 @@ class SubjectRun:
             self._thread.start()
 
     def _check_ready_for_a_block(self) -> None:
-        """Refuse a block while the previous test block's NASA-TLX is pending (the subject
-        would rate it after doing another), and a block at the real rig for a subject whose
-        consent is not recorded (Subject 0 included: on the real rig they are a person too)."""
-        due = tlx_due(self.store, self.study, self.subject)
-        if due:
-            cells = ", ".join(f"{stage} · {condition}" for stage, condition in due)
-            raise RunnerError(f"The NASA-TLX of {cells} is still to be filled in: {self.subject} "
-                              "rates that block before the next one starts (or mark the "
-                              "questionnaire declined).")
-        if self.rig == "real" and self.store.get_subject(
-                self.subject, study=self.study)["consent_at"] is None:
-            raise RunnerError(f"{self.subject} has no consent recorded: record it on the Subjects "
-                              "page before their first block at the real rig.")
+        """The services' refusal of a block (`study.services.block_refusal`: a NASA-TLX still
+        owed, no consent recorded at the real rig), as the runner's error."""
+        refusal = block_refusal(self.store, self.study, self.subject, self.rig)
+        if refusal is not None:
+            raise RunnerError(refusal)
 
     def label(self, tab: str, outcome: str, token: str) -> None:
         """The operator's verdict on the episode waiting for it (`token` names that episode, so

@@ -31,8 +31,8 @@ from tahsc.analysis.bids import write_bids
 from tahsc.protocol.plan import (ROLE_POLICY_ZERO, TEST_STAGES, Slot, block_progress, plan_for,
                                  plan_slots, role_of)
 from tahsc.protocol.schema import Protocol, parse_protocol
-from tahsc.protocol.study import (Progress, create_simulated_study, plan_file, run_simulated_study,
-                                  simulated_studies)
+from tahsc.protocol.study import (Progress, StudySummary, create_simulated_study, plan_file,
+                                  run_simulated_study, simulated_studies)
 from tahsc.subjects import Store, WithdrawalRefusedError
 from tahsc.subjects.backup import BlockBackups
 from tahsc.subjects.opening import database_url, open_store, shown_url
@@ -99,7 +99,7 @@ def create_study(store: Store, protocol_file: str | Path, n_subjects: int = 0, *
 
 
 def run_studies(store: Store, study: str | None = None, *, progress: Progress | None = None,
-                warn: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+                warn: Callable[[str], None] | None = None) -> list[StudySummary]:
     """Run (or continue) the simulated studies of the store's data directory (or the one
     named) to their end, with an automatic backup at the end of every block and of the run
     (`subjects.backup.BlockBackups`, read through `store`; a SQLite store only: PostgreSQL is
@@ -293,6 +293,21 @@ def tlx_due(store: Store, study: str, code: str) -> list[tuple[str, str]]:
             if cell not in have]
 
 
+def block_refusal(store: Store, study: str, code: str, rig: str | RigKind) -> str | None:
+    """Why the subject's next block may not start now, or None: the previous test block's
+    NASA-TLX is still owed (they would rate it after doing another), or, at the real rig, their
+    consent is not recorded (Subject 0 included: at the real rig they are a person too)."""
+    due = tlx_due(store, study, code)
+    if due:
+        cells = ", ".join(f"{stage} · {condition}" for stage, condition in due)
+        return (f"The NASA-TLX of {cells} is still to be filled in: {code} rates that block "
+                "before the next one starts (or mark the questionnaire declined).")
+    if RigKind.parse(rig) == RigKind.REAL and store.get_subject(code, study=study)["consent_at"] is None:
+        return (f"{code} has no consent recorded: record it on the Subjects page before their "
+                "first block at the real rig.")
+    return None
+
+
 # ---- policies between stores ----------------------------------------------------------------------
 def export_policy_bytes(store: Store, policy_id: str) -> tuple[str, bytes]:
     """(file name, bytes) of the store's export file for one policy (`Store.export_policy`)."""
@@ -312,7 +327,7 @@ def import_policy_bytes(store: Store, data: bytes, filename: str, subject: str, 
         return store.import_policy(path, subject, study=study)
 
 
-__all__ = ["Position", "condition_table", "create_study", "open_study_store", "current_session", "done_test_blocks",
+__all__ = ["Position", "block_refusal", "condition_table", "create_study", "open_study_store", "current_session", "done_test_blocks",
            "export_policy_bytes", "export_tables", "import_policy_bytes", "pick_study",
            "run_studies", "store_label", "study_protocol", "subject_position", "tlx_due",
            "withdraw_subject", "write_study_report"]

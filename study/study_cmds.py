@@ -8,12 +8,16 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
 from tahsc.study import store_cmds
 from tahsc.study.cli_groups import db_option, protocol_path
+from tahsc.vocabulary import RigKind
+
+if TYPE_CHECKING:
+    from tahsc.protocol.study import StudySummary
 
 DEMO_SUBJECTS = 2
 
@@ -140,7 +144,7 @@ class Interrupted(Exception):
     """Ctrl-C during a run: the episode in flight was discarded, the session paused."""
 
 
-def _run(store: Any, study: str | None, quiet: bool) -> list[dict[str, Any]]:
+def _run(store: Any, study: str | None, quiet: bool) -> list[StudySummary]:
     """`services.run_studies` with the progress bar; a failed automatic backup is a warning.
     Ctrl-C raises Interrupted once the engine has paused the session (the episode in flight is
     not recorded)."""
@@ -164,16 +168,17 @@ def _interrupted(data: str) -> int:
     return 130
 
 
-def _print_summaries(summaries: list[dict[str, Any]], data: str) -> None:
+def _print_summaries(summaries: list[StudySummary], data: str) -> None:
+    """One line per `protocol.study.StudySummary`."""
     for s in summaries:
-        state = "complete" if s["complete"] else "NOT complete: " + ", ".join(
-            f"{c} {st}" for c, st in s["statuses"].items() if st != "finished")
-        where = "the simulator" if s.get("rig", "sim") == "sim" else f"the {s['rig']} rig"
-        zero, *others = s["subjects"]
-        print(f"study {s['study']} in {data} on {where}: Subject 0 ({zero}) and {len(others)} "
+        state = "complete" if s.complete else "NOT complete: " + ", ".join(
+            f"{c} {st}" for c, st in s.statuses.items() if st != "finished")
+        where = "the simulator" if s.rig == RigKind.SIMULATOR else f"the {s.rig} rig"
+        zero, *others = s.subjects
+        print(f"study {s.study} in {data} on {where}: Subject 0 ({zero}) and {len(others)} "
               f"simulated subject{'s' if len(others) != 1 else ''}"
               + (f" ({', '.join(others)})" if others else "")
-              + f", {state}; policy-zero {s['policy_zero']}; {s['wall_s']:.1f} s")
+              + f", {state}; policy-zero {s.policy_zero}; {s.wall_s:.1f} s")
 
 
 # ---- commands --------------------------------------------------------------------------------
@@ -289,7 +294,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         paths = services.write_study_report(store, report_dir, name)
     print(f"report: {paths['html']}")
     seed = args.seed if args.seed is not None else protocol.seed
-    zero, *others = summaries[0]["subjects"]
+    zero, *others = summaries[0].subjects
     backups = sorted((data / "backups").glob("*.sqlite"))
     dirs = [d for d in ("policies", "checkpoints", "demos", "frames") if (data / d).is_dir()]
     tables = [p for k, p in written.items() if not k.endswith("sidecar")]

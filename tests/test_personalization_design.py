@@ -191,7 +191,7 @@ def test_each_candidate_run_starts_from_the_practice_state_before_training() -> 
 def k3_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     data = make_study(tmp_path_factory.mktemp("k3"), tinyp(seed=2, k=3, spread=0.0), 4)
     summary = run_simulated_study(data)
-    assert summary[0]["complete"]
+    assert summary[0].complete
     return data
 
 
@@ -342,7 +342,7 @@ def test_a_killed_study_with_three_candidates_resumes_to_the_same_episodes(k3_st
     # 4. on into the subjects' training
     crash(data, "commit", 4)
     summary = run_simulated_study(data)
-    assert summary[0]["complete"]
+    assert summary[0].complete
     got = completed(data)
     assert got.keys() == expected.keys()
     for key in expected:  # exact: same returns and durations
@@ -372,7 +372,7 @@ def test_fine_tuning_starts_from_the_subjects_own_candidate(tmp_path: Path) -> N
     # (seed 6 gives S01 candidate 1 and S02 candidate 0), and the lineage says so
     text = tinyp(seed=6, k=2).replace("  test_every = 1\n", "  test_every = 1\n  init = \"policy-zero\"\n")
     data = make_study(tmp_path, text, 2)
-    assert run_simulated_study(data)[0]["complete"]
+    assert run_simulated_study(data)[0].complete
     protocol = parse_protocol(text)
     with Store.open(data) as store:
         candidates = {p["meta"]["policy_zero_candidate"]: p["id"]
