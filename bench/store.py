@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import statistics
 import tempfile
@@ -81,9 +82,13 @@ def bench_commit_episode(
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m bench.store", description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--synchronous", choices=("FULL", "NORMAL"), default="FULL")
+    args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
-        print(bench_commit_episode(d))
+        print(bench_commit_episode(d, n_episodes=args.episodes, synchronous=args.synchronous))
 
 
 if __name__ == "__main__":

@@ -604,7 +604,7 @@ def convert_keras_h5(path: str | os.PathLike) -> dict[str, torch.Tensor]:
             group = root[name]
             arrays: list[np.ndarray] = []
 
-            def collect(_: str, obj: object) -> None:
+            def collect(_: str, obj: object, arrays: list[np.ndarray] = arrays) -> None:
                 if isinstance(obj, h5py.Dataset):
                     arrays.append(np.asarray(obj))
 

@@ -94,6 +94,26 @@ def test_every_backend_gives_the_same_features():
             assert rel < 1e-5, f"{backend}: relative error {rel:.1e}"
 
 
+@pytest.mark.parametrize("missing", ["entry point", "nnpack"])
+def test_auto_falls_back_by_itself_with_the_same_features(missing):
+    """What `auto` does on a torch build without NNPACK's inference entry point (only torch's NNPACK
+    call), or without a working NNPACK at all: another plan, the same features."""
+    x = torch.randn(1, 3, 160, 160, generator=torch.Generator().manual_seed(6)) * 60
+    base = VGG16Base("auto", seed=3)
+    base._avx512 = False
+    base._nnpack_precomputed = False
+    want = ["mkldnn"] + ["nnpack"] * 6 + ["winograd"] * 3 + ["mkldnn"] * 3
+    if missing == "nnpack" or not nnpack_works():
+        base._nnpack = False
+        want = ["mkldnn"] * 7 + ["winograd"] * 3 + ["mkldnn"] * 3
+    assert base.layer_plan(160) == want
+    with torch.inference_mode():
+        ref = VGG16Base("mkldnn", seed=3)(x)
+        got = base(x)
+    assert float((got - ref).abs().max()) < 1e-4 * float(ref.abs().max())
+    assert not any(k[1] == "nnpack" for k in base._derived)  # the ctypes path was not used
+
+
 def test_a_batch_of_frames_gives_each_frames_features():
     x = torch.randn(3, 3, 64, 64, generator=torch.Generator().manual_seed(4)) * 60
     with torch.inference_mode():
