@@ -19,6 +19,7 @@ from tahsc.controller.policy_file import load_policy, policy_bytes
 from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
 from tahsc.controller.task_head import feature_statistics
 from tahsc.controller.training import RLController, TrainConfig
+from tahsc.protocol.camera import EngineCamera
 from tahsc.protocol.engine import EngineError, SubjectEngine
 from tahsc.protocol.schema import ProtocolError, parse_protocol
 from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study
@@ -74,7 +75,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     policy-zero, their own training, post-training tests with their own policy)."""
     data = new_study(tmp_path_factory.mktemp("camera"), "cam", n_subjects=1)
     (summary,) = run_simulated_study(data)
-    assert summary["complete"]
+    assert summary.complete
     return data
 
 
@@ -244,7 +245,7 @@ def test_a_killed_camera_session_resumes_bit_identically(study: Path, tmp_path: 
         (s0,) = store.list_sessions("S00")
         assert s0["engine_state"]["pending"] is not None  # the checkpoint carries the episode
     (summary,) = run_simulated_study(data)
-    assert summary["complete"]
+    assert summary.complete
 
     def s00(path: Path) -> dict:
         e = episodes(path)
@@ -306,22 +307,22 @@ def test_a_subject_fine_tuning_policy_zero_starts_from_its_head_and_statistics(
     assert text.count('init = "policy-zero"') == 1
     data = new_study(tmp_path, "tune", n_subjects=1, text=text)
     seen: dict[str, dict] = {}
-    real = SubjectEngine._prepare_camera_controller
+    real = EngineCamera.prepare_controller
 
     def spy(self, ctrl, from_policy_zero):
         real(self, ctrl, from_policy_zero)
         a = ctrl.agent
-        seen[self.subject] = {
+        seen[self.ctx.subject] = {
             "from_policy_zero": from_policy_zero,
             "mean": a.actor.task_input.feat_mean.clone(), "std": a.actor.task_input.feat_std.clone(),
             "critic_mean": a.critic.task_input.feat_mean.clone(),
-            "examples": len(a._aux_feats), "own_examples": len(self._task_examples()),
+            "examples": len(a._aux_feats), "own_examples": len(self.task_examples()),
             "actor_head": {k: v.clone() for k, v in a.actor.task_input.head.state_dict().items()},
         }
 
-    monkeypatch.setattr(SubjectEngine, "_prepare_camera_controller", spy)  # records, runs the real one
+    monkeypatch.setattr(EngineCamera, "prepare_controller", spy)  # records, runs the real one
     summaries = run_simulated_study(data)
-    assert all(s["complete"] for s in summaries)
+    assert all(s.complete for s in summaries)
     assert seen["S00"]["from_policy_zero"] is False and seen["S01"]["from_policy_zero"] is True
     with Store.open(data) as store:
         pz = store.policy_zero("tune")

@@ -70,7 +70,7 @@ def test_interrupted_and_resumed_study_gives_the_same_episodes_as_an_uninterrupt
         assert pending and pending[-1] is not None  # the checkpoint carries an uncommitted episode
     crash(data, "step", 1500)     # somewhere in S01's stages
     summary = run_simulated_study(data)
-    assert summary[0]["complete"]
+    assert summary[0].complete
 
     got = completed(data)
     assert got.keys() == expected.keys()
