@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from tahsc.protocol.engine import EpisodeRecord, SubjectEngine
-from tahsc.protocol.participant import RigConfig, RigParticipant, SimulatedParticipant
+from tahsc.protocol.participant import SimulatedParticipant
 from tahsc.files import atomic_write
 from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
@@ -39,6 +39,8 @@ from tahsc.protocol.plan import (
 )
 from tahsc.protocol.schema import Protocol, ProtocolError, load_protocol, parse_protocol
 from tahsc.protocol.seeds import derive_seed
+from tahsc.rig.assembly import RigConfig, RigParticipant
+from tahsc.rig.assembly import participant as rig_participant
 from tahsc.rig.simulated_subject import DEFAULT_SPREAD, Population, SimulatedSubject, SubjectTraits
 from tahsc.subjects import NotFoundError, Store, open_store
 from tahsc.vocabulary import RigKind
@@ -183,17 +185,13 @@ def make_rig_participant(protocol: Protocol, study_seed: int, code: str,
     person at the Touch. The recording episodes use the protocol's episode settings
     (time limit, teleoperation map), as the engine's episodes do."""
     config = config or RigConfig()
-    episode = protocol.train_config().episode
-    if config.kind == "emulated" and config.master == "simulated":
-        return RigParticipant(config, episode=episode,
-                              subject=simulated_subject(protocol, study_seed, code, around),
-                              rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
-                              n_intended=protocol.familiarization.demos_per_direction,
-                              synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
-    if config.kind == "emulated":
-        return RigParticipant(config, episode=episode,
-                              synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
-    return RigParticipant(config, episode=episode)
+    simulated = config.simulated_master  # the simulated user is the only one with traits here
+    return rig_participant(
+        config, episode=protocol.train_config().episode,
+        subject=simulated_subject(protocol, study_seed, code, around) if simulated else None,
+        rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
+        n_intended=protocol.familiarization.demos_per_direction,
+        synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
 
 
 def create_simulated_study(

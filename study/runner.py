@@ -35,9 +35,10 @@ import numpy as np
 import torch
 
 from tahsc.protocol.engine import EngineError, SubjectEngine, simulator_label
-from tahsc.protocol.participant import RecordingStopped, RigConfig
 from tahsc.protocol.schema import ProtocolError, parse_protocol
 from tahsc.protocol.study import make_participant, make_rig_participant
+from tahsc.rig.assembly import RigConfig
+from tahsc.rig.interface import RecordingStopped
 from tahsc.study.pin import PinError
 from tahsc.study.services import block_refusal
 from tahsc.subjects import StoreError, database_url, open_store

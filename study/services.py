@@ -28,6 +28,7 @@ import pandas as pd
 
 from tahsc.files import atomic_write
 from tahsc.analysis.bids import write_bids
+from tahsc.protocol.engine_state import EngineState
 from tahsc.protocol.plan import (ROLE_POLICY_ZERO, TEST_STAGES, Slot, block_progress, plan_for,
                                  plan_slots, role_of)
 from tahsc.protocol.schema import Protocol, parse_protocol
@@ -257,10 +258,10 @@ def subject_position(store: Store, study: str, code: str) -> Position:
     session yet, the plan a new session opens with (`protocol.plan.plan_for`, as the engine)."""
     protocol, seed = study_protocol(store, study)
     session = current_session(store, study, code)
-    state = {} if session is None else session["engine_state"]
-    if state.get("plan"):
-        plan, cursor, status = state["plan"], int(state.get("cursor", 0)), session["status"]
-        x = state.get("x_mm_s")
+    if session is not None and session["engine_state"].get("plan"):
+        state = EngineState.from_dict(session["engine_state"],
+                                      f"session {session['id']} of {code}")
+        plan, cursor, status, x = state.plan, state.cursor, session["status"], state.x_mm_s
     else:
         plan, cursor, status, x = plan_for(protocol, code, seed), 0, "not started", None
     slots = plan_slots(plan)

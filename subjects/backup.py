@@ -29,10 +29,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from .base import DB_FILENAME
 from .check import BACKUP_DIR, check_sqlite_file, damaged_message, list_backups, sqlite_uri, wal_file
 from .errors import StoreDamagedError, StoreError, StoreMissingError
+from .schema import SCHEMA_VERSION
 
-DB_FILENAME = "study.sqlite"
 AUTO_KEEP = 5
 """Automatic backups kept per data dir (the newest; backups taken by hand are never deleted)."""
 ATTEMPTS = 3
@@ -313,8 +314,6 @@ def verify(path: str | os.PathLike[str]) -> VerifyReport:
     (header, `PRAGMA quick_check`), SQLite's full `integrity_check` and `foreign_key_check`, the
     schema version, and every policy and checkpoint file against its sha256 (on disk for a
     store, inside the file for a backup). Reads only."""
-    from .schema import SCHEMA_VERSION
-
     path = Path(path)
     db = _db_of(path) if path.is_dir() else path
     if not db.is_file():

@@ -22,7 +22,6 @@ from typing import Any
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError
 
-from .base import DB_FILENAME, missing_store_message
 from .errors import StoreError, StoreMissingError
 from .store import Store
 
@@ -86,8 +85,8 @@ def open_store(data_dir: str | os.PathLike[str], url: str | None = None, *,
     answer is a ValueError / StoreError naming the URL (password hidden) and what to do."""
     root = Path(data_dir)
     if url is None:
-        if must_exist and not read_only and not (root / DB_FILENAME).is_file():
-            raise StoreMissingError(missing_store_message(root))
+        if must_exist and not read_only:  # a study store must be there: checked reading first
+            Store.open(root, read_only=True, **_reader_kwargs(kwargs)).close()
         return Store.open(root, read_only=read_only, **kwargs)
     parsed = parse_database_url(url)
     shown = parsed.render_as_string(hide_password=True)

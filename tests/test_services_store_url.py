@@ -10,7 +10,8 @@ import pytest
 
 from protocol_kit import tiny_protocol
 from tahsc.study.cli import main
-from tahsc.subjects import DB_URL_ENV, Store, database_url, open_store
+from tahsc.study.runner import AppContext
+from tahsc.subjects import DB_URL_ENV, Store, StoreError, database_url, open_store
 from tahsc.subjects.errors import StoreMissingError
 
 UNREACHABLE = "postgresql://lab:s3cret-pw@127.0.0.1:1/tahsc"  # port 1: nothing listens there
@@ -81,3 +82,21 @@ def test_open_store_and_database_url(tmp_path: Path, monkeypatch: pytest.MonkeyP
     # open_store itself reads no environment: without a URL it is the SQLite file
     with open_store(tmp_path / "new") as store:
         assert store.db_file == (tmp_path / "new" / "study.sqlite").resolve()
+
+
+def test_the_app_opens_the_database_tahsc_db_url_names(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    db = tmp_path / "rows" / "lab.sqlite"
+    monkeypatch.setenv(DB_URL_ENV, f"sqlite:///{db}")
+    (tmp_path / "data").mkdir()
+    ctx = AppContext(tmp_path / "data")
+    runner = ctx.runner()
+    try:
+        assert runner.store.db_file == db and runner.store.data_dir == (tmp_path / "data").resolve()
+        assert db.is_file() and not (tmp_path / "data" / "study.sqlite").exists()
+    finally:
+        runner.close()
+    monkeypatch.setenv(DB_URL_ENV, UNREACHABLE)
+    with pytest.raises(StoreError, match=r"lab:\*\*\*@127\.0\.0\.1:1") as e:
+        AppContext(tmp_path / "data").runner()
+    assert "s3cret" not in str(e.value)
