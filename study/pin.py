@@ -16,7 +16,7 @@ import secrets
 from datetime import UTC, datetime
 from pathlib import Path
 
-from tahsc.subjects.files import atomic_write
+from tahsc.files import atomic_write
 
 PIN_FILE = "app-pin.json"
 FORMAT = "tahsc-app-pin/1"

@@ -24,11 +24,12 @@ from typing import Any
 
 from sqlalchemy import Connection, Row, func, insert, select, update
 
+from tahsc.files import atomic_write, sha256_hex
+
 from . import schema as t
 from .base import StoreBase, code_version
 from .db import json_dict, jsonable
 from .errors import NotFoundError, PolicyChecksumError, PolicyImportError
-from .files import atomic_write, sha256_hex
 from .records import integer, iso_utc, utc_now
 
 EXPORT_FORMAT = "tahsc-policy"

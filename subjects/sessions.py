@@ -20,11 +20,12 @@ from typing import Any
 from sqlalchemy import Connection, Row, delete, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
+from tahsc.files import atomic_write, sha256_hex
+
 from . import schema as t
 from .base import StoreBase
 from .db import json_dict
 from .errors import CheckpointChecksumError, NotFoundError, SessionConflictError, SessionNotOwnedError
-from .files import atomic_write, sha256_hex
 from .owner import owner_state, this_process
 from .records import CONDITIONS, choice, utc_now
 

@@ -18,12 +18,13 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Connection, Row, insert, select, update
 
+from tahsc.files import sha256_hex
+
 from . import records
 from . import schema as t
 from .codes import next_subject_code, validate_subject_code
 from .db import json_dict
 from .errors import NotFoundError
-from .files import sha256_hex
 from .policies import PolicyMethods
 from .records import (
     CONDITIONS,
