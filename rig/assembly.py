@@ -23,6 +23,7 @@ import threading
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -48,9 +49,20 @@ if TYPE_CHECKING:  # the device modules, for the annotations only
     from tahsc.rig.emulated import RealTimeUser
     from tahsc.rig.real import RealRig
 
-MASTERS: dict[RigKind, tuple[str, ...]] = {
-    RigKind.EMULATED: ("simulated", "touch-stub"),
-    RigKind.REAL: ("touch",),
+class MasterKind(StrEnum):
+    """Who or what is at the master side of a real-time rig."""
+
+    SIMULATED = "simulated"
+    """The simulated user, in wall time (emulated rig)."""
+    TOUCH_STUB = "touch-stub"
+    """A `TouchDevice` on the stub libHD, its stylus on a fixed path (emulated rig)."""
+    TOUCH = "touch"
+    """The real Touch (real rig)."""
+
+
+MASTERS: dict[RigKind, tuple[MasterKind, ...]] = {
+    RigKind.EMULATED: (MasterKind.SIMULATED, MasterKind.TOUCH_STUB),
+    RigKind.REAL: (MasterKind.TOUCH,),
 }
 """The master sides each real-time rig kind takes (the first is the default)."""
 
@@ -65,9 +77,10 @@ class RigConfig:
     """
 
     kind: RigKind = RigKind.EMULATED
-    master: str = "simulated"
+    master: MasterKind = MasterKind.SIMULATED
     """emulated: `simulated` (the simulated user in wall time) or `touch-stub` (a TouchDevice on
-    the stub libHD, whose stylus follows a fixed path: it never reaches a goal); real: `touch`."""
+    the stub libHD, whose stylus follows a fixed path: it never reaches a goal); real: `touch`.
+    A `MasterKind` or its value."""
     port: str | None = None
     """real: the Dobot's serial port (None = $TAHSC_DOBOT_PORT, else /dev/ttyUSB0)."""
     libhd: str | None = None
@@ -106,7 +119,8 @@ class RigConfig:
         masters = MASTERS[kind]
         if self.master not in masters:
             raise ValueError(f"the {kind} rig's master side is one of {', '.join(masters)}, "
-                             f"got {self.master!r}")
+                             f"got {str(self.master)!r}")
+        object.__setattr__(self, "master", MasterKind(self.master))
         if not self.period_s > 0 or self.max_attempts < 1:
             raise ValueError("period_s must be > 0 and max_attempts >= 1")
 
@@ -125,7 +139,7 @@ class RigConfig:
         camera: int | str | None = os.environ.get(CAMERA_ENV) or None
         if isinstance(camera, str) and camera.isdigit():
             camera = int(camera)
-        values: dict[str, Any] = {"kind": RigKind.REAL, "master": "touch",
+        values: dict[str, Any] = {"kind": RigKind.REAL, "master": MasterKind.TOUCH,
                                   "port": os.environ.get(PORT_ENV) or DEFAULT_PORT,
                                   "libhd": os.environ.get(LIBHD_ENV) or None, "camera": camera,
                                   "geometry_demos": os.environ.get(DEMOS_ENV) or None}
@@ -139,7 +153,7 @@ class RigConfig:
     @property
     def simulated_master(self) -> bool:
         """The master side is the simulated user (it needs a `SimulatedSubject`)."""
-        return self.master == "simulated"
+        return self.master is MasterKind.SIMULATED
 
     def describe(self) -> dict[str, Any]:
         """The configuration as recorded with the session: device kinds, ports, emulated or
@@ -151,11 +165,11 @@ class RigConfig:
 
         emulated = self.kind is RigKind.EMULATED
         out: dict[str, Any] = {
-            "rig": self.kind.value, "emulated": emulated, "master": self.master,
+            "rig": self.kind.value, "emulated": emulated, "master": self.master.value,
             "slave": "dobot-emulator" if emulated else "dobot-magician",
             "dobot_port": "emulator pty" if emulated else self.dobot_port,
-            "libhd": (None if self.master == "simulated" else
-                      name_of(self.libhd) or ("stub, built here" if self.master == "touch-stub"
+            "libhd": (None if self.master is MasterKind.SIMULATED else
+                      name_of(self.libhd) or ("stub, built here" if self.master is MasterKind.TOUCH_STUB
                                               else "$TAHSC_LIBHD or the system's")),
             "camera": name_of(self.camera), "period_s": self.period_s,
             "move_speed_mm_s": self.move_speed(), "start_tolerance_mm": self.start_tolerance(),
@@ -183,7 +197,7 @@ class RigConfig:
         Presence checks only (`rig.probe`), cheap enough for every page render; `tahsc rig
         check` opens the devices."""
         if self.kind is RigKind.EMULATED:
-            return emulator_problems(touch_stub=self.master == "touch-stub", libhd=self.libhd)
+            return emulator_problems(touch_stub=self.master is MasterKind.TOUCH_STUB, libhd=self.libhd)
         return real_rig_problems(port=self.dobot_port, libhd=self.libhd,
                                  geometry_demos=self.geometry_demos, camera=self.camera)
 
@@ -284,7 +298,7 @@ class RigParticipant:
                 sim = replace(self.subject.sim, dt_s=c.period_s)
             camera = (None if self.synthetic_camera_seed is None
                       else SyntheticCamera(self.synthetic_camera_seed))
-            rig = EmulatedRig(c.master, demos=demos, sim_config=sim, seed=self.rig_seed,
+            rig = EmulatedRig(c.master.value, demos=demos, sim_config=sim, seed=self.rig_seed,
                               period_s=c.period_s, xi=teleop.xi,
                               offset_mm=tuple(teleop.offset_mm), libhd=c.libhd,
                               move_speed_mm_s=c.move_speed(), camera=camera)
