@@ -38,6 +38,7 @@ from tahsc.rig.probe import (
     LIBHD_ENV,
     PORT_ENV,
     emulator_problems,
+    parse_camera,
     real_rig_problems,
 )
 from tahsc.rig.simulated_subject import SimulatedSubject
@@ -136,9 +137,8 @@ class RigConfig:
         $TAHSC_DOBOT_PORT (default /dev/ttyUSB0), libHD from $TAHSC_LIBHD (else the system's),
         the camera from $TAHSC_CAMERA (index or path; default none), the geometry demos from
         $TAHSC_RIG_DEMOS (default: the shipped demos)."""
-        camera: int | str | None = os.environ.get(CAMERA_ENV) or None
-        if isinstance(camera, str) and camera.isdigit():
-            camera = int(camera)
+        text = os.environ.get(CAMERA_ENV)
+        camera = parse_camera(text) if text else None
         values: dict[str, Any] = {"kind": RigKind.REAL, "master": MasterKind.TOUCH,
                                   "port": os.environ.get(PORT_ENV) or DEFAULT_PORT,
                                   "libhd": os.environ.get(LIBHD_ENV) or None, "camera": camera,

@@ -86,6 +86,11 @@ def port_problem(port: str) -> str | None:
     return None
 
 
+def parse_camera(text: str) -> int | str:
+    """A camera as a person types it: an index ("0") or a device path or video file."""
+    return int(text) if text.isdigit() else text
+
+
 def camera_path(camera: int | str) -> str:
     """The device path of a camera index or path."""
     return f"/dev/video{camera}" if isinstance(camera, int) else str(camera)

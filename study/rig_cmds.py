@@ -14,10 +14,6 @@ if TYPE_CHECKING:
     from tahsc.rig.check import RigCheck
 
 
-def _camera_arg(value: str) -> int | str:
-    return int(value) if value.isdigit() else value
-
-
 def _fmt(value: object) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
@@ -58,9 +54,10 @@ def _print_report(kind: str, report: RigCheck, seconds: float, rate_hz: float) -
 
 
 def _cmd_rig_check(args: argparse.Namespace) -> int:
-    # rig.check opens devices (the webcam's OpenCV, pyserial, libHD): loaded when the command
-    # runs, so `tahsc --help` and every other command start without them.
+    # rig.check opens devices (the webcam's OpenCV, pyserial, libHD) and rig.probe needs numpy:
+    # loaded when the command runs, so `tahsc --help` and every other command start without them.
     from tahsc.rig.check import check_emulated_rig, check_rig, task_of
+    from tahsc.rig.probe import parse_camera
 
     seconds, rate_hz = args.seconds, args.rate_hz
     if not (seconds > 0 and rate_hz > 0):
@@ -70,7 +67,7 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
     if kind is RigKind.REAL and camera is None and not args.no_camera:
         camera = 0
     task = task_of(args.demos, args.arm_xi, None if args.arm_offset is None else tuple(args.arm_offset))
-    common = dict(camera=None if camera is None else _camera_arg(str(camera)), seconds=seconds,
+    common = dict(camera=None if camera is None else parse_camera(str(camera)), seconds=seconds,
                   period_s=1.0 / rate_hz, require_camera=camera is not None, task=task)
     if kind is RigKind.EMULATED:
         report = check_emulated_rig(libhd=args.libhd, **common)
