@@ -39,8 +39,11 @@ def epoch_phases(epoch: int, *, train: bool, test_every: int) -> tuple[Phase, ..
 
 def schedule(epochs: int, test_every: int, *, train: bool = True) -> list[tuple[int, Phase]]:
     """Every (epoch, phase) of a block of `epochs` epochs, in run order."""
-    return [(epoch, phase) for epoch in range(1, epochs + 1)
-            for phase in epoch_phases(epoch, train=train, test_every=test_every)]
+    return [
+        (epoch, phase)
+        for epoch in range(1, epochs + 1)
+        for phase in epoch_phases(epoch, train=train, test_every=test_every)
+    ]
 
 
 def auto_label(result: EpisodeResult) -> EpisodeResult:

@@ -9,8 +9,8 @@ the next real-time deadline.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -86,7 +86,7 @@ class EpisodeResult:
             return 0.0
         return float(np.linalg.norm(self.samples[:, Samples.FORCE], axis=1).mean())
 
-    def label(self, outcome: str) -> "EpisodeResult":
+    def label(self, outcome: str) -> EpisodeResult:
         """Apply the operator's (or the simulator's) verdict, Algorithm 1: successful -> last reward
         +10 and absorbing; unsuccessful -> -10 and absorbing; failed -> transitions are discarded
         (by the caller) and the episode repeated."""

@@ -6,8 +6,8 @@ statistics. The schedule of epochs is `controller.algorithm1`; the simulation st
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
 from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -122,4 +122,4 @@ def calibrate_x(rig: Rig, config: TrainConfig, seed: int = 0, task: TaskFn | Non
 
 
 # re-export until tests/test_camera_task_rig.py imports it from controller.camera_task (lead removes)
-from tahsc.controller.camera_task import CameraTask  # noqa: E402
+from tahsc.controller.camera_task import CameraTask  # noqa: E402, F401

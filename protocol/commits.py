@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from tahsc.controller.algorithm1 import Phase
 from tahsc.controller.episode import EpisodeResult
 from tahsc.protocol.camera import EngineCamera, task_example
 from tahsc.protocol.checkpoint import (
@@ -79,17 +80,31 @@ class Commits:
         assert state.x_mm_s is not None
         return {
             "first_frame_path": image,
-            "session_id": ctx.session_id, "stage": s.stage, "block": s.block,
-            "condition": s.condition, "epoch": s.epoch, "phase": s.phase, "episode": s.episode,
-            "direction": s.direction, "outcome": r.outcome, "timeout": bool(r.timeout),
-            "duration_s": r.duration_s, "reward": r.episode_return,
-            "mean_speed_mm_s": r.mean_speed_mm_s, "mean_force_n": r.mean_force_n,
-            "x_mm_s": float(state.x_mm_s), "started_at": f.started_at.isoformat(),
+            "session_id": ctx.session_id,
+            "stage": s.stage,
+            "block": s.block,
+            "condition": s.condition,
+            "epoch": s.epoch,
+            "phase": s.phase,
+            "episode": s.episode,
+            "direction": s.direction,
+            "outcome": r.outcome,
+            "timeout": bool(r.timeout),
+            "duration_s": r.duration_s,
+            "reward": r.episode_return,
+            "mean_speed_mm_s": r.mean_speed_mm_s,
+            "mean_force_n": r.mean_force_n,
+            "x_mm_s": float(state.x_mm_s),
+            "started_at": f.started_at.isoformat(),
             "policy_id": f.policy_id,
-            "info": {**_jsonable_info(r.info), **f.info, "slot": s.index,
-                     "repeat": state.repeats,
-                     "episodes_done": state.episodes_done,
-                     "policy_in_training": bool(s.train_block)},
+            "info": {
+                **_jsonable_info(r.info),
+                **f.info,
+                "slot": s.index,
+                "repeat": state.repeats,
+                "episodes_done": state.episodes_done,
+                "policy_in_training": bool(s.train_block),
+            },
         }
 
     def restore_rngs(self, f: InFlight) -> None:
@@ -113,10 +128,11 @@ class Commits:
         limit = ctx.base_config.max_repeats
         if state.repeats >= limit:
             ctx.store.pause_session(ctx.sid)
-            raise RepeatLimitReached(f"{limit} consecutive failed episodes at {f.slot.key} for "
-                                     f"{ctx.subject}: the session is paused; check the rig, then resume")
-        return EpisodeRecord(eid, f.slot, Outcome.FAILED.value, f.result.episode_return,
-                             f.result.duration_s, True)
+            raise RepeatLimitReached(
+                f"{limit} consecutive failed episodes at {f.slot.key} for "
+                f"{ctx.subject}: the session is paused; check the rig, then resume"
+            )
+        return EpisodeRecord(eid, f.slot, Outcome.FAILED.value, f.result.episode_return, f.result.duration_s, True)
 
     def commit(self, f: InFlight) -> EpisodeRecord:
         """Commit a labelled episode (successful or unsuccessful) and move the cursor on; a
@@ -124,31 +140,47 @@ class Commits:
         ctx = self.ctx
         meta = self.meta(f)
         old = ctx.s
-        new = replace(old, cursor=old.cursor + 1, repeats=0, episodes_done=old.episodes_done + 1,
-                      commits=old.commits + 1, rig_rng=ctx.participant.rng_state(ctx.rig),
-                      pending_commit=None)
+        new = replace(
+            old,
+            cursor=old.cursor + 1,
+            repeats=0,
+            episodes_done=old.episodes_done + 1,
+            commits=old.commits + 1,
+            rig_rng=ctx.participant.rng_state(ctx.rig),
+            pending_commit=None,
+        )
         cam = new.camera
-        if (cam is not None and f.slot.stage == "familiarization"
-                and meta["first_frame_path"] is not None and f.result.steps > 1):
+        if (
+            cam is not None
+            and f.slot.stage == "familiarization"
+            and meta["first_frame_path"] is not None
+            and f.result.steps > 1
+        ):
             example = task_example(ctx.store.data_dir, meta["first_frame_path"], f.result, "familiarization")
             new = replace(new, camera=replace(cam, examples=(*cam.examples, example)))
         new = ctx.with_next(new)
-        if f.slot.phase == "train":
+        if f.slot.phase == Phase.TRAIN:  # Algorithm 1: learn from it, then checkpoint
             candidate = block_candidate(self.policies.block(f.slot))
             ctrl = self.policies.controller(candidate)
             ctrl.learn(f.result)
             np_rng, py_rng = global_rng_states()
-            ck = Checkpoint(agent=ctrl.agent.state_dict(), noise=ctrl.noise.get_state(),
-                            code_version=ctx.code_version,
-                            rig_rng=new.rig_rng, numpy_rng=np_rng, python_rng=py_rng,
-                            commit=new.commits, pending={"meta": meta, "engine_state": new.to_dict()},
-                            pending_samples=f.result.samples, candidate=candidate)
+            ck = Checkpoint(
+                agent=ctrl.agent.state_dict(),
+                noise=ctrl.noise.get_state(),
+                code_version=ctx.code_version,
+                rig_rng=new.rig_rng,
+                numpy_rng=np_rng,
+                python_rng=py_rng,
+                commit=new.commits,
+                pending={"meta": meta, "engine_state": new.to_dict()},
+                pending_samples=f.result.samples,
+                candidate=candidate,
+            )
             marked = replace(ctx.s, pending_commit=new.commits)
             ctx.store.save_checkpoint(ctx.sid, checkpoint_bytes(ck), engine_state=marked.to_dict())
         eid = ctx.store.add_episode(meta, f.result.samples, engine_state=new.to_dict())
         ctx.state = new
-        return EpisodeRecord(eid, f.slot, f.result.outcome, f.result.episode_return,
-                             f.result.duration_s, False)
+        return EpisodeRecord(eid, f.slot, f.result.outcome, f.result.episode_return, f.result.duration_s, False)
 
     def recover(self) -> None:
         """A session that died between its checkpoint and the episode's commit: commit the
@@ -160,8 +192,9 @@ class Commits:
         data = ctx.store.load_checkpoint(ctx.sid)
         ck = None if data is None else load_checkpoint_bytes(data, f"checkpoint of session {ctx.sid}")
         if ck is None or ck.pending is None or ck.commit != pending:
-            raise CheckpointError(f"session {ctx.sid}: the engine state waits for commit "
-                                  f"{pending} but the checkpoint does not carry it")
+            raise CheckpointError(
+                f"session {ctx.sid}: the engine state waits for commit {pending} but the checkpoint does not carry it"
+            )
         state = ck.pending["engine_state"]
         ctx.store.add_episode(ck.pending["meta"], ck.pending_samples, engine_state=state)
         ctx.state = EngineState.from_dict(state, f"the checkpoint of session {ctx.sid}")

@@ -88,11 +88,18 @@ class SubjectEngine:
         self.protocol: Protocol = protocol
         self.protocol_text = protocol_text
         self.ctx = SessionContext(
-            store=store, study=study, subject=subject, participant=participant,
-            protocol_text=protocol_text, protocol=protocol, study_seed=int(row["seed"]),
+            store=store,
+            study=study,
+            subject=subject,
+            participant=participant,
+            protocol_text=protocol_text,
+            protocol=protocol,
+            study_seed=int(row["seed"]),
             index=subject_index(subject),
             role=ROLE_POLICY_ZERO if subject == protocol.policy_zero.subject else ROLE_SUBJECT,
-            base_config=protocol.train_config(), task_source=TaskSource(protocol.task.source))
+            base_config=protocol.train_config(),
+            task_source=TaskSource(protocol.task.source),
+        )
         self.status = "idle"
         self.last_record: EpisodeRecord | None = None
         self._inflight: InFlight | None = None
@@ -174,22 +181,39 @@ class SubjectEngine:
         done, total = self.progress
         pending = self._inflight
         return {
-            "study": self.study, "subject": self.subject, "role": self.role,
-            "status": self.status, "session_id": self.session_id,
+            "study": self.study,
+            "subject": self.subject,
+            "role": self.role,
+            "status": self.status,
+            "session_id": self.session_id,
             "next": None if self.position is None else self.position.describe(),
-            "done": done, "total": total, "x_mm_s": self.x_mm_s,
-            "awaiting": None if pending is None else {
-                "slot": pending.slot.describe(), "rig_outcome": pending.result.outcome,
-                "duration_s": pending.result.duration_s, "timeout": pending.result.timeout},
-            "last": None if self.last_record is None else {
-                "episode_id": self.last_record.episode_id, "outcome": self.last_record.outcome,
-                "repeated": self.last_record.repeated, "slot": self.last_record.slot.describe()},
+            "done": done,
+            "total": total,
+            "x_mm_s": self.x_mm_s,
+            "awaiting": None
+            if pending is None
+            else {
+                "slot": pending.slot.describe(),
+                "rig_outcome": pending.result.outcome,
+                "duration_s": pending.result.duration_s,
+                "timeout": pending.result.timeout,
+            },
+            "last": None
+            if self.last_record is None
+            else {
+                "episode_id": self.last_record.episode_id,
+                "outcome": self.last_record.outcome,
+                "repeated": self.last_record.repeated,
+                "slot": self.last_record.slot.describe(),
+            },
         }
 
     def _require(self, *allowed: str) -> None:
         if self.status not in allowed:
-            raise EngineError(f"subject {self.subject}: cannot do that while the engine is "
-                              f"{self.status!r} (needs {' or '.join(allowed)})")
+            raise EngineError(
+                f"subject {self.subject}: cannot do that while the engine is "
+                f"{self.status!r} (needs {' or '.join(allowed)})"
+            )
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self, *, takeover: bool = False) -> str:
@@ -203,15 +227,25 @@ class SubjectEngine:
         ctx, store = self.ctx, self.ctx.store
         active = store.active_session(self.subject, study=self.study)
         if active is not None and active["status"] == "running" and not takeover:
-            owner = owner_state(active["owner_host"], active["owner_pid"], active["owner_pid_start"],
-                                active["heartbeat_at"], datetime.now(UTC), float("inf"))
+            owner = owner_state(
+                active["owner_host"],
+                active["owner_pid"],
+                active["owner_pid_start"],
+                active["heartbeat_at"],
+                datetime.now(UTC),
+                float("inf"),
+            )
             if owner == "self":
                 raise SessionConflictError(
                     f"subject {self.subject} already has running session {active['id']} in this "
-                    "process (another engine drives it); pause or finish it there first")
+                    "process (another engine drives it); pause or finish it there first"
+                )
         if active is None:
-            finished = [s for s in store.list_sessions(self.subject, study=self.study)
-                        if s["status"] == "finished" and s["engine_state"].get("finished")]
+            finished = [
+                s
+                for s in store.list_sessions(self.subject, study=self.study)
+                if s["status"] == "finished" and s["engine_state"].get("finished")
+            ]
             if finished:
                 ctx.session_id = finished[-1]["id"]
                 ctx.state = self._load_state(ctx.session_id, finished[-1]["engine_state"])
@@ -223,15 +257,21 @@ class SubjectEngine:
             self._camera.open(None)
             self._policies.preflight(plan)
             state = self._initial_state(plan)
-            sid = store.open_session(self.subject, rig=self.participant.rig_name,
-                                     condition_order=condition_order(plan),
-                                     engine_state=state.to_dict(), study=self.study)
+            sid = store.open_session(
+                self.subject,
+                rig=self.participant.rig_name,
+                condition_order=condition_order(plan),
+                engine_state=state.to_dict(),
+                study=self.study,
+            )
         else:
             sid = active["id"]
             state = self._load_state(sid, active["engine_state"])
             if state.protocol_sha256 != protocol_sha256(self.protocol_text):
-                raise EngineError(f"session {sid} of {self.subject} was started with another "
-                                  "protocol than the study's; it cannot be resumed by this engine")
+                raise EngineError(
+                    f"session {sid} of {self.subject} was started with another "
+                    "protocol than the study's; it cannot be resumed by this engine"
+                )
             self._check_same_participant(sid, state)
             self._camera.open(state.camera)
             self._policies.preflight(state.plan)
@@ -248,8 +288,10 @@ class SubjectEngine:
 
     def _load_state(self, sid: int, stored: dict[str, Any]) -> EngineState:
         if stored.get("engine") != ENGINE_FORMAT:
-            raise EngineError(f"session {sid} of {self.subject} has no {ENGINE_FORMAT} engine "
-                              "state; it was not started by this engine")
+            raise EngineError(
+                f"session {sid} of {self.subject} has no {ENGINE_FORMAT} engine "
+                "state; it was not started by this engine"
+            )
         try:
             return EngineState.from_dict(stored, f"session {sid} of {self.subject}")
         except EngineStateError as e:
@@ -258,6 +300,7 @@ class SubjectEngine:
     def _check_same_participant(self, sid: int, state: EngineState) -> None:
         """A simulated subject resumes as the simulated subject they started as (the same traits:
         the same population spread and centre), or not at all."""
+
         def traits(d: dict[str, Any] | None) -> Any:
             return json.loads(json.dumps((d or {}).get("traits")))
 
@@ -268,7 +311,8 @@ class SubjectEngine:
                 f"session {sid} of {self.subject} started with other simulated traits than this "
                 f"simulated subject has (they differ in {', '.join(changed)}): resume it with the "
                 "study's own population (its protocol's [simulation] spread and the fitted "
-                "subjects its plan file names), or abort the session and start over")
+                "subjects its plan file names), or abort the session and start over"
+            )
 
     def pause(self) -> None:
         """Pause between episodes (an episode awaiting its label is discarded, to be repeated)."""
@@ -305,11 +349,18 @@ class SubjectEngine:
         info = dict(self.participant.before_episode(ctx.rig, self._practice_count()))
         config = self._policies.episode_config()
         started = datetime.now(UTC)
-        result = run_episode(ctx.rig, slot.direction, policy, config, noise=noise,
-                             task=self._camera.task(), should_stop=should_stop, on_step=on_step)
+        result = run_episode(
+            ctx.rig,
+            slot.direction,
+            policy,
+            config,
+            noise=noise,
+            task=self._camera.task(),
+            should_stop=should_stop,
+            on_step=on_step,
+        )
         frame, feats = self._camera.take_frame()
-        self._inflight = InFlight(slot, result, policy_id, started, info, rig_before, noise_before,
-                                  frame, feats)
+        self._inflight = InFlight(slot, result, policy_id, started, info, rig_before, noise_before, frame, feats)
         self.status = "awaiting_label"
         if result.outcome == Outcome.FAILED:
             self.submit_label(Outcome.FAILED)
@@ -380,14 +431,19 @@ class SubjectEngine:
         ctx = self.ctx
         return EngineState(
             protocol_sha256=protocol_sha256(self.protocol_text),
-            study=self.study, subject=self.subject, role=self.role, index=self.index,
+            study=self.study,
+            subject=self.subject,
+            role=self.role,
+            index=self.index,
             controller_seed=derive_seed(self.study_seed, self.index, "controller"),
             calibration_seed=derive_seed(self.study_seed, self.index, "calibration"),
             participant=self.participant.describe(),
-            plan=plan, total_slots=len(plan_slots(plan)),
+            plan=plan,
+            total_slots=len(plan_slots(plan)),
             counterbalance_rows=counterbalance_rows(self.protocol, self.role, self.index, self.study_seed),
-            policy_zero_candidate=(policy_zero_candidate(self.protocol, self.index, self.study_seed)
-                                   if ctx.role == ROLE_SUBJECT else None),
+            policy_zero_candidate=(
+                policy_zero_candidate(self.protocol, self.index, self.study_seed) if ctx.role == ROLE_SUBJECT else None
+            ),
             camera=self._camera.record(),
         )
 

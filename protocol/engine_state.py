@@ -57,8 +57,12 @@ class TaskExample:
     """The stylus's net displacement over the episode."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"image": self.image, "sha256": self.sha256, "source": self.source,
-                "displacement_mm": list(self.displacement_mm)}
+        return {
+            "image": self.image,
+            "sha256": self.sha256,
+            "source": self.source,
+            "displacement_mm": list(self.displacement_mm),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TaskExample:
@@ -80,16 +84,22 @@ class CameraRecord:
     """The familiarization episodes' examples, in order."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"detector": self.detector, "conv_backend": self.conv_backend,
-                "calibration": None if self.calibration is None else [e.to_dict() for e in self.calibration],
-                "examples": [e.to_dict() for e in self.examples]}
+        return {
+            "detector": self.detector,
+            "conv_backend": self.conv_backend,
+            "calibration": None if self.calibration is None else [e.to_dict() for e in self.calibration],
+            "examples": [e.to_dict() for e in self.examples],
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CameraRecord:
         cal = d.get("calibration")
-        return cls(dict(d["detector"]), str(d["conv_backend"]),
-                   None if cal is None else tuple(TaskExample.from_dict(e) for e in cal),
-                   tuple(TaskExample.from_dict(e) for e in d.get("examples") or ()))
+        return cls(
+            dict(d["detector"]),
+            str(d["conv_backend"]),
+            None if cal is None else tuple(TaskExample.from_dict(e) for e in cal),
+            tuple(TaskExample.from_dict(e) for e in d.get("examples") or ()),
+        )
 
     @property
     def task_examples(self) -> list[TaskExample]:
@@ -149,18 +159,31 @@ class EngineState:
     def to_dict(self) -> dict[str, Any]:
         """The dict the store holds (JSON-ready), in version 1's key order plus `state_version`."""
         out: dict[str, Any] = {
-            "engine": ENGINE_FORMAT, "state_version": STATE_VERSION,
-            "protocol_sha256": self.protocol_sha256, "study": self.study,
-            "subject": self.subject, "role": self.role, "index": self.index,
-            "controller_seed": self.controller_seed, "calibration_seed": self.calibration_seed,
-            "participant": self.participant, "plan": self.plan, "total_slots": self.total_slots,
-            "cursor": self.cursor, "next": self.next, "repeats": self.repeats,
-            "episodes_done": self.episodes_done, "commits": self.commits, "x_mm_s": self.x_mm_s,
+            "engine": ENGINE_FORMAT,
+            "state_version": STATE_VERSION,
+            "protocol_sha256": self.protocol_sha256,
+            "study": self.study,
+            "subject": self.subject,
+            "role": self.role,
+            "index": self.index,
+            "controller_seed": self.controller_seed,
+            "calibration_seed": self.calibration_seed,
+            "participant": self.participant,
+            "plan": self.plan,
+            "total_slots": self.total_slots,
+            "cursor": self.cursor,
+            "next": self.next,
+            "repeats": self.repeats,
+            "episodes_done": self.episodes_done,
+            "commits": self.commits,
+            "x_mm_s": self.x_mm_s,
             "demos": None if self.demos is None else self.demos.to_dict(),
             "rig_rng": self.rig_rng,
             "pending": None if self.pending_commit is None else {"commit": self.pending_commit},
-            "policy_zero_id": self.policy_zero_id, "own_policy_id": self.own_policy_id,
-            "finished": self.finished, "counterbalance_rows": self.counterbalance_rows,
+            "policy_zero_id": self.policy_zero_id,
+            "own_policy_id": self.own_policy_id,
+            "finished": self.finished,
+            "counterbalance_rows": self.counterbalance_rows,
         }
         if self.policy_zero_candidate is not None:
             out["policy_zero_candidate"] = self.policy_zero_candidate
@@ -177,32 +200,41 @@ class EngineState:
         """Read a stored state of version 1 (no `state_version`) or 2; anything else is refused,
         naming `where` and the problem."""
         if d.get("engine") != ENGINE_FORMAT:
-            raise EngineStateError(f"{where} has no {ENGINE_FORMAT} engine state; it was not "
-                                   "started by this engine")
+            raise EngineStateError(f"{where} has no {ENGINE_FORMAT} engine state; it was not started by this engine")
         version = d.get("state_version", 1)
         if version not in (1, STATE_VERSION):
             raise EngineStateError(
                 f"{where} is of engine state version {version}; this code reads versions 1 and "
-                f"{STATE_VERSION}: resume the session with the code that started it")
+                f"{STATE_VERSION}: resume the session with the code that started it"
+            )
         try:
             pending = d.get("pending")
             demos, camera = d.get("demos"), d.get("camera")
             pzc, cands = d.get("policy_zero_candidate"), d.get("policy_zero_candidates")
             attempts, x = d.get("calibration_attempts"), d.get("x_mm_s")
             return cls(
-                protocol_sha256=str(d["protocol_sha256"]), study=str(d["study"]),
-                subject=str(d["subject"]), role=str(d["role"]), index=int(d["index"]),
-                controller_seed=int(d["controller_seed"]), calibration_seed=int(d["calibration_seed"]),
-                participant=dict(d["participant"]), plan=list(d["plan"]),
+                protocol_sha256=str(d["protocol_sha256"]),
+                study=str(d["study"]),
+                subject=str(d["subject"]),
+                role=str(d["role"]),
+                index=int(d["index"]),
+                controller_seed=int(d["controller_seed"]),
+                calibration_seed=int(d["calibration_seed"]),
+                participant=dict(d["participant"]),
+                plan=list(d["plan"]),
                 total_slots=int(d["total_slots"]),
                 counterbalance_rows={str(k): int(v) for k, v in d["counterbalance_rows"].items()},
-                cursor=int(d["cursor"]), next=d.get("next"), repeats=int(d["repeats"]),
-                episodes_done=int(d["episodes_done"]), commits=int(d["commits"]),
+                cursor=int(d["cursor"]),
+                next=d.get("next"),
+                repeats=int(d["repeats"]),
+                episodes_done=int(d["episodes_done"]),
+                commits=int(d["commits"]),
                 x_mm_s=None if x is None else float(x),
                 demos=None if demos is None else DemosRef.from_dict(demos),
                 rig_rng=d.get("rig_rng"),
                 pending_commit=None if not pending else int(pending["commit"]),
-                policy_zero_id=d.get("policy_zero_id"), own_policy_id=d.get("own_policy_id"),
+                policy_zero_id=d.get("policy_zero_id"),
+                own_policy_id=d.get("own_policy_id"),
                 finished=bool(d.get("finished", False)),
                 policy_zero_candidate=None if pzc is None else int(pzc),
                 camera=None if camera is None else CameraRecord.from_dict(camera),
@@ -210,8 +242,10 @@ class EngineState:
                 policy_zero_candidates=None if cands is None else {str(k): str(v) for k, v in cands.items()},
             )
         except (KeyError, TypeError, ValueError) as e:
-            raise EngineStateError(f"{where}: the engine state is damaged ({type(e).__name__}: {e}); "
-                                   "restore the store from a backup, or abort the session") from e
+            raise EngineStateError(
+                f"{where}: the engine state is damaged ({type(e).__name__}: {e}); "
+                "restore the store from a backup, or abort the session"
+            ) from e
 
     def with_changes(self, **changes: Any) -> EngineState:
         """A copy with `changes` (dataclasses.replace)."""
@@ -222,5 +256,12 @@ class EngineState:
         return self.to_dict()[key]
 
 
-__all__ = ["CameraRecord", "DemosRef", "ENGINE_FORMAT", "EngineState", "EngineStateError",
-           "STATE_VERSION", "TaskExample"]
+__all__ = [
+    "CameraRecord",
+    "DemosRef",
+    "ENGINE_FORMAT",
+    "EngineState",
+    "EngineStateError",
+    "STATE_VERSION",
+    "TaskExample",
+]

@@ -35,8 +35,10 @@ class Familiarization:
             path = ctx.store.data_dir / ref.path
             data = path.read_bytes() if path.exists() else b""
             if sha256_hex(data) != ref.sha256:
-                raise EngineError(f"demonstrations file {path} of {ctx.subject} is missing or "
-                                  "does not match its recorded sha256; restore it from a backup")
+                raise EngineError(
+                    f"demonstrations file {path} of {ctx.subject} is missing or "
+                    "does not match its recorded sha256; restore it from a backup"
+                )
             ctx.rig = ctx.participant.make_rig(DemoSet.load(path))
             ctx.participant.set_rng_state(ctx.rig, ctx.s.rig_rng)
             if ctx.s.x_mm_s is None:
@@ -68,29 +70,38 @@ class Familiarization:
             examples: list[TaskExample] = []
             try:
                 # the participant's hooks (the app's pause and live view; None in simulation)
-                x = calibrate_x(rig, ctx.base_config, seed=ctx.s.calibration_seed,
-                                task=self.camera.task(),
-                                on_episode=self.camera.calibration_recorder(attempt, examples),
-                                should_stop=participant.should_stop, on_step=participant.on_step)
+                x = calibrate_x(
+                    rig,
+                    ctx.base_config,
+                    seed=ctx.s.calibration_seed,
+                    task=self.camera.task(),
+                    on_episode=self.camera.calibration_recorder(attempt, examples),
+                    should_stop=participant.should_stop,
+                    on_step=participant.on_step,
+                )
             except CalibrationStopped as e:
-                raise RecordingStopped(f"{e} for {ctx.subject}; nothing was stored: continue the "
-                                       "session to calibrate again") from e
+                raise RecordingStopped(
+                    f"{e} for {ctx.subject}; nothing was stored: continue the session to calibrate again"
+                ) from e
             except RuntimeError:  # no motion at all: every episode faulted, or a rig without motion
                 if faults is None or len(faults) == seen:
                     raise
             new = list(faults[seen:]) if faults is not None else []
             if getattr(rig, "estopped", False):
-                raise EngineError(f"the calibration of x for {ctx.subject} was cut short by the "
-                                  "e-stop; nothing was stored: continue the session to calibrate "
-                                  "again")
+                raise EngineError(
+                    f"the calibration of x for {ctx.subject} was cut short by the "
+                    "e-stop; nothing was stored: continue the session to calibrate "
+                    "again"
+                )
             if not new:
                 break
         else:
-            raise EngineError(f"{limit} calibrations of x in a row for {ctx.subject} were cut "
-                              f"short by rig faults (last: {new[-1]}); nothing was stored: check "
-                              "the rig, then continue the session to calibrate again")
-        state = replace(ctx.s, x_mm_s=float(x), rig_rng=participant.rng_state(rig),
-                        calibration_attempts=attempt)
+            raise EngineError(
+                f"{limit} calibrations of x in a row for {ctx.subject} were cut "
+                f"short by rig faults (last: {new[-1]}); nothing was stored: check "
+                "the rig, then continue the session to calibrate again"
+            )
+        state = replace(ctx.s, x_mm_s=float(x), rig_rng=participant.rng_state(rig), calibration_attempts=attempt)
         if state.camera is not None:
             state = replace(state, camera=replace(state.camera, calibration=tuple(examples)))
         ctx.save_state(state)

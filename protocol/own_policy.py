@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Any
 
+from tahsc.controller.algorithm1 import Phase
 from tahsc.controller.policy_file import policy_bytes
 from tahsc.protocol.camera import EngineCamera
 from tahsc.protocol.context import EngineError, SessionContext
@@ -74,9 +75,12 @@ class PolicyStorer:
         policy this session already stored for it is returned (a resume redoes this safely)."""
         ctx = self.ctx
         store = ctx.store
-        existing = [p for p in store.list_policies(ctx.subject, study=ctx.study)
-                    if (p.get("meta") or {}).get("session_id") == ctx.session_id
-                    and (p.get("meta") or {}).get("policy_zero_candidate") == candidate]
+        existing = [
+            p
+            for p in store.list_policies(ctx.subject, study=ctx.study)
+            if (p.get("meta") or {}).get("session_id") == ctx.session_id
+            and (p.get("meta") or {}).get("policy_zero_candidate") == candidate
+        ]
         if existing:
             return existing[0]["id"]
         ctrl = self.policies.controller(candidate)
@@ -84,9 +88,13 @@ class PolicyStorer:
         config = self.policies.train_config(block)
         session = store.get_session(ctx.sid)
         eps = episodes_table(store, ctx.study)
-        eps = eps[(eps.subject == ctx.subject) & (eps.session == session["number"])
-                  & (eps.stage == "training") & (eps.phase == "train")
-                  & (eps.outcome != Outcome.FAILED)]
+        eps = eps[
+            (eps.subject == ctx.subject)
+            & (eps.session == session["number"])
+            & (eps.stage == "training")
+            & (eps.phase == Phase.TRAIN.value)
+            & (eps.outcome != Outcome.FAILED)
+        ]
         if candidate is not None:
             stage = next(s for s in ctx.s.plan if s["stage"] == "training")
             blocks = [i for i, b in enumerate(stage["blocks"]) if block_candidate(b) == candidate]
@@ -96,26 +104,39 @@ class PolicyStorer:
             raise EngineError(
                 f"session {ctx.session_id} of {ctx.subject}: the checkpoint of the training run "
                 f"{'' if candidate is None else f'of policy-zero candidate {candidate} '}is missing, "
-                "so its policy cannot be stored; restore the checkpoints directory from a backup")
+                "so its policy cannot be stored; restore the checkpoints directory from a backup"
+            )
         parent = ctx.s.policy_zero_id if block["init"] == "policy-zero" else None
         camera = self.camera.on
         assert ctx.s.x_mm_s is not None, "x is calibrated before training"
         meta: dict[str, Any] = {
-            "omega_mm": config.episode.omega_mm, "f_max_n": config.episode.f_max_n,
-            "x_mm_s": float(ctx.s.x_mm_s), "hyperparameters": config.to_dict(),
-            "architecture": ({"task_source": TaskSource.CAMERA.value, "task_dim": config.task_dim}
-                             if camera else {"task_source": TaskSource.GIVEN.value, "task_dim": 1}),
+            "omega_mm": config.episode.omega_mm,
+            "f_max_n": config.episode.f_max_n,
+            "x_mm_s": float(ctx.s.x_mm_s),
+            "hyperparameters": config.to_dict(),
+            "architecture": (
+                {"task_source": TaskSource.CAMERA.value, "task_dim": config.task_dim}
+                if camera
+                else {"task_source": TaskSource.GIVEN.value, "task_dim": 1}
+            ),
             **(self.camera.policy_metadata() if camera else {}),
-            "seed": ctrl.seed, "trained_on": ctx.participant.rig_name,
-            "study": ctx.study, "subject": ctx.subject, "session_id": ctx.session_id,
-            "init": block["init"], "updates": ctrl.agent.updates,
-            **({} if candidate is None else {
-                "policy_zero_candidate": candidate,
-                "policy_zero_candidates": self.candidates()}),
+            "seed": ctrl.seed,
+            "trained_on": ctx.participant.rig_name,
+            "study": ctx.study,
+            "subject": ctx.subject,
+            "session_id": ctx.session_id,
+            "init": block["init"],
+            "updates": ctrl.agent.updates,
+            **(
+                {}
+                if candidate is None
+                else {"policy_zero_candidate": candidate, "policy_zero_candidates": self.candidates()}
+            ),
         }
         data = policy_bytes(ctrl.agent.actor, meta)
-        return store.add_policy(ctx.subject, data, meta, parent_id=parent,
-                                trained_on_episode_ids=trained_on, study=ctx.study)
+        return store.add_policy(
+            ctx.subject, data, meta, parent_id=parent, trained_on_episode_ids=trained_on, study=ctx.study
+        )
 
 
 __all__ = ["PolicyStorer"]

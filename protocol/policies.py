@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from tahsc.controller.algorithm1 import Phase
 from tahsc.controller.episode import EpisodeConfig
 from tahsc.controller.noise import ARProcess
 from tahsc.controller.policy_file import PolicyFileError, load_policy, policy_task_source, to_numpy_policy
@@ -52,9 +53,11 @@ class Policies:
             raise EngineError(
                 f"the protocol trains {ctx.protocol.policy_zero.seeds} policy-zero candidates "
                 "([policy_zero] seeds), parallel runs of one simulated Subject 0; a person at the "
-                "rig trains one policy-zero: set seeds = 1 in the protocol")
-        needs = any(b["condition"] == "policy-zero" or b.get("init") == "policy-zero"
-                    for s in plan for b in s["blocks"])
+                "rig trains one policy-zero: set seeds = 1 in the protocol"
+            )
+        needs = any(
+            b["condition"] == "policy-zero" or b.get("init") == "policy-zero" for s in plan for b in s["blocks"]
+        )
         if not needs:
             return
         self.load(self.policy_zero_id())
@@ -70,13 +73,13 @@ class Policies:
         if pz is None:
             raise EngineError(
                 f"study {ctx.study!r} has no policy-zero yet: run Subject "
-                f"{ctx.protocol.policy_zero.subject} (who trains it) before {ctx.subject}")
+                f"{ctx.protocol.policy_zero.subject} (who trains it) before {ctx.subject}"
+            )
         k = ctx.protocol.policy_zero.seeds
         if k == 1:
             return pz
         recorded = None if ctx.state is None else ctx.state.policy_zero_candidate
-        c = int(recorded if recorded is not None else
-                policy_zero_candidate(ctx.protocol, ctx.index, ctx.study_seed))
+        c = int(recorded if recorded is not None else policy_zero_candidate(ctx.protocol, ctx.index, ctx.study_seed))
         row = store.get_policy(pz)
         meta = row.get("meta") or {}
         if meta.get("policy_zero_candidate") is None:
@@ -84,15 +87,20 @@ class Policies:
                 f"the protocol of study {ctx.study!r} has {k} policy-zero candidates ([policy_zero] "
                 f"seeds), but its policy-zero ({row['subject']} v{row['version']}) is not one of a "
                 "candidate run's policies; mark one of Subject 0's candidates as policy-zero, or "
-                "run the study with seeds = 1")
-        found = [p["id"] for p in store.list_policies(row["subject"], study=ctx.study)
-                 if (p.get("meta") or {}).get("session_id") == meta.get("session_id")
-                 and (p.get("meta") or {}).get("policy_zero_candidate") == c]
+                "run the study with seeds = 1"
+            )
+        found = [
+            p["id"]
+            for p in store.list_policies(row["subject"], study=ctx.study)
+            if (p.get("meta") or {}).get("session_id") == meta.get("session_id")
+            and (p.get("meta") or {}).get("policy_zero_candidate") == c
+        ]
         if not found:
             raise EngineError(
                 f"{ctx.subject} was assigned policy-zero candidate {c} of {k}, but Subject 0's "
                 f"session did not store it; finish Subject {ctx.protocol.policy_zero.subject}'s "
-                "session first")
+                "session first"
+            )
         return found[-1]
 
     def load(self, policy_id: str) -> NumpyPolicy:
@@ -109,8 +117,10 @@ class Policies:
         self.check_fits(policy_id, loaded.metadata)
         omega = loaded.metadata.get("omega_mm")
         if omega is not None and float(omega) != ctx.base_config.episode.omega_mm:
-            raise EngineError(f"policy {policy_id} was trained with omega {omega} mm, this "
-                              f"protocol uses {ctx.base_config.episode.omega_mm} mm")
+            raise EngineError(
+                f"policy {policy_id} was trained with omega {omega} mm, this "
+                f"protocol uses {ctx.base_config.episode.omega_mm} mm"
+            )
         self._loaded[policy_id] = to_numpy_policy(loaded)
         return self._loaded[policy_id]
 
@@ -126,24 +136,30 @@ class Policies:
                 f"policy {policy_id} was trained with the {source} task source, but study "
                 f"{ctx.study!r} uses the {ctx.task_source} one ([task] source in its protocol): "
                 f"a policy that takes {'camera features' if source == TaskSource.CAMERA else 'the given direction'} "
-                f"cannot act on {'camera features' if ctx.task_source == TaskSource.CAMERA else 'the given direction'}")
+                f"cannot act on {'camera features' if ctx.task_source == TaskSource.CAMERA else 'the given direction'}"
+            )
         if ctx.task_source == TaskSource.GIVEN:
             if int(arch.get("obs_dim", -1)) != 7:
-                raise EngineError(f"policy {policy_id} takes {arch.get('obs_dim')} observations; the "
-                                  "engine gives 7 (positions + the given task code)")
+                raise EngineError(
+                    f"policy {policy_id} takes {arch.get('obs_dim')} observations; the "
+                    "engine gives 7 (positions + the given task code)"
+                )
             return
         cam = self.camera.source
         assert cam is not None
         want = 6 + cam.feature_dim
         if int(arch.get("obs_dim", -1)) != want or feature_dim != cam.feature_dim:
-            raise EngineError(f"policy {policy_id} takes {arch.get('obs_dim')} observations "
-                              f"({feature_dim} camera features); this study's detector gives {want}")
+            raise EngineError(
+                f"policy {policy_id} takes {arch.get('obs_dim')} observations "
+                f"({feature_dim} camera features); this study's detector gives {want}"
+            )
         if not same_features(meta.get("task_detector"), cam.identity):
             raise EngineError(
                 f"policy {policy_id} was trained on the features of the task detector on "
                 f"{describe_identity(meta.get('task_detector'))}; this study's detector runs on "
                 f"{describe_identity(cam.identity)}. Its task head would read other "
-                "features: set $TAHSC_VGG16_WEIGHTS to the weights it was trained with")
+                "features: set $TAHSC_VGG16_WEIGHTS to the weights it was trained with"
+            )
 
     def for_slot(self, slot: Slot) -> tuple[NumpyPolicy | None, str | None, ARProcess | None]:
         """(policy callable or None, stored policy id or None, AR-p noise or None)."""
@@ -152,7 +168,7 @@ class Policies:
             return None, None, None
         if slot.train_block:
             ctrl = self.controller(block_candidate(self.block(slot)))
-            return ctrl.policy, None, (ctrl.noise if slot.phase == "train" else None)
+            return ctrl.policy, None, (ctrl.noise if slot.phase == Phase.TRAIN else None)
         if slot.condition == "policy-zero":
             pid = ctx.s.policy_zero_id or self.policy_zero_id()
             ctx.update(policy_zero_id=pid)
@@ -168,8 +184,7 @@ class Policies:
 
     def training_block(self, candidate: int | None) -> dict[str, Any]:
         """The plan's training block of candidate run `candidate` (None: the one training run)."""
-        return next(b for s in self.ctx.s.plan for b in s["blocks"]
-                    if b["train"] and block_candidate(b) == candidate)
+        return next(b for s in self.ctx.s.plan for b in s["blocks"] if b["train"] and block_candidate(b) == candidate)
 
     def episode_config(self) -> EpisodeConfig:
         x = self.ctx.s.x_mm_s
@@ -177,8 +192,9 @@ class Policies:
         return replace(self.ctx.base_config.episode, x_mm_s=float(x))
 
     def train_config(self, block: dict[str, Any]) -> TrainConfig:
-        return replace(self.ctx.base_config, epochs=block["epochs"], test_every=block["test_every"],
-                       episode=self.episode_config())
+        return replace(
+            self.ctx.base_config, epochs=block["epochs"], test_every=block["test_every"], episode=self.episode_config()
+        )
 
     def controller(self, candidate: int | None = None) -> RLController:
         """The RL-controller of the training stage (of policy-zero candidate `candidate`, for
@@ -189,8 +205,11 @@ class Policies:
         ctx = self.ctx
         block = self.training_block(candidate)
         config = self.train_config(block)
-        seed = (ctx.s.controller_seed if candidate is None else
-                candidate_controller_seed(ctx.study_seed, ctx.index, candidate))
+        seed = (
+            ctx.s.controller_seed
+            if candidate is None
+            else candidate_controller_seed(ctx.study_seed, ctx.index, candidate)
+        )
         cam = self.camera.source
         if cam is not None:
             fd = cam.feature_dim
@@ -221,8 +240,9 @@ class Policies:
                 ctrl.agent.actor.load_state_dict(loaded.actor.state_dict())
                 ctrl.agent.actor_target.load_state_dict(loaded.actor.state_dict())
             except RuntimeError as e:
-                raise EngineError(f"cannot fine-tune policy-zero {pz}: its actor does not fit this "
-                                  f"protocol's networks ({e})") from e
+                raise EngineError(
+                    f"cannot fine-tune policy-zero {pz}: its actor does not fit this protocol's networks ({e})"
+                ) from e
             ctrl.agent.refresh_snapshot()
             ctx.update(policy_zero_id=pz)
             if cam is not None:

@@ -30,8 +30,9 @@ def _is_export(path: Path) -> bool:
         return "metadata.json" in zf.namelist()
 
 
-def check_policy_file(path: Path, *, episodes: int, epochs: int, seed: int, demos: str | None,
-                      user_model: str) -> dict[str, Any]:
+def check_policy_file(
+    path: Path, *, episodes: int, epochs: int, seed: int, demos: str | None, user_model: str
+) -> dict[str, Any]:
     """Check the policy at `path` on the simulator of `seed` (arguments checked by the caller,
     `tahsc.study.sim_check.sim_check`). Returns the figures (JSON-ready)."""
     torch.set_num_threads(1)
@@ -47,13 +48,18 @@ def check_policy_file(path: Path, *, episodes: int, epochs: int, seed: int, demo
     camera = policy_task_source(meta) == TaskSource.CAMERA
     if "x_mm_s" not in meta:
         raise ValueError(f"{path}: no x_mm_s in its metadata (the reward's speed threshold); not a TAHSC policy file")
-    ep = replace(EpisodeConfig(), x_mm_s=float(meta["x_mm_s"]),
-                 omega_mm=float(meta.get("omega_mm", EpisodeConfig().omega_mm)),
-                 f_max_n=float(meta.get("f_max_n", EpisodeConfig().f_max_n)))
+    ep = replace(
+        EpisodeConfig(),
+        x_mm_s=float(meta["x_mm_s"]),
+        omega_mm=float(meta.get("omega_mm", EpisodeConfig().omega_mm)),
+        f_max_n=float(meta.get("f_max_n", EpisodeConfig().f_max_n)),
+    )
     detector_seed = detector_seed_for_policy(meta, str(path)) if camera else None
-    rig = make_sim_rig(SimSetup(demos_path=demos, camera=camera,
-                                sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0}), seed)
-    task = None
+    rig = make_sim_rig(
+        SimSetup(demos_path=demos, camera=camera, sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0}),
+        seed,
+    )
+    task: CameraTask | None = None
     if camera:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RandomFeaturesWarning)  # the metadata says which weights
@@ -67,7 +73,7 @@ def check_policy_file(path: Path, *, episodes: int, epochs: int, seed: int, demo
         "user_model": user_model,
         "x_mm_s": float(meta["x_mm_s"]),
         **figures,
-        **({"task_frames": task.episodes, "detector_seed": detector_seed} if camera else {}),
+        **({"task_frames": task.episodes, "detector_seed": detector_seed} if task is not None else {}),
     }
 
 

@@ -32,8 +32,13 @@ def epoch_row(results: list[EpisodeResult]) -> dict[str, Any]:
     }
 
 
-def push_along_path(rig: SimRig, policy: Policy | None, config: EpisodeConfig, task: TaskFn | None = None,
-                    episodes_per_direction: int = PUSH_EPISODES_PER_DIRECTION) -> dict[str, Any]:
+def push_along_path(
+    rig: SimRig,
+    policy: Policy | None,
+    config: EpisodeConfig,
+    task: TaskFn | None = None,
+    episodes_per_direction: int = PUSH_EPISODES_PER_DIRECTION,
+) -> dict[str, Any]:
     """Mean component of the assistive force along the demonstrated path's direction (N), per
     direction, over noise-free episodes. Positive = the policy pushes the way the task goes.
 
@@ -67,8 +72,14 @@ def push_along_path(rig: SimRig, policy: Policy | None, config: EpisodeConfig, t
     return out
 
 
-def check_policy(rig: SimRig, policy: Policy, config: EpisodeConfig, task: TaskFn | None = None, epochs: int = 5,
-                 episodes_per_direction: int = PUSH_EPISODES_PER_DIRECTION) -> dict[str, Any]:
+def check_policy(
+    rig: SimRig,
+    policy: Policy,
+    config: EpisodeConfig,
+    task: TaskFn | None = None,
+    epochs: int = 5,
+    episodes_per_direction: int = PUSH_EPISODES_PER_DIRECTION,
+) -> dict[str, Any]:
     """What a trained policy does on `rig`, without learning: `epochs` unassisted and `epochs`
     assisted testing epochs (no noise; one episode per direction each) of the same simulated user,
     then `push_along_path`. Returns the epoch times (s), the assisted time's reduction against the
@@ -91,8 +102,9 @@ def check_policy(rig: SimRig, policy: Policy, config: EpisodeConfig, task: TaskF
         "unassisted_timeouts": int(sum(r["timeouts"] for r in unassisted)),
         "assisted_timeouts": int(sum(r["timeouts"] for r in assisted)),
         "assisted_epoch_reward": float(np.mean([r["reward"] for r in assisted])),
-        "push_along_path_n": push_along_path(rig, policy, config, task=task,
-                                             episodes_per_direction=episodes_per_direction),
+        "push_along_path_n": push_along_path(
+            rig, policy, config, task=task, episodes_per_direction=episodes_per_direction
+        ),
     }
 
 

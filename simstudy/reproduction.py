@@ -51,8 +51,9 @@ def make_sim_rig(setup: SimSetup, seed: int) -> SimRig:
     return SimRig(demos, replace(SimConfig(), **setup.sim_overrides), seed=seed, camera=camera)
 
 
-def run_seed(config: RunConfig, seed: int, setup: SimSetup = SimSetup(),
-             progress: Callable[[str, int], None] | None = None) -> SeedResult:
+def run_seed(
+    config: RunConfig, seed: int, setup: SimSetup = SimSetup(), progress: Callable[[str, int], None] | None = None
+) -> SeedResult:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     rig = make_sim_rig(setup, seed)
@@ -62,8 +63,12 @@ def run_seed(config: RunConfig, seed: int, setup: SimSetup = SimSetup(),
     source = config.train.task_source
     task_arch: dict[str, Any] = {"task_source": source, "task_dim": 1}
     if source == TaskSource.CAMERA:
-        task_arch["detector"] = {"weights": "random" if summary.get("random_vgg_weights") else "file",
-                                 "seed": seed, "mode": "first", "input_px": 160}
+        task_arch["detector"] = {
+            "weights": "random" if summary.get("random_vgg_weights") else "file",
+            "seed": seed,
+            "mode": "first",
+            "input_px": 160,
+        }
     meta = {
         "omega_mm": config.train.episode.omega_mm,
         "f_max_n": config.train.episode.f_max_n,
@@ -82,6 +87,12 @@ def _worker(args: tuple[RunConfig, int, SimSetup, Any]) -> SeedResult:
     return run_seed(config, seed, setup, progress)
 
 
+def _seed_progress(on_progress: Callable[[int, str, int], None] | None, seed: int) -> Callable[[str, int], None] | None:
+    if on_progress is None:
+        return None
+    return lambda kind, n: on_progress(seed, kind, n)
+
+
 def run_seeds(
     config: RunConfig,
     seeds: list[int],
@@ -94,7 +105,7 @@ def run_seeds(
     torch thread. `on_progress(seed, kind, n)` is called in this process as epochs finish."""
     processes = processes or min(len(seeds), os.cpu_count() or 1)
     if processes <= 1:
-        return [run_seed(config, s, setup, (lambda k, n, s=s: on_progress(s, k, n)) if on_progress else None) for s in seeds]
+        return [run_seed(config, s, setup, _seed_progress(on_progress, s)) for s in seeds]
     ctx = mp.get_context("spawn")
     with ctx.Manager() as manager:
         queue = manager.Queue()

@@ -10,14 +10,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-
 CHECK_SEED = 1000
 """Default simulator seed of the check: the reproduction's seeds are 0 up to the number of seeds,
 so its scenes are new to the policy."""
 
 
-def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: int = CHECK_SEED,
-              demos: str | None = None, user_model: str = "effort") -> dict:
+def sim_check(
+    policy: str | Path,
+    *,
+    episodes: int = 10,
+    epochs: int = 5,
+    seed: int = CHECK_SEED,
+    demos: str | None = None,
+    user_model: str = "effort",
+) -> dict:
     """Check a policy file on the simulator: `epochs` unassisted and `epochs` assisted testing
     epochs (no noise, no learning), then `episodes` noise-free episodes per direction for the push
     along the path. Returns the figures (JSON-ready)."""
@@ -32,8 +38,7 @@ def sim_check(policy: str | Path, *, episodes: int = 10, epochs: int = 5, seed: 
         raise FileNotFoundError(f"demo dataset {demos} does not exist")
     from tahsc.simstudy.check import check_policy_file  # deferred: torch, for a fast --help
 
-    return check_policy_file(path, episodes=episodes, epochs=epochs, seed=seed, demos=demos,
-                             user_model=user_model)
+    return check_policy_file(path, episodes=episodes, epochs=epochs, seed=seed, demos=demos, user_model=user_model)
 
 
 def describe(figures: dict) -> str:
@@ -49,6 +54,8 @@ def describe(figures: dict) -> str:
     ]
     for d in ("+1", "-1"):
         se = "n/a" if push["se"][d] is None else f"{push['se'][d]:.2f}"
-        lines.append(f"  direction {d}: {push[d]:+.2f} +- {se} "
-                     f"({push['episodes_positive'][d]:.0%} of {push['episodes']} episodes > 0)")
+        lines.append(
+            f"  direction {d}: {push[d]:+.2f} +- {se} "
+            f"({push['episodes_positive'][d]:.0%} of {push['episodes']} episodes > 0)"
+        )
     return "\n".join(lines)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from protocol_kit import KEY, rig_micro_protocol
 
 from tahsc.protocol.engine import EngineError, SubjectEngine
 from tahsc.protocol.engine_state import (
@@ -27,7 +28,6 @@ from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import create_simulated_study, make_participant
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table
-from protocol_kit import KEY, rig_micro_protocol
 
 torch.set_num_threads(1)
 FIXTURE = Path(__file__).parent / "fixtures" / "engine_state_v1.json"
@@ -60,15 +60,19 @@ def test_the_fixture_covers_every_kind_of_field() -> None:
     assert isinstance(cam, CameraRecord) and cam.calibration is not None
     assert all(isinstance(e, TaskExample) and len(e.displacement_mm) == 3 for e in cam.task_examples)
     assert [e.source for e in cam.task_examples] == (
-        ["calibration"] * len(cam.calibration) + ["familiarization"] * len(cam.examples))
+        ["calibration"] * len(cam.calibration) + ["familiarization"] * len(cam.examples)
+    )
     assert states["given_subject_finished"].camera is None
     assert "camera" not in states["given_subject_finished"].to_dict()
 
 
 def test_what_cannot_be_read_is_refused_in_words() -> None:
     v1 = V1["given_subject_finished"]
-    with pytest.raises(EngineStateError, match=r"session 7 of S02 is of engine state version 3; this "
-                                               r"code reads versions 1 and 2"):
+    with pytest.raises(
+        EngineStateError,
+        match=r"session 7 of S02 is of engine state version 3; this "
+        r"code reads versions 1 and 2",
+    ):
         EngineState.from_dict({**v1, "state_version": 3}, "session 7 of S02")
     with pytest.raises(EngineStateError, match="has no tahsc-engine/1 engine state"):
         EngineState.from_dict({**v1, "engine": "other/1"})
@@ -99,8 +103,9 @@ def _study(tmp: Path, name: str) -> Path:
 
 def _engine(store: Store, study: str) -> SubjectEngine:
     row = store.get_study(study)
-    return SubjectEngine(store, study, "S00", make_participant(parse_protocol(row["protocol_toml"]),
-                                                                row["seed"], "S00"))
+    return SubjectEngine(
+        store, study, "S00", make_participant(parse_protocol(row["protocol_toml"]), row["seed"], "S00")
+    )
 
 
 def _episodes(store: Store) -> dict[tuple, tuple]:
@@ -146,6 +151,9 @@ def test_a_newer_state_is_not_resumed(tmp_path: Path) -> None:
         (session,) = store.list_sessions("S00")
         store.set_engine_state(session["id"], {**session["engine_state"], "state_version": 9})
         engine.pause()
-        with pytest.raises(EngineError, match=rf"session {session['id']} of S00 is of engine state "
-                                              r"version 9; this code reads versions 1 and 2"):
+        with pytest.raises(
+            EngineError,
+            match=rf"session {session['id']} of S00 is of engine state "
+            r"version 9; this code reads versions 1 and 2",
+        ):
             _engine(store, "newer").start()

@@ -8,6 +8,7 @@ import typing
 from dataclasses import replace
 
 import pytest
+from protocol_kit import tiny_protocol
 
 from tahsc.controller.algorithm1 import DIRECTIONS, Phase, epoch_phases, schedule
 from tahsc.controller.policy_file import PolicyFileError, policy_task_source
@@ -16,12 +17,17 @@ from tahsc.protocol.plan import ROLE_POLICY_ZERO, plan_slots, subject_plan
 from tahsc.protocol.schema import TASK_SOURCES, Task, parse_protocol
 from tahsc.simstudy.config import RunConfig
 from tahsc.vocabulary import TaskSource
-from protocol_kit import tiny_protocol
 
 
 def test_testing_epochs_fall_after_every_test_every_th_training_epoch() -> None:
-    assert schedule(5, 5) == [(1, Phase.TRAIN), (2, Phase.TRAIN), (3, Phase.TRAIN), (4, Phase.TRAIN),
-                              (5, Phase.TRAIN), (5, Phase.TEST)]
+    assert schedule(5, 5) == [
+        (1, Phase.TRAIN),
+        (2, Phase.TRAIN),
+        (3, Phase.TRAIN),
+        (4, Phase.TRAIN),
+        (5, Phase.TRAIN),
+        (5, Phase.TEST),
+    ]
     assert [e for e, p in schedule(25, 5) if p == Phase.TEST] == [5, 10, 15, 20, 25]
     assert [e for e, p in schedule(7, 3) if p == Phase.TEST] == [3, 6]
     assert schedule(3, 0) == [(1, Phase.TRAIN), (2, Phase.TRAIN), (3, Phase.TRAIN)]  # never tested
@@ -37,11 +43,12 @@ def test_the_engine_plan_follows_the_same_schedule() -> None:
     slots = plan_slots(plan)
     for si, stage in enumerate(plan):
         for bi, block in enumerate(stage["blocks"]):
-            got = [(s.epoch, s.phase, s.episode, s.direction) for s in slots
-                   if s.stage_index == si and s.block == bi]
-            want = [(e, p.value, k, d) for e, p in schedule(block["epochs"], block["test_every"],
-                                                              train=block["train"])
-                    for k, d in enumerate(DIRECTIONS)]
+            got = [(s.epoch, s.phase, s.episode, s.direction) for s in slots if s.stage_index == si and s.block == bi]
+            want = [
+                (e, p.value, k, d)
+                for e, p in schedule(block["epochs"], block["test_every"], train=block["train"])
+                for k, d in enumerate(DIRECTIONS)
+            ]
             assert got == want, (stage["stage"], bi)
     assert any(s.phase == "test" and s.train_block for s in slots)  # the training block's tests
 
@@ -50,8 +57,17 @@ def test_the_run_config_writes_the_files_config_as_before() -> None:
     train = replace(TrainConfig(), epochs=7)
     d = RunConfig(train, baseline_epochs=3).to_dict()
     # summary.json's `config` and a seed policy's hyperparameters: these keys in this order
-    assert list(d)[:9] == ["epochs", "test_every", "ar_order", "ar_alpha", "max_repeats",
-                           "calibration_episodes", "baseline_epochs", "task_source", "task_dim"]
+    assert list(d)[:9] == [
+        "epochs",
+        "test_every",
+        "ar_order",
+        "ar_alpha",
+        "max_repeats",
+        "calibration_episodes",
+        "baseline_epochs",
+        "task_source",
+        "task_dim",
+    ]
     assert d["baseline_epochs"] == 3 and d["epochs"] == 7
     assert {k: v for k, v in d.items() if k != "baseline_epochs"} == train.to_dict()
     assert "baseline_epochs" not in TrainConfig().to_dict()  # the controller's settings do not carry it
