@@ -8,6 +8,8 @@ import math
 import os
 from pathlib import Path
 
+from tqdm import tqdm
+
 from tahsc.study.cli_groups import command_group, protocol_path
 
 
@@ -70,8 +72,6 @@ class _Bars:
             return
         bar = self.bars.get(key)
         if bar is None:
-            from tqdm import tqdm
-
             bar = self.bars[key] = tqdm(total=total, initial=done, unit=unit, desc=desc,
                                         dynamic_ncols=True)
         bar.n = done

@@ -9,6 +9,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+import torch
+
+from protocol_kit import PAPER_STAGES, protocol_toml
+from tahsc.protocol.engine import SubjectEngine
+from tahsc.protocol.schema import parse_protocol
+from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study
+from tahsc.study.pin import set_pin
+from tahsc.subjects import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 APP = str(ROOT / "study" / "app.py")
@@ -16,44 +24,9 @@ PIN = "2468"
 
 # Subject 0: familiarization 2 + training 2 + testing 2 = 6 episodes; a subject: 2 + pre 4 +
 # training 4 + post 4 = 14. Small networks, so the training updates take milliseconds.
-APP_TINY = """
-name = "apptiny"
-seed = 1
-[familiarization]
-epochs = 1
-demos_per_direction = 2
-calibration_episodes = 1
-[simulation]
-duration_scale = 0.5
-[hyperparameters.ddpg]
-hidden = [32, 32]
-batch_size = 16
-[[stages]]
-name = "pre"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "policy-zero"
-  epochs = 1
-[[stages]]
-name = "training"
-  [[stages.blocks]]
-  condition = "own"
-  train = true
-  epochs = 1
-  test_every = 1
-[[stages]]
-name = "post"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 1
-  [[stages.blocks]]
-  condition = "own"
-  epochs = 1
-"""
+APP_TINY = protocol_toml("apptiny", 1, stages=(PAPER_STAGES[0], ("training", None, (("own", 1, 1),)),
+                                              PAPER_STAGES[2]),
+                        demos_per_direction=2, calibration_episodes=1, small_networks=True)
 
 
 def write_protocol(folder: Path, text: str = APP_TINY, name: str = "apptiny.toml") -> Path:
@@ -65,9 +38,6 @@ def write_protocol(folder: Path, text: str = APP_TINY, name: str = "apptiny.toml
 
 def new_data_dir(root: Path, *, pin: bool = True, study: bool = True) -> Path:
     """A data directory with the PIN set and the tiny study created (Subject 0 not run)."""
-    from tahsc.protocol.study import create_simulated_study
-    from tahsc.study.pin import set_pin
-
     data = root / "data"
     data.mkdir(parents=True, exist_ok=True)
     if pin:
@@ -81,11 +51,6 @@ def new_data_dir(root: Path, *, pin: bool = True, study: bool = True) -> Path:
 def s00_done(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A data directory where Subject 0 has finished (policy-zero is stored and marked) and S01
     is registered: made once with the CLI's engine loop, copied by `copy_of`."""
-    import torch
-
-    from tahsc.protocol.study import run_simulated_study
-    from tahsc.subjects import Store
-
     torch.set_num_threads(1)
     data = new_data_dir(tmp_path_factory.mktemp("s00"))
     run_simulated_study(data)
@@ -98,11 +63,6 @@ def s00_done(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def study_done(s00_done: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`s00_done` with S01 through the whole protocol too (the simulator labels), and S01's
     NASA-TLX of each test cell: two policies, test results under both."""
-    from tahsc.protocol.engine import SubjectEngine
-    from tahsc.protocol.schema import parse_protocol
-    from tahsc.protocol.study import make_participant
-    from tahsc.subjects import Store
-
     data = copy_of(s00_done, tmp_path_factory.mktemp("study"))
     with Store.open(data) as store:
         row = store.get_study("apptiny")
