@@ -14,6 +14,7 @@ from tahsc.protocol.engine_state import EngineState
 from tahsc.protocol.participant import Participant
 from tahsc.protocol.plan import Slot
 from tahsc.protocol.schema import Protocol
+from tahsc.rig.interface import Rig
 from tahsc.subjects import Store
 from tahsc.vocabulary import TaskSource
 
@@ -43,9 +44,21 @@ class SessionContext:
     state: EngineState | None = None
     """None until the session is opened or resumed."""
     slots: list[Slot] = field(default_factory=list)
-    rig: Any = None
-    """The participant's rig (`Participant.make_rig`), built on the subject's demonstrations."""
+    built_rig: Rig | None = None
+    """The participant's rig (`Participant.make_rig`), built on the subject's demonstrations
+    (None until familiarization builds it); read it as `rig`."""
     code_version: str = field(default_factory=code_version)
+
+    @property
+    def rig(self) -> Rig:
+        """The session's rig (familiarization has built it)."""
+        if self.built_rig is None:
+            raise EngineError(f"subject {self.subject}: the rig is not built yet (call start first)")
+        return self.built_rig
+
+    @rig.setter
+    def rig(self, rig: Rig) -> None:
+        self.built_rig = rig
 
     @property
     def s(self) -> EngineState:

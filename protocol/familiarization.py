@@ -14,7 +14,7 @@ from tahsc.protocol.camera import EngineCamera
 from tahsc.protocol.context import EngineError, SessionContext
 from tahsc.protocol.engine_state import DemosRef, TaskExample
 from tahsc.rig.demos import DemoSet
-from tahsc.rig.interface import RecordingStopped
+from tahsc.rig.interface import FaultLog, RecordingStopped
 
 
 class Familiarization:
@@ -55,7 +55,7 @@ class Familiarization:
 
     def calibrate(self) -> None:
         """x from random-force episodes (controller.training.calibrate_x). On a rig that keeps a
-        fault log (`RealRig.faults`), a calibration during which the rig faulted is run again
+        fault log (`rig.interface.FaultLog`: the real and the emulated rig), a calibration during which the rig faulted is run again
         (x would come from cut episodes), at most `max_repeats` times in a row; one that the
         e-stop cut short is refused at once. Either refusal is an EngineError; nothing is stored.
         The participant's `should_stop` (the app's pause) stops it with RecordingStopped, nothing
@@ -63,7 +63,8 @@ class Familiarization:
         ctx = self.ctx
         rig, participant = ctx.rig, ctx.participant
         participant.before_episode(rig, 0)
-        faults = getattr(rig, "faults", None)
+        log = rig if isinstance(rig, FaultLog) else None  # the real and the emulated rig
+        faults = None if log is None else log.faults
         limit = max(1, ctx.base_config.max_repeats)
         for attempt in range(1, limit + 1):
             seen = len(faults) if faults is not None else 0
@@ -87,7 +88,7 @@ class Familiarization:
                 if faults is None or len(faults) == seen:
                     raise
             new = list(faults[seen:]) if faults is not None else []
-            if getattr(rig, "estopped", False):
+            if log is not None and log.estopped:
                 raise EngineError(
                     f"the calibration of x for {ctx.subject} was cut short by the "
                     "e-stop; nothing was stored: continue the session to calibrate "
