@@ -41,16 +41,17 @@ def protocol_toml(name: str, seed: int, *, stages: tuple[Stage, ...] = PAPER_STA
                   fam_epochs: int = 1, demos_per_direction: int = 3,
                   calibration_episodes: int = 2, policy_zero_seeds: int | None = None,
                   spread: float | None = None, primary: str | None = None,
-                  small_networks: bool = False, max_repeats: int | None = None) -> str:
+                  small_networks: bool = False, max_repeats: int | None = None,
+                  duration_scale: float = 0.5) -> str:
     """The TOML text of a small test protocol (docs/protocol.md): the one builder of the tests'
-    protocols. Episodes at half the simulator's duration; `small_networks`: 32x32 networks and
+    protocols. Episodes at `duration_scale` of the simulator's duration; `small_networks`: 32x32 networks and
     batches of 16 (fast training)."""
     lines = [f'name = "{name}"', f"seed = {seed}", "[familiarization]", f"epochs = {fam_epochs}",
              f"demos_per_direction = {demos_per_direction}",
              f"calibration_episodes = {calibration_episodes}"]
     if policy_zero_seeds is not None:
         lines += ["[policy_zero]", f"seeds = {policy_zero_seeds}"]
-    lines += ["[simulation]", "duration_scale = 0.5"]
+    lines += ["[simulation]", f"duration_scale = {duration_scale}"]
     if spread is not None:
         lines.append(f"spread = {spread}")
     if primary is not None:

@@ -20,7 +20,7 @@ from protocol_kit import tiny_protocol
 from tahsc.subjects import Store, StoreError
 from tahsc.subjects.backup import (BlockBackups, backup_store, list_backups, restore_backup,
                              rotate_backups, verify)
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import episodes_table, samples_table
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -22,7 +22,7 @@ import pytest
 
 from protocol_kit import tiny_protocol
 from tahsc.subjects import Store
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import episodes_table
 
 ROOT = Path(__file__).resolve().parents[1]

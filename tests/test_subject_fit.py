@@ -32,51 +32,19 @@ from tahsc.rig.simulated_subject import Population, SubjectTraits
 from tahsc.study.cli import main as tahsc
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
+from protocol_kit import protocol_toml
 
 # The paper's stages, few epochs: S00 records 6 unassisted episodes (too few to fit), every other
 # subject 14 (familiarization 3 epochs, pre and post none 2 epochs each).
-_PROTOCOL = """
-name = "fitstudy"
-seed = 5
-[familiarization]
-epochs = 3
-demos_per_direction = 4
-calibration_episodes = 1
-[simulation]
-duration_scale = {scale}
-[hyperparameters.ddpg]
-hidden = [32, 32]
-batch_size = 16
-[[stages]]
-name = "pre"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 2
-  [[stages.blocks]]
-  condition = "policy-zero"
-  epochs = 2
-[[stages]]
-name = "training"
-  [[stages.blocks]]
-  condition = "own"
-  train = true
-  epochs = {training}
-  test_every = {training}
-[[stages]]
-name = "post"
-order = "counterbalanced"
-  [[stages.blocks]]
-  condition = "none"
-  epochs = 2
-  [[stages.blocks]]
-  condition = "own"
-  epochs = 2
-"""
-
-
 def _protocol_text(scale: float = 0.5, training: int = 1) -> str:
-    return _PROTOCOL.replace("{scale}", str(scale)).replace("{training}", str(training))
+    """The fit's study: three familiarization epochs of four demos per direction, two epochs per
+    test block, `training` training epochs (tested at the last), episodes at `scale`."""
+    return protocol_toml(
+        "fitstudy", 5, fam_epochs=3, demos_per_direction=4, calibration_episodes=1,
+        small_networks=True, duration_scale=scale,
+        stages=(("pre", "counterbalanced", (("none", 2, 0), ("policy-zero", 2, 0))),
+                ("training", None, (("own", training, training),)),
+                ("post", "counterbalanced", (("none", 2, 0), ("own", 2, 0)))))
 
 
 # ---- recovery without a store --------------------------------------------------------------------

@@ -15,7 +15,7 @@ from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
 from tahsc.subjects import NotFoundError, PolicyChecksumError, PolicyImportError, Store, schema
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 
 HYPER = {"batch_size": 64, "gamma": 0.99, "tau": 0.01, "actor_lr": 1e-3, "critic_lr": 1e-4}
 

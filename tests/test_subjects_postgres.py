@@ -18,7 +18,7 @@ from sqlalchemy.exc import IntegrityError
 
 from protocol_kit import PG_ADMIN_URL
 from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store, schema
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import episodes_table, samples_table
 from tahsc.vocabulary import Samples
 

@@ -21,7 +21,7 @@ from tahsc.subjects import (
     SessionNotOwnedError,
     Store,
 )
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.owner import owner_state, this_process
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,7 +23,7 @@ from tahsc.subjects import (
     next_subject_code,
     schema,
 )
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 
 TLX = dict(mental=10, physical=20, temporal=30, performance=40, effort=50, frustration=60)
 

@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from tahsc.subjects import SAMPLE_VALUE_COLUMNS, Store
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import (
     EPISODE_COLUMNS,
     QUESTIONNAIRE_COLUMNS,

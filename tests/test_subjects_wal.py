@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 WRITER = """
 import sys
 from tahsc.subjects import Store
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 data_dir, code, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 # A short busy timeout: in a rollback-journal database the reader's lock would make this fail.
 store = Store.open(data_dir, busy_timeout_s=2.0)

@@ -12,7 +12,7 @@ import pytest
 
 from tahsc.subjects import (NotFoundError, SessionConflictError, Store, WithdrawalIncompleteError,
                       WithdrawalRefusedError, schema)
-from tahsc.subjects.bench import synthetic_episode_meta, synthetic_samples
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.tables import episodes_table, export_csv, questionnaires_table
 
 TLX = {k: 40.0 for k in ("mental", "physical", "temporal", "performance", "effort", "frustration")}
