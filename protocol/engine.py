@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from datetime import UTC, datetime
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -61,6 +62,20 @@ from tahsc.subjects.owner import owner_state
 from tahsc.vocabulary import OUTCOMES, Outcome, TaskSource
 
 Labeller = Callable[[EpisodeResult], str]
+
+
+class EngineStatus(StrEnum):
+    """Where the engine's state machine is (a member equals its string: `engine.status == "ready"`)."""
+
+    IDLE = "idle"
+    """Before `start`."""
+    READY = "ready"
+    """The next episode can run."""
+    AWAITING_LABEL = "awaiting_label"
+    """An episode ran; `submit_label` commits it."""
+    PAUSED = "paused"
+    FINISHED = "finished"
+    ABORTED = "aborted"
 
 
 def simulator_label(result: EpisodeResult) -> str:
@@ -100,7 +115,7 @@ class SubjectEngine:
             base_config=protocol.train_config(),
             task_source=TaskSource(protocol.task.source),
         )
-        self.status = "idle"
+        self.status: EngineStatus = EngineStatus.IDLE
         self.last_record: EpisodeRecord | None = None
         self._inflight: InFlight | None = None
         self._camera = EngineCamera(self.ctx)
@@ -208,11 +223,11 @@ class SubjectEngine:
             },
         }
 
-    def _require(self, *allowed: str) -> None:
+    def _require(self, *allowed: EngineStatus) -> None:
         if self.status not in allowed:
             raise EngineError(
                 f"subject {self.subject}: cannot do that while the engine is "
-                f"{self.status!r} (needs {' or '.join(allowed)})"
+                f"{self.status.value!r} (needs {' or '.join(allowed)})"
             )
 
     # ---- lifecycle ---------------------------------------------------------------------------
@@ -223,7 +238,7 @@ class SubjectEngine:
         Refuses, before writing anything: a subject whose session is running in a live process
         (this one too, unless `takeover`: an engine of this process died with an exception), and
         policy-zero missing or failing its checksum when the plan needs it."""
-        self._require("idle", "paused")
+        self._require(EngineStatus.IDLE, EngineStatus.PAUSED)
         ctx, store = self.ctx, self.ctx.store
         active = store.active_session(self.subject, study=self.study)
         if active is not None and active["status"] == "running" and not takeover:
@@ -250,7 +265,7 @@ class SubjectEngine:
                 ctx.session_id = finished[-1]["id"]
                 ctx.state = self._load_state(ctx.session_id, finished[-1]["engine_state"])
                 ctx.slots = plan_slots(ctx.state.plan)
-                self.status = "finished"
+                self.status = EngineStatus.FINISHED
                 return self.status
         if active is None:
             plan = subject_plan(self.protocol, self.role, self.index, self.study_seed)
@@ -282,7 +297,7 @@ class SubjectEngine:
         self._inflight = None
         self._familiarization.setup()
         self._commits.recover()
-        self.status = "ready"
+        self.status = EngineStatus.READY
         self._advance_stage_actions()
         return self.status
 
@@ -316,17 +331,17 @@ class SubjectEngine:
 
     def pause(self) -> None:
         """Pause between episodes (an episode awaiting its label is discarded, to be repeated)."""
-        self._require("ready", "awaiting_label")
+        self._require(EngineStatus.READY, EngineStatus.AWAITING_LABEL)
         self._discard_inflight()
         self.store.pause_session(self.ctx.sid)
-        self.status = "paused"
+        self.status = EngineStatus.PAUSED
 
     def abort(self, reason: str | None = None) -> None:
         """End the session for good (it cannot be resumed; a new session starts the plan over)."""
-        self._require("ready", "awaiting_label", "paused")
+        self._require(EngineStatus.READY, EngineStatus.AWAITING_LABEL, EngineStatus.PAUSED)
         self._discard_inflight()
         self.store.abort_session(self.ctx.sid, reason)
-        self.status = "aborted"
+        self.status = EngineStatus.ABORTED
 
     # ---- one episode ---------------------------------------------------------------------------
     def next_episode(
@@ -338,7 +353,7 @@ class SubjectEngine:
         """Run the next episode of the plan. Afterwards the status is `awaiting_label` (call
         `submit_label`), or `ready` if the episode was stopped (`should_stop`) or faulted: it was
         committed as failed and the same slot runs again."""
-        self._require("ready")
+        self._require(EngineStatus.READY)
         ctx = self.ctx
         slot = self.position
         assert slot is not None
@@ -361,7 +376,7 @@ class SubjectEngine:
         )
         frame, feats = self._camera.take_frame()
         self._inflight = InFlight(slot, result, policy_id, started, info, rig_before, noise_before, frame, feats)
-        self.status = "awaiting_label"
+        self.status = EngineStatus.AWAITING_LABEL
         if result.outcome == Outcome.FAILED:
             self.submit_label(Outcome.FAILED)
         return result
@@ -370,7 +385,7 @@ class SubjectEngine:
         """The operator's (or the simulator's) verdict on the episode just run, Algorithm 1:
         `successful` (+10, absorbing), `unsuccessful` (-10, absorbing), `failed` (discarded for
         learning, kept in the store flagged, and the slot repeated). Commits the episode."""
-        self._require("awaiting_label")
+        self._require(EngineStatus.AWAITING_LABEL)
         if outcome not in OUTCOMES:
             raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {outcome!r}")
         inflight = self._inflight
@@ -380,14 +395,14 @@ class SubjectEngine:
             try:
                 record = self._commits.commit_failed(inflight)
             except RepeatLimitReached:
-                self.status = "paused"
+                self.status = EngineStatus.PAUSED
                 raise
         else:
             record = self._commits.commit(inflight)
         self._inflight = None
         self.last_record = record
-        if self.status == "awaiting_label":
-            self.status = "ready"
+        if self.status == EngineStatus.AWAITING_LABEL:
+            self.status = EngineStatus.READY
         if not record.repeated:
             self._advance_stage_actions()
         return record
@@ -403,17 +418,17 @@ class SubjectEngine:
         """Run to the end of the plan (starting or resuming the session if needed), labelling
         each episode with `labeller`. A stop request pauses the session after committing the
         stopped episode as failed. Returns the final status."""
-        if self.status in ("idle", "paused"):
+        if self.status in (EngineStatus.IDLE, EngineStatus.PAUSED):
             self.start()
         try:
-            while self.status == "ready":
+            while self.status == EngineStatus.READY:
                 if should_stop is not None and should_stop():
                     self.pause()
                     break
                 result = self.next_episode(should_stop=should_stop, on_step=on_step)
-                if self.status == "awaiting_label":
+                if self.status == EngineStatus.AWAITING_LABEL:
                     self.submit_label(labeller(result))
-                elif result.info.get("stopped") and self.status == "ready":
+                elif result.info.get("stopped") and self.status == EngineStatus.READY:
                     if on_episode is not None and self.last_record is not None:
                         on_episode(self.last_record)
                     self.pause()
@@ -421,7 +436,7 @@ class SubjectEngine:
                 if on_episode is not None and self.last_record is not None:
                     on_episode(self.last_record)
         except KeyboardInterrupt:
-            if self.status in ("ready", "awaiting_label"):
+            if self.status in (EngineStatus.READY, EngineStatus.AWAITING_LABEL):
                 self.pause()
             raise
         return self.status
@@ -461,18 +476,18 @@ class SubjectEngine:
         if f is not None:
             self._commits.restore_rngs(f)
         self._inflight = None
-        if self.status == "awaiting_label":
-            self.status = "ready"
+        if self.status == EngineStatus.AWAITING_LABEL:
+            self.status = EngineStatus.READY
 
     def _advance_stage_actions(self) -> None:
         """After the training stage: store the own policy (policy-zero for Subject 0). After
         the last slot: finish the session. Both are idempotent, so a resume redoes them safely."""
         self._storer.store_due()
         ctx = self.ctx
-        if ctx.s.cursor >= len(ctx.slots) and self.status == "ready":
+        if ctx.s.cursor >= len(ctx.slots) and self.status == EngineStatus.READY:
             ctx.save_state(ctx.s.with_changes(finished=True))
             self.store.finish_session(ctx.sid)
-            self.status = "finished"
+            self.status = EngineStatus.FINISHED
 
 
-__all__ = ["EngineError", "EpisodeRecord", "SubjectEngine", "simulator_label"]
+__all__ = ["EngineError", "EngineStatus", "EpisodeRecord", "SubjectEngine", "simulator_label"]
