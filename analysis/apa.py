@@ -51,8 +51,7 @@ def fmt_df(df: float) -> str:
 
 
 def fmt_ci(low: float, high: float, decimals: int = 2, level: float = 0.95) -> str:
-    return (f"{round(level * 100):d}% CI [{fmt_number(low, decimals)}, "
-            f"{fmt_number(high, decimals)}]")
+    return f"{round(level * 100):d}% CI [{fmt_number(low, decimals)}, {fmt_number(high, decimals)}]"
 
 
 def _effect_symbol(name: str) -> str:
@@ -88,11 +87,9 @@ def apa(row: pd.Series | dict, *, decimals: int = 2, ci_level: float = 0.95) -> 
     elif test.startswith("Wilcoxon"):
         parts.append(f"W = {fmt_number(stat, 1).removesuffix('.0')}")
     elif test.startswith("RM-ANOVA"):
-        parts.append(f"F({fmt_df(row.get('df'))}, {fmt_df(row.get('df2'))}) = "
-                     f"{fmt_number(stat, decimals)}")
+        parts.append(f"F({fmt_df(row.get('df'))}, {fmt_df(row.get('df2'))}) = {fmt_number(stat, decimals)}")
     elif test.startswith("MixedLM"):
-        parts.append(f"b = {fmt_number(row.get('estimate'), decimals)}, "
-                     f"z = {fmt_number(stat, decimals)}")
+        parts.append(f"b = {fmt_number(row.get('estimate'), decimals)}, z = {fmt_number(stat, decimals)}")
     else:
         parts.append(f"{test} = {fmt_number(stat, decimals)}")
     parts.append(fmt_p(row.get("p")))
@@ -102,20 +99,25 @@ def apa(row: pd.Series | dict, *, decimals: int = 2, ci_level: float = 0.95) -> 
         leading = symbol not in BOUNDED_EFFECTS
         text = f"{symbol} = {fmt_number(row['effect_size'], decimals, leading_zero=leading)}"
         if _finite(row.get("effect_ci_low")) and _finite(row.get("effect_ci_high")):
-            text += ", " + fmt_ci(row["effect_ci_low"], row["effect_ci_high"], decimals,
-                                  ci_level)
+            text += ", " + fmt_ci(row["effect_ci_low"], row["effect_ci_high"], decimals, ci_level)
         parts.append(text)
     if _finite(row.get("ci_low")) and _finite(row.get("ci_high")):
         estimate_name = str(row.get("estimate_name") or "")
         if estimate_name.startswith("ratio") and _finite(row.get("estimate")):
-            parts.append(f"ratio = {fmt_number(row['estimate'], decimals + 1)}, "
-                         + fmt_ci(row["ci_low"], row["ci_high"], decimals + 1, ci_level))
+            parts.append(
+                f"ratio = {fmt_number(row['estimate'], decimals + 1)}, "
+                + fmt_ci(row["ci_low"], row["ci_high"], decimals + 1, ci_level)
+            )
         elif estimate_name.startswith("mean difference") and _finite(row.get("estimate")):
-            parts.append(f"difference = {fmt_number(row['estimate'], decimals)}, "
-                         + fmt_ci(row["ci_low"], row["ci_high"], decimals, ci_level))
+            parts.append(
+                f"difference = {fmt_number(row['estimate'], decimals)}, "
+                + fmt_ci(row["ci_low"], row["ci_high"], decimals, ci_level)
+            )
         elif test.startswith("MixedLM") and _finite(row.get("effect_size")):
-            parts.append(fmt_ci(row["ci_low"], row["ci_high"], decimals, ci_level)
-                         + f", ratio exp(b) = {fmt_number(row['effect_size'], decimals + 1)}")
+            parts.append(
+                fmt_ci(row["ci_low"], row["ci_high"], decimals, ci_level)
+                + f", ratio exp(b) = {fmt_number(row['effect_size'], decimals + 1)}"
+            )
         else:
             parts.append(fmt_ci(row["ci_low"], row["ci_high"], decimals, ci_level))
     return ", ".join(parts)

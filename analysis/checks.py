@@ -71,15 +71,24 @@ def interval_disagreements(table: pd.DataFrame, alpha: float = 0.05) -> list[Dis
             null = 0.0 if which == "effect" else null_value(str(row.get("ci_name", "")))
             excludes = low > null or high < null
             if excludes != (p < alpha):
-                out.append(Disagreement(index, which,
-                                        f"CI [{low:.6g}, {high:.6g}] "
-                                        f"{'excludes' if excludes else 'includes'} {null:g} "
-                                        f"but p = {p:.6g} {'>=' if p >= alpha else '<'} {alpha}"))
-            elif excludes and math.isfinite(statistic) and statistic != 0.0 \
-                    and (low > null) != (statistic > 0):
-                out.append(Disagreement(index, which,
-                                        f"CI [{low:.6g}, {high:.6g}] lies on the other side of "
-                                        f"{null:g} from the statistic {statistic:.6g}"))
+                out.append(
+                    Disagreement(
+                        index,
+                        which,
+                        f"CI [{low:.6g}, {high:.6g}] "
+                        f"{'excludes' if excludes else 'includes'} {null:g} "
+                        f"but p = {p:.6g} {'>=' if p >= alpha else '<'} {alpha}",
+                    )
+                )
+            elif excludes and math.isfinite(statistic) and statistic != 0.0 and (low > null) != (statistic > 0):
+                out.append(
+                    Disagreement(
+                        index,
+                        which,
+                        f"CI [{low:.6g}, {high:.6g}] lies on the other side of "
+                        f"{null:g} from the statistic {statistic:.6g}",
+                    )
+                )
     return out
 
 

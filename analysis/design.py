@@ -77,21 +77,16 @@ FORCE = Measure("mean_force_n", "Mean force", "N", assisted_only=True, decimals=
 PATH_EFFICIENCY = Measure("path_efficiency", "Path efficiency", "", decimals=3)
 SPARC = Measure("sparc", "SPARC", "", decimals=3)
 LDLJ = Measure("ldlj", "Log dimensionless jerk", "", decimals=2)
-OPPOSING = Measure("opposing_share", "Share of time the force opposes the motion", "",
-                   assisted_only=True, decimals=3)
-ANGLE = Measure("force_velocity_angle_deg", "Force-velocity angle", "deg", assisted_only=True,
-                decimals=1)
+OPPOSING = Measure("opposing_share", "Share of time the force opposes the motion", "", assisted_only=True, decimals=3)
+ANGLE = Measure("force_velocity_angle_deg", "Force-velocity angle", "deg", assisted_only=True, decimals=1)
 SUCCESS = Measure("success_rate", "Success rate", "", within=False, decimals=2)
-RAW_TLX = Measure("raw_tlx", "Raw NASA-TLX", "0-100", within=False, source="questionnaires",
-                  decimals=1)
+RAW_TLX = Measure("raw_tlx", "Raw NASA-TLX", "0-100", within=False, source="questionnaires", decimals=1)
 
 PRIMARY_MEASURES: tuple[Measure, ...] = (TIME, SPEED, FORCE)
 """The paper's three measures (figure "Results for the different subjects")."""
 SAMPLE_MEASURES: tuple[Measure, ...] = (PATH_EFFICIENCY, SPARC, LDLJ, ANGLE, OPPOSING)
 """Measures that need the samples table."""
-MEASURES: dict[str, Measure] = {
-    m.name: m for m in (*PRIMARY_MEASURES, *SAMPLE_MEASURES, SUCCESS, RAW_TLX)
-}
+MEASURES: dict[str, Measure] = {m.name: m for m in (*PRIMARY_MEASURES, *SAMPLE_MEASURES, SUCCESS, RAW_TLX)}
 
 
 @dataclass(frozen=True)
@@ -114,20 +109,33 @@ class Contrast:
 
 
 PLANNED_CONTRASTS: tuple[Contrast, ...] = (
-    Contrast(("post", "own"), ("post", "none"), "secondary",
-             "post-training: own policy vs no assistance"),
-    Contrast(("post", "own"), ("pre", "policy-zero"), "paper",
-             "own policy (post-training) vs policy-zero (pre-training), the paper's contrast"),
-    Contrast(("post", "own"), ("post", "policy-zero"), "secondary",
-             "post-training: own policy vs policy-zero (personal vs generic assistance)"),
-    Contrast(("pre", "policy-zero"), ("pre", "none"), "secondary",
-             "pre-training: policy-zero vs no assistance (generic assistance)"),
-    Contrast(("post", "policy-zero"), ("post", "none"), "secondary",
-             "post-training: policy-zero vs no assistance"),
-    Contrast(("post", "none"), ("pre", "none"), "secondary",
-             "no assistance: post- vs pre-training (the subjects learn the task)"),
-    Contrast(("post", "policy-zero"), ("pre", "policy-zero"), "secondary",
-             "policy-zero: post- vs pre-training"),
+    Contrast(("post", "own"), ("post", "none"), "secondary", "post-training: own policy vs no assistance"),
+    Contrast(
+        ("post", "own"),
+        ("pre", "policy-zero"),
+        "paper",
+        "own policy (post-training) vs policy-zero (pre-training), the paper's contrast",
+    ),
+    Contrast(
+        ("post", "own"),
+        ("post", "policy-zero"),
+        "secondary",
+        "post-training: own policy vs policy-zero (personal vs generic assistance)",
+    ),
+    Contrast(
+        ("pre", "policy-zero"),
+        ("pre", "none"),
+        "secondary",
+        "pre-training: policy-zero vs no assistance (generic assistance)",
+    ),
+    Contrast(("post", "policy-zero"), ("post", "none"), "secondary", "post-training: policy-zero vs no assistance"),
+    Contrast(
+        ("post", "none"),
+        ("pre", "none"),
+        "secondary",
+        "no assistance: post- vs pre-training (the subjects learn the task)",
+    ),
+    Contrast(("post", "policy-zero"), ("pre", "policy-zero"), "secondary", "policy-zero: post- vs pre-training"),
 )
 """Contrasts whose two cells never occur in the data are not part of that study's design and are
 dropped; where the cells exist but a subject lacks one, the table says "not enough data". The

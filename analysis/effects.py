@@ -35,8 +35,9 @@ def hedges_g(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray | float
     return d * correction
 
 
-def hedges_g_ci(a: np.ndarray, b: np.ndarray, *, rng: np.random.Generator, n_resamples: int = 2000,
-                ci_level: float = 0.95) -> tuple[float, float, str]:
+def hedges_g_ci(
+    a: np.ndarray, b: np.ndarray, *, rng: np.random.Generator, n_resamples: int = 2000, ci_level: float = 0.95
+) -> tuple[float, float, str]:
     """Bootstrap CI of Hedges' g (scipy.stats.bootstrap, resampling within each group).
 
     Valid only for samples of roughly 20 or more per group: with a few values per group the
@@ -53,9 +54,15 @@ def hedges_g_ci(a: np.ndarray, b: np.ndarray, *, rng: np.random.Generator, n_res
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             try:
-                res = stats.bootstrap((a, b), hedges_g, n_resamples=n_resamples,
-                                      confidence_level=ci_level, method=method,
-                                      vectorized=True, rng=rng)
+                res = stats.bootstrap(
+                    (a, b),
+                    hedges_g,
+                    n_resamples=n_resamples,
+                    confidence_level=ci_level,
+                    method=method,
+                    vectorized=True,
+                    rng=rng,
+                )
             except Exception:  # noqa: BLE001 - scipy raises several types on degenerate data
                 continue
         low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)

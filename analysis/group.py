@@ -32,14 +32,13 @@ def cell_means(table: pd.DataFrame, measure: str, *, log: bool = False) -> pd.Da
     if log:
         data = data[data[measure] > 0]
         data = data.assign(**{measure: np.log(data[measure].to_numpy(float))})
-    out = (data.groupby(["subject", "stage", "condition"], sort=True)[measure]
-           .agg(value="mean", n="size").reset_index())
+    out = data.groupby(["subject", "stage", "condition"], sort=True)[measure].agg(value="mean", n="size").reset_index()
     return out[cols]
 
 
-def paired_values(means: pd.DataFrame, contrast: Contrast) -> tuple[list[str], np.ndarray,
-                                                                    np.ndarray]:
+def paired_values(means: pd.DataFrame, contrast: Contrast) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Subjects with both cells of `contrast`, and their values in cell a and cell b."""
+
     def pick(cell):
         sel = means[(means["stage"] == cell[0]) & (means["condition"] == cell[1])]
         return sel.set_index("subject")["value"]
@@ -54,8 +53,9 @@ def paired_test_name(measure: Measure) -> str:
     return "paired t (log)" if measure.log else "paired t"
 
 
-def paired_t_row(a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast,
-                 rules: StatsRules) -> dict[str, object]:
+def paired_t_row(
+    a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast, rules: StatsRules
+) -> dict[str, object]:
     """Paired t over subjects, d_z with its noncentral-t CI, and the CI of the difference.
 
     a, b: the subjects' cell values (`cell_means`; log values when `measure.log`). For a log
@@ -67,38 +67,75 @@ def paired_t_row(a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contr
     unit = measure.unit or "unit"
     test = paired_test_name(measure)
     if measure.log:
-        common = dict(n=n, n_a=n, n_b=n,
-                      mean_a=float(np.exp(np.mean(a))) if n else np.nan,
-                      mean_b=float(np.exp(np.mean(b))) if n else np.nan,
-                      estimate=float(np.exp(np.mean(diff))) if n else np.nan,
-                      estimate_name="ratio of geometric means a / b")
+        common = dict(
+            n=n,
+            n_a=n,
+            n_b=n,
+            mean_a=float(np.exp(np.mean(a))) if n else np.nan,
+            mean_b=float(np.exp(np.mean(b))) if n else np.nan,
+            estimate=float(np.exp(np.mean(diff))) if n else np.nan,
+            estimate_name="ratio of geometric means a / b",
+        )
     else:
-        common = dict(n=n, n_a=n, n_b=n, mean_a=float(np.mean(a)) if n else np.nan,
-                      mean_b=float(np.mean(b)) if n else np.nan,
-                      estimate=float(np.mean(diff)) if n else np.nan,
-                      estimate_name=f"mean difference a - b ({unit})")
+        common = dict(
+            n=n,
+            n_a=n,
+            n_b=n,
+            mean_a=float(np.mean(a)) if n else np.nan,
+            mean_b=float(np.mean(b)) if n else np.nan,
+            estimate=float(np.mean(diff)) if n else np.nan,
+            estimate_name=f"mean difference a - b ({unit})",
+        )
     if n < rules.min_n_paired_t:
-        return new_row(measure, "group", contrast, test, "paired t", **common,
-                       note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed")
+        return new_row(
+            measure,
+            "group",
+            contrast,
+            test,
+            "paired t",
+            **common,
+            note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed",
+        )
     if nearly_constant(diff, scale=max(np.max(np.abs(a)), np.max(np.abs(b)), 1e-12)):
-        return new_row(measure, "group", contrast, test, "paired t", **common,
-                       note=f"{NOT_ENOUGH}the N={n} differences are all equal (zero variance)")
+        return new_row(
+            measure,
+            "group",
+            contrast,
+            test,
+            "paired t",
+            **common,
+            note=f"{NOT_ENOUGH}the N={n} differences are all equal (zero variance)",
+        )
     res, warned = call_noting_warnings(stats.ttest_rel, a, b)
     ci = res.confidence_interval(confidence_level=rules.ci_level)
     es_low, es_high = paired_dz_ci(float(res.statistic), n, rules.ci_level)
     ci_low, ci_high, ci_name = difference_ci(ci, measure.log, rules.ci_level, unit)
     level = f"{rules.ci_level:.0%}"
-    return new_row(measure, "group", contrast, test, "paired t", **common,
-                   statistic=float(res.statistic), df=float(res.df), p=float(res.pvalue),
-                   effect_size=cohens_dz(diff),
-                   effect_size_name="d_z (log)" if measure.log else "d_z",
-                   effect_ci_low=es_low, effect_ci_high=es_high,
-                   effect_ci_name=f"{level} noncentral-t CI of d_z",
-                   ci_low=ci_low, ci_high=ci_high, ci_name=ci_name, note=warned)
+    return new_row(
+        measure,
+        "group",
+        contrast,
+        test,
+        "paired t",
+        **common,
+        statistic=float(res.statistic),
+        df=float(res.df),
+        p=float(res.pvalue),
+        effect_size=cohens_dz(diff),
+        effect_size_name="d_z (log)" if measure.log else "d_z",
+        effect_ci_low=es_low,
+        effect_ci_high=es_high,
+        effect_ci_name=f"{level} noncentral-t CI of d_z",
+        ci_low=ci_low,
+        ci_high=ci_high,
+        ci_name=ci_name,
+        note=warned,
+    )
 
 
-def wilcoxon_row(a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast,
-                 rules: StatsRules) -> dict[str, object]:
+def wilcoxon_row(
+    a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast, rules: StatsRules
+) -> dict[str, object]:
     """Exact Wilcoxon signed-rank (zeros dropped). When |differences| tie: the exact permutation
     p if all 2**N sign patterns fit in `rules.n_permutations`, else the tie-corrected normal
     approximation."""
@@ -107,27 +144,42 @@ def wilcoxon_row(a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contr
     nonzero = diff[np.abs(diff) > 1e-10 * scale]  # rounding noise counts as a zero difference
     n = len(nonzero)
     if measure.log:  # a, b are log values: report geometric means and the median ratio
-        common = dict(n=len(a), n_a=len(a), n_b=len(b),
-                      mean_a=float(np.exp(np.mean(a))) if len(a) else np.nan,
-                      mean_b=float(np.exp(np.mean(b))) if len(b) else np.nan,
-                      estimate=float(np.exp(np.median(diff))) if len(diff) else np.nan,
-                      estimate_name="median ratio a / b")
+        common = dict(
+            n=len(a),
+            n_a=len(a),
+            n_b=len(b),
+            mean_a=float(np.exp(np.mean(a))) if len(a) else np.nan,
+            mean_b=float(np.exp(np.mean(b))) if len(b) else np.nan,
+            estimate=float(np.exp(np.median(diff))) if len(diff) else np.nan,
+            estimate_name="median ratio a / b",
+        )
     else:
-        common = dict(n=len(a), n_a=len(a), n_b=len(b),
-                      mean_a=float(np.mean(a)) if len(a) else np.nan,
-                      mean_b=float(np.mean(b)) if len(b) else np.nan,
-                      estimate=float(np.median(diff)) if len(diff) else np.nan,
-                      estimate_name=f"median difference a - b ({measure.unit or 'unit'})")
+        common = dict(
+            n=len(a),
+            n_a=len(a),
+            n_b=len(b),
+            mean_a=float(np.mean(a)) if len(a) else np.nan,
+            mean_b=float(np.mean(b)) if len(b) else np.nan,
+            estimate=float(np.median(diff)) if len(diff) else np.nan,
+            estimate_name=f"median difference a - b ({measure.unit or 'unit'})",
+        )
     if n < rules.min_n_wilcoxon:
         dropped = f" ({len(diff) - n} zero differences dropped)" if n < len(diff) else ""
-        return new_row(measure, "group", contrast, "Wilcoxon signed-rank", "Wilcoxon", **common,
-                       note=f"{NOT_ENOUGH}N={n} < {rules.min_n_wilcoxon} needed{dropped}")
+        return new_row(
+            measure,
+            "group",
+            contrast,
+            "Wilcoxon signed-rank",
+            "Wilcoxon",
+            **common,
+            note=f"{NOT_ENOUGH}N={n} < {rules.min_n_wilcoxon} needed{dropped}",
+        )
     ties = np.unique(np.abs(nonzero)).size < n
     note = f"{len(diff) - n} zero differences dropped" if n < len(diff) else ""
     if ties and 2**n <= rules.n_permutations:
         method = stats.PermutationMethod(
-            n_resamples=rules.n_permutations,
-            rng=row_rng(rules.seed, measure.name, "group", contrast.name, "W"))
+            n_resamples=rules.n_permutations, rng=row_rng(rules.seed, measure.name, "group", contrast.name, "W")
+        )
         test = "Wilcoxon signed-rank (permutation)"
         note = "; ".join(filter(None, [note, "ties: exact permutation p"]))
     elif ties:
@@ -139,14 +191,24 @@ def wilcoxon_row(a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contr
         method, test = "exact", "Wilcoxon signed-rank (exact)"
     res, warned = call_noting_warnings(stats.wilcoxon, nonzero, method=method)
     note = join_notes(note, warned, "on log values" if measure.log else "")
-    return new_row(measure, "group", contrast, test, "Wilcoxon", **common,
-                   statistic=float(res.statistic), p=float(res.pvalue),
-                   effect_size=rank_biserial_paired(nonzero),
-                   effect_size_name="r_rb (matched-pairs rank-biserial)", note=note)
+    return new_row(
+        measure,
+        "group",
+        contrast,
+        test,
+        "Wilcoxon",
+        **common,
+        statistic=float(res.statistic),
+        p=float(res.pvalue),
+        effect_size=rank_biserial_paired(nonzero),
+        effect_size_name="r_rb (matched-pairs rank-biserial)",
+        note=note,
+    )
 
 
-def group_tests(means_by_measure: dict[str, pd.DataFrame], measures: list[Measure],
-                contrasts: list[Contrast], rules: StatsRules) -> list[dict[str, object]]:
+def group_tests(
+    means_by_measure: dict[str, pd.DataFrame], measures: list[Measure], contrasts: list[Contrast], rules: StatsRules
+) -> list[dict[str, object]]:
     """Rows of the stats table for every measure x contrast x paired test, across subjects.
 
     means_by_measure: `cell_means` per measure name (log values for log-scale measures).

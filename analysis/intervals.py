@@ -33,6 +33,7 @@ def noncentrality_ci(t: float, df: float, ci_level: float = 0.95) -> tuple[float
     def solve(target: float) -> float:
         def f(lam: float) -> float:
             return float(stats.nct.cdf(t, df, lam)) - target
+
         # the spread of t grows with |lambda| (t ~ lambda * sqrt(df / chi2_df)): bracket
         # outward from t until the CDF crosses the target
         width = 2.0 + abs(t)

@@ -25,12 +25,14 @@ def learning_curves(epochs: pd.DataFrame, *, stage: str = "training") -> pd.Data
         return pd.DataFrame(columns=cols)
     curves = epochs[epochs["stage"] == stage].copy()
     curves["is_test"] = curves["phase"] == "test"
-    return curves[cols].sort_values(["subject", "session", "block", "epoch", "is_test"],
-                                    kind="stable").reset_index(drop=True)
+    return (
+        curves[cols]
+        .sort_values(["subject", "session", "block", "epoch", "is_test"], kind="stable")
+        .reset_index(drop=True)
+    )
 
 
-def learning_curve_summary(curves: pd.DataFrame, *, unit: str = "subject",
-                           ci_level: float = 0.95) -> pd.DataFrame:
+def learning_curve_summary(curves: pd.DataFrame, *, unit: str = "subject", ci_level: float = 0.95) -> pd.DataFrame:
     """Mean curve over `unit` (subjects, or seeds/runs) with a t-based CI per epoch and phase.
     Time per epoch is summarised on the log scale, like every time analysis: its ``mean`` is the
     geometric mean over units and its CI the back-transformed t interval of the mean log time.
@@ -42,16 +44,16 @@ def learning_curve_summary(curves: pd.DataFrame, *, unit: str = "subject",
         return pd.DataFrame(columns=cols)
     # a unit with several training blocks/sessions contributes its mean per epoch
     per_unit = curves.groupby([unit, "epoch", "phase"])[list(CURVE_MEASURES)].mean().reset_index()
-    long = per_unit.melt(id_vars=[unit, "epoch", "phase"], value_vars=list(CURVE_MEASURES),
-                         var_name="measure", value_name="value").dropna(subset=["value"])
+    long = per_unit.melt(
+        id_vars=[unit, "epoch", "phase"], value_vars=list(CURVE_MEASURES), var_name="measure", value_name="value"
+    ).dropna(subset=["value"])
     if long.empty:
         return pd.DataFrame(columns=cols)
     logged = long["measure"].isin(LOG_MEASURES)
     long = long[~logged | (long["value"] > 0)].copy()
     logged = long["measure"].isin(LOG_MEASURES)
     long.loc[logged, "value"] = np.log(long.loc[logged, "value"].to_numpy(float))
-    out = (long.groupby(["epoch", "phase", "measure"])["value"]
-           .agg(n="size", mean="mean", sd="std").reset_index())
+    out = long.groupby(["epoch", "phase", "measure"])["value"].agg(n="size", mean="mean", sd="std").reset_index()
     tcrit = stats.t.ppf(0.5 + ci_level / 2, np.maximum(out["n"] - 1, 1))
     half = np.where(out["n"] >= 2, tcrit * out["sd"] / np.sqrt(out["n"]), np.nan)
     out["ci_low"] = out["mean"] - half

@@ -22,8 +22,7 @@ SIM_FORCE_UNIT = "simulator force units"
 
 def force_unit(rig: str | None) -> str:
     """``"N"`` at a rig (or when unknown), `SIM_FORCE_UNIT` for the simulator (``"sim"``)."""
-    return SIM_FORCE_UNIT if str(rig or "").strip().lower() in ("sim", "simulator",
-                                                                 "simulated") else "N"
+    return SIM_FORCE_UNIT if str(rig or "").strip().lower() in ("sim", "simulator", "simulated") else "N"
 
 
 def _toml_value(value: object) -> str:
@@ -79,13 +78,15 @@ def describe_protocol(protocol: str | Mapping | None) -> list[str]:
     per (nested) key of a dict, e.g. ``{"pre": {"epochs_per_condition": 5}}`` ->
     ``"pre: epochs per condition: 5"``."""
     if protocol is None:
-        return ["The protocol followed the paper's four stages per subject: familiarization "
-                "(teleoperation without assistance), pre-training tests (without assistance and "
-                "with policy-zero, the generic policy trained by Subject 0), policy training (the "
-                "subject trains a personal policy with Algorithm 1, with a testing epoch after "
-                "every five training epochs) and post-training tests (the pre-training structure "
-                "with the subject's own policy in place of policy-zero). One epoch is two "
-                "episodes, one in each direction."]
+        return [
+            "The protocol followed the paper's four stages per subject: familiarization "
+            "(teleoperation without assistance), pre-training tests (without assistance and "
+            "with policy-zero, the generic policy trained by Subject 0), policy training (the "
+            "subject trains a personal policy with Algorithm 1, with a testing epoch after "
+            "every five training epochs) and post-training tests (the pre-training structure "
+            "with the subject's own policy in place of policy-zero). One epoch is two "
+            "episodes, one in each direction."
+        ]
     if isinstance(protocol, str):
         return [p.strip() for p in protocol.split("\n\n") if p.strip()]
     return ["Protocol settings: " + "; ".join(_flatten(protocol)) + "."]
@@ -96,39 +97,53 @@ def describe_design(epochs: pd.DataFrame, episodes: pd.DataFrame | None = None) 
     if epochs is None or len(epochs) == 0:
         return ["No analysable epochs were recorded."]
     subjects = sorted(epochs["subject"].unique())
-    text = [f"{len(subjects)} subject{'s' if len(subjects) != 1 else ''} "
-            f"({', '.join(subjects)}) contributed {len(epochs)} epochs."]
+    text = [
+        f"{len(subjects)} subject{'s' if len(subjects) != 1 else ''} "
+        f"({', '.join(subjects)}) contributed {len(epochs)} epochs."
+    ]
     tested = set(epochs.loc[epochs["stage"].isin(TEST_STAGES), "subject"])
     untested = [s for s in subjects if s not in tested]
     if untested and tested:
-        text.append(f"{', '.join(untested)} took no pre- or post-training tests (by design: "
-                    "Subject 0 trains policy-zero) and is in no test; "
-                    f"{len(tested)} subject{'s' if len(tested) != 1 else ''} are in the tests.")
+        text.append(
+            f"{', '.join(untested)} took no pre- or post-training tests (by design: "
+            "Subject 0 trains policy-zero) and is in no test; "
+            f"{len(tested)} subject{'s' if len(tested) != 1 else ''} are in the tests."
+        )
     cells = []
-    for (stage, condition, phase), group in epochs.groupby(["stage", "condition", "phase"],
-                                                             sort=False):
+    for (stage, condition, phase), group in epochs.groupby(["stage", "condition", "phase"], sort=False):
         per_subject = group.groupby("subject").size()
         lo, hi = int(per_subject.min()), int(per_subject.max())
         span = f"{lo}" if lo == hi else f"{lo}-{hi}"
-        cells.append(f"{cell_label((stage, condition))} ({phase}): {span} epochs per subject "
-                     f"in {len(per_subject)} subject{'s' if len(per_subject) != 1 else ''}")
+        cells.append(
+            f"{cell_label((stage, condition))} ({phase}): {span} epochs per subject "
+            f"in {len(per_subject)} subject{'s' if len(per_subject) != 1 else ''}"
+        )
     text.append("Epochs per cell: " + "; ".join(cells) + ".")
     if episodes is not None and len(episodes):
         failed = int((episodes["outcome"] == Outcome.FAILED).sum())
         timeouts = int(episodes.get("timeout", pd.Series(False)).astype(bool).sum())
-        text.append(f"Of {len(episodes)} recorded episodes, {failed} failed "
-                    f"({failed / len(episodes):.1%}; repeated by the protocol and excluded) and "
-                    f"{timeouts} hit the time limit (kept, counted as unsuccessful).")
+        text.append(
+            f"Of {len(episodes)} recorded episodes, {failed} failed "
+            f"({failed / len(episodes):.1%}; repeated by the protocol and excluded) and "
+            f"{timeouts} hit the time limit (kept, counted as unsuccessful)."
+        )
     incomplete = int((~epochs["complete"].astype(bool)).sum()) if "complete" in epochs else 0
     if incomplete:
-        text.append(f"{incomplete} epochs lack an episode in one direction; their time per epoch "
-                    "is not defined and they are left out of the time analyses.")
+        text.append(
+            f"{incomplete} epochs lack an episode in one direction; their time per epoch "
+            "is not defined and they are left out of the time analyses."
+        )
     return text
 
 
-def describe_statistics(rules: StatsRules, primary: Contrast | None = None, *,
-                        n_subjects: int | None = None, declared: bool = False,
-                        force: str = "N") -> list[str]:
+def describe_statistics(
+    rules: StatsRules,
+    primary: Contrast | None = None,
+    *,
+    n_subjects: int | None = None,
+    declared: bool = False,
+    force: str = "N",
+) -> list[str]:
     """The analysis plan in words (what `analysis.stats.stats_table` does; docs/analysis.md).
 
     primary: the study's primary contrast; declared: whether the protocol named it.
@@ -142,8 +157,8 @@ def describe_statistics(rules: StatsRules, primary: Contrast | None = None, *,
         f"({force}; the paper's three), and, from the samples, path efficiency, smoothness "
         "(SPARC, log dimensionless jerk) and user-assistance agreement (mean angle between "
         "force and velocity; share of time the force opposes the motion); success rate per "
-        "epoch." + (" Forces of a simulated study are in the simulator's force units, not "
-                    "newtons." if force != "N" else ""),
+        "epoch."
+        + (" Forces of a simulated study are in the simulator's force units, not newtons." if force != "N" else ""),
         "Time is analysed on the log scale in every test, model and figure (completion times "
         "are right-skewed and effects on them multiplicative): a subject's value per cell is "
         "the mean of its log epoch times (the log of the geometric mean), differences are "
@@ -152,9 +167,12 @@ def describe_statistics(rules: StatsRules, primary: Contrast | None = None, *,
         "analysed in their units.",
     ]
     if primary is not None:
-        how = ("named by the protocol's [analysis] primary" if declared else
-               "the default: own policy vs policy-zero in the post-test when the post-test "
-               "holds policy-zero, else own policy vs no assistance in the post-test")
+        how = (
+            "named by the protocol's [analysis] primary"
+            if declared
+            else "the default: own policy vs policy-zero in the post-test when the post-test "
+            "holds policy-zero, else own policy vs no assistance in the post-test"
+        )
         out.append(
             f"Primary test (pre-specified, {how}): {cell_label(primary.a)} vs "
             f"{cell_label(primary.b)} ({primary.name}), the paired t test across subjects on "
@@ -162,7 +180,8 @@ def describe_statistics(rules: StatsRules, primary: Contrast | None = None, *,
             f"with d_z and its {ci} noncentral-t CI and the ratio of geometric means with its "
             f"{ci} CI. It is a family of its own (no adjustment). The paper's contrast, "
             f"{cell_label(PAPER_CONTRAST.a)} vs {cell_label(PAPER_CONTRAST.b)}, mixes the "
-            "policy with practice and stage and is secondary.")
+            "policy with practice and stage and is secondary."
+        )
     out += [
         f"Secondary tests across subjects, each subject's mean per cell being one observation: "
         f"paired t tests (N >= {rules.min_n_paired_t}) with d_z, its noncentral-t {ci} CI and "
@@ -219,7 +238,8 @@ def describe_statistics(rules: StatsRules, primary: Contrast | None = None, *,
             f"{detectable_dz(n_subjects, alpha=rules.alpha):.2f} with 80% power (statsmodels "
             f"TTestPower), and no sample with |d_z| < "
             f"{significant_dz(n_subjects, alpha=rules.alpha):.2f} can reach p < {alpha}: a "
-            "non-significant result at this N does not show that there is no effect.")
+            "non-significant result at this N does not show that there is no effect."
+        )
     return out
 
 
@@ -237,8 +257,7 @@ def data_warnings(epochs: pd.DataFrame, contrasts_cells: list[tuple[str, str]]) 
         missing = [s for s in subjects if (s, *cell) not in present]
         if missing:
             out.append(f"No epochs in {cell_label(cell)} for {', '.join(missing)}.")
-    counts = epochs[epochs["stage"].isin(["pre", "post"])].groupby(
-        ["subject", "stage", "condition"]).size()
+    counts = epochs[epochs["stage"].isin(["pre", "post"])].groupby(["subject", "stage", "condition"]).size()
     single = [f"{s} ({cell_label((st, c))})" for (s, st, c), n in counts.items() if n == 1]
     if single:
         out.append("Only one epoch in: " + ", ".join(single) + ".")

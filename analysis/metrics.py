@@ -22,9 +22,21 @@ VELOCITY = list(SAMPLE_VALUE_COLUMNS[Samples.HAPTIC_VEL])
 FORCE = list(SAMPLE_VALUE_COLUMNS[Samples.FORCE])
 
 EPISODE_METRIC_COLUMNS: list[str] = [
-    "episode_id", "n_samples", "duration_s", "sampling_rate_hz", "mean_speed_mm_s",
-    "peak_speed_mm_s", "mean_force_n", "peak_force_n", "path_length_mm", "straight_line_mm",
-    "path_efficiency", "sparc", "ldlj", "force_velocity_angle_deg", "opposing_share",
+    "episode_id",
+    "n_samples",
+    "duration_s",
+    "sampling_rate_hz",
+    "mean_speed_mm_s",
+    "peak_speed_mm_s",
+    "mean_force_n",
+    "peak_force_n",
+    "path_length_mm",
+    "straight_line_mm",
+    "path_efficiency",
+    "sparc",
+    "ldlj",
+    "force_velocity_angle_deg",
+    "opposing_share",
     "reward_sum",
 ]
 """Columns of `episode_metrics`."""
@@ -34,14 +46,25 @@ _AVERAGED = ["path_efficiency", "sparc", "ldlj"]
 _SUMMED = ["path_length_mm"]
 
 _EPISODE_DEFAULTS: dict[str, object] = {
-    "study": "", "session": 1, "block": 0, "phase": "test", "episode": 0, "timeout": False,
-    "reward": np.nan, "mean_speed": np.nan, "mean_force": np.nan, "policy_id": "",
-    "started_at": "", "outcome": Outcome.SUCCESSFUL.value, "task_image": "",
+    "study": "",
+    "session": 1,
+    "block": 0,
+    "phase": "test",
+    "episode": 0,
+    "timeout": False,
+    "reward": np.nan,
+    "mean_speed": np.nan,
+    "mean_force": np.nan,
+    "policy_id": "",
+    "started_at": "",
+    "outcome": Outcome.SUCCESSFUL.value,
+    "task_image": "",
 }
 
 
-def episode_metrics(samples: pd.DataFrame, *, force_threshold_n: float = 0.01,
-                    speed_threshold_mm_s: float = 1.0) -> pd.DataFrame:
+def episode_metrics(
+    samples: pd.DataFrame, *, force_threshold_n: float = 0.01, speed_threshold_mm_s: float = 1.0
+) -> pd.DataFrame:
     """One row per ``episode_id`` with the measures computed from its samples.
 
     samples: the tidy samples table (docs/data-tables.md).
@@ -94,25 +117,26 @@ def episode_metrics(samples: pd.DataFrame, *, force_threshold_n: float = 0.01,
         path = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if n > 1 else 0.0
         straight = float(np.linalg.norm(p[-1] - p[0]))
         act = active[lo:hi]
-        rows.append({
-            "episode_id": ids[lo],
-            "n_samples": n,
-            "duration_s": float(t[-1] - t[0]) if n > 1 else 0.0,
-            "sampling_rate_hz": fs,
-            "mean_speed_mm_s": float(speed[lo:hi].mean()),
-            "peak_speed_mm_s": float(speed[lo:hi].max()),
-            "mean_force_n": float(force_mag[lo:hi].mean()),
-            "peak_force_n": float(force_mag[lo:hi].max()),
-            "path_length_mm": path,
-            "straight_line_mm": straight,
-            "path_efficiency": straight / path if path > 0 else float("nan"),
-            "sparc": sparc(speed[lo:hi], fs) if np.isfinite(fs) else float("nan"),
-            "ldlj": log_dimensionless_jerk(vel[lo:hi], fs) if np.isfinite(fs) else float("nan"),
-            "force_velocity_angle_deg": float(beta_deg[lo:hi][act].mean()) if act.any()
-            else float("nan"),
-            "opposing_share": float((dot[lo:hi][act] < 0).mean()) if act.any() else float("nan"),
-            "reward_sum": float(np.nansum(reward[lo:hi])),
-        })
+        rows.append(
+            {
+                "episode_id": ids[lo],
+                "n_samples": n,
+                "duration_s": float(t[-1] - t[0]) if n > 1 else 0.0,
+                "sampling_rate_hz": fs,
+                "mean_speed_mm_s": float(speed[lo:hi].mean()),
+                "peak_speed_mm_s": float(speed[lo:hi].max()),
+                "mean_force_n": float(force_mag[lo:hi].mean()),
+                "peak_force_n": float(force_mag[lo:hi].max()),
+                "path_length_mm": path,
+                "straight_line_mm": straight,
+                "path_efficiency": straight / path if path > 0 else float("nan"),
+                "sparc": sparc(speed[lo:hi], fs) if np.isfinite(fs) else float("nan"),
+                "ldlj": log_dimensionless_jerk(vel[lo:hi], fs) if np.isfinite(fs) else float("nan"),
+                "force_velocity_angle_deg": float(beta_deg[lo:hi][act].mean()) if act.any() else float("nan"),
+                "opposing_share": float((dot[lo:hi][act] < 0).mean()) if act.any() else float("nan"),
+                "reward_sum": float(np.nansum(reward[lo:hi])),
+            }
+        )
     return pd.DataFrame(rows, columns=EPISODE_METRIC_COLUMNS)
 
 
@@ -152,9 +176,22 @@ def epoch_metrics(episodes: pd.DataFrame, metrics: pd.DataFrame | None = None) -
     ``opposing_share``, ``force_velocity_angle_deg`` (duration-weighted over the two episodes),
     ``path_efficiency``, ``sparc``, ``ldlj`` (mean of the two), ``path_length_mm`` (sum).
     """
-    columns = [*EPOCH_KEY, "study", "policy_id", "started_at", "n_episodes", "n_failed",
-               "n_timeouts", "complete", "time_per_epoch_s", "reward", "success_rate",
-               *_WEIGHTED, *_AVERAGED, *_SUMMED]
+    columns = [
+        *EPOCH_KEY,
+        "study",
+        "policy_id",
+        "started_at",
+        "n_episodes",
+        "n_failed",
+        "n_timeouts",
+        "complete",
+        "time_per_epoch_s",
+        "reward",
+        "success_rate",
+        *_WEIGHTED,
+        *_AVERAGED,
+        *_SUMMED,
+    ]
     if episodes is None or len(episodes) == 0:
         return pd.DataFrame(columns=columns)
     eps = normalise_episodes(episodes)
@@ -211,13 +248,11 @@ def epoch_metrics(episodes: pd.DataFrame, metrics: pd.DataFrame | None = None) -
         out[column] = (out[f"{column}__wx"] / w).where(w > 0)
     stage_order = {s: i for i, s in enumerate(STAGES)}
     out["__stage_order"] = out["stage"].map(stage_order).fillna(len(STAGES))
-    out = out.sort_values(["subject", "session", "__stage_order", "block", "epoch", "phase"],
-                          kind="stable")
+    out = out.sort_values(["subject", "session", "__stage_order", "block", "epoch", "phase"], kind="stable")
     return out[columns].reset_index(drop=True)
 
 
-def subject_summary(epochs: pd.DataFrame, measures: list[str] | None = None,
-                    *, ci_level: float = 0.95) -> pd.DataFrame:
+def subject_summary(epochs: pd.DataFrame, measures: list[str] | None = None, *, ci_level: float = 0.95) -> pd.DataFrame:
     """Per-subject descriptives: one row per subject, stage, condition, phase and measure.
 
     epochs: `epoch_metrics` output.
@@ -233,8 +268,9 @@ def subject_summary(epochs: pd.DataFrame, measures: list[str] | None = None,
     cols = [*keys, "measure", "n", "mean", "sd", "median", "ci_low", "ci_high"]
     if epochs is None or len(epochs) == 0:
         return pd.DataFrame(columns=cols)
-    long = epochs.melt(id_vars=keys, value_vars=[m for m in measures if m in epochs],
-                       var_name="measure", value_name="value").dropna(subset=["value"])
+    long = epochs.melt(
+        id_vars=keys, value_vars=[m for m in measures if m in epochs], var_name="measure", value_name="value"
+    ).dropna(subset=["value"])
     if long.empty:
         return pd.DataFrame(columns=cols)
     g = long.groupby([*keys, "measure"], sort=False)["value"]

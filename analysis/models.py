@@ -34,8 +34,11 @@ DESIGN_CELLS: dict[tuple[str, str], tuple[str, str]] = {
 }
 """(stage, condition) -> (stage, assistance) of the 2 x 2 design."""
 
-ANOVA_EFFECTS = {"stage": "stage (post vs pre)", "assistance": "assistance (assisted vs none)",
-                 "stage:assistance": "stage x assistance"}
+ANOVA_EFFECTS = {
+    "stage": "stage (post vs pre)",
+    "assistance": "assistance (assisted vs none)",
+    "stage:assistance": "stage x assistance",
+}
 ANOVA_2X2 = "stage x assistance (2 x 2)"
 POST_ANOVA = "post-test condition"
 
@@ -77,8 +80,9 @@ def _on_scale(data: pd.DataFrame, measure: Measure) -> tuple[pd.DataFrame, str]:
     return data, note
 
 
-def _anova(means: pd.DataFrame, within: list[str], measure: Measure, n: int, labels: dict,
-           base: dict, scale_note: str) -> list[dict]:
+def _anova(
+    means: pd.DataFrame, within: list[str], measure: Measure, n: int, labels: dict, base: dict, scale_note: str
+) -> list[dict]:
     from statsmodels.stats.anova import AnovaRM
 
     with warnings.catch_warnings(), np.errstate(all="ignore"):
@@ -89,23 +93,56 @@ def _anova(means: pd.DataFrame, within: list[str], measure: Measure, n: int, lab
     for effect, label in labels.items():
         if effect not in table_.index:
             continue
-        f, df1, df2, p = (float(table_.loc[effect, c])
-                          for c in ("F Value", "Num DF", "Den DF", "Pr > F"))
+        f, df1, df2, p = (float(table_.loc[effect, c]) for c in ("F Value", "Num DF", "Den DF", "Pr > F"))
         if not (np.isfinite(f) and np.isfinite(p)):
-            rows.append(new_row(measure, "group", None, "RM-ANOVA", "RM-ANOVA", **base,
-                                contrast=label, df=df1, df2=df2,
-                                note=f"{NOT_ENOUGH}zero residual variance, F undefined"))
+            rows.append(
+                new_row(
+                    measure,
+                    "group",
+                    None,
+                    "RM-ANOVA",
+                    "RM-ANOVA",
+                    **base,
+                    contrast=label,
+                    df=df1,
+                    df2=df2,
+                    note=f"{NOT_ENOUGH}zero residual variance, F undefined",
+                )
+            )
             continue
-        rows.append(new_row(measure, "group", None, "RM-ANOVA", "RM-ANOVA", **base,
-                            contrast=label, statistic=f, df=df1, df2=df2, p=p,
-                            effect_size=partial_eta_squared(f, df1, df2),
-                            effect_size_name="partial eta^2", note=scale_note))
+        rows.append(
+            new_row(
+                measure,
+                "group",
+                None,
+                "RM-ANOVA",
+                "RM-ANOVA",
+                **base,
+                contrast=label,
+                statistic=f,
+                df=df1,
+                df2=df2,
+                p=p,
+                effect_size=partial_eta_squared(f, df1, df2),
+                effect_size_name="partial eta^2",
+                note=scale_note,
+            )
+        )
     return rows
 
 
-def _anova_or_note(data: pd.DataFrame, factors: list[str], n_cells: int, measure: Measure,
-                   rules: StatsRules, scale: str, *, contrast: str, effects: dict[str, str],
-                   cells: str) -> list[dict]:
+def _anova_or_note(
+    data: pd.DataFrame,
+    factors: list[str],
+    n_cells: int,
+    measure: Measure,
+    rules: StatsRules,
+    scale: str,
+    *,
+    contrast: str,
+    effects: dict[str, str],
+    cells: str,
+) -> list[dict]:
     """One design's AnovaRM rows on the complete subjects' cell means, or its one "not enough
     data" row (too few complete subjects, or all cell means equal)."""
     data, dropped = _on_scale(data, measure)
@@ -113,14 +150,33 @@ def _anova_or_note(data: pd.DataFrame, factors: list[str], n_cells: int, measure
     subjects = _complete_subjects(data, factors, n_cells)
     n = len(subjects)
     base = dict(n=n, n_a=n, estimate_name="")
-    means = (data[data["subject"].isin(subjects)]
-             .groupby(["subject", *factors])["value"].mean().reset_index())
+    means = data[data["subject"].isin(subjects)].groupby(["subject", *factors])["value"].mean().reset_index()
     if n < rules.min_n_anova:
-        return [new_row(measure, "group", None, "RM-ANOVA", "RM-ANOVA", **base, contrast=contrast,
-                        note=f"{NOT_ENOUGH}N={n} subjects with {cells} < {rules.min_n_anova} needed")]
+        return [
+            new_row(
+                measure,
+                "group",
+                None,
+                "RM-ANOVA",
+                "RM-ANOVA",
+                **base,
+                contrast=contrast,
+                note=f"{NOT_ENOUGH}N={n} subjects with {cells} < {rules.min_n_anova} needed",
+            )
+        ]
     if nearly_constant(means["value"]):
-        return [new_row(measure, "group", None, "RM-ANOVA", "RM-ANOVA", **base, contrast=contrast,
-                        note=f"{NOT_ENOUGH}all cell means are equal (zero variance)")]
+        return [
+            new_row(
+                measure,
+                "group",
+                None,
+                "RM-ANOVA",
+                "RM-ANOVA",
+                **base,
+                contrast=contrast,
+                note=f"{NOT_ENOUGH}all cell means are equal (zero variance)",
+            )
+        ]
     return _anova(means, factors, measure, n, effects, base, note)
 
 
@@ -135,17 +191,32 @@ def rm_anova_rows(table: pd.DataFrame, measure: Measure, rules: StatsRules) -> l
     scale = "on log values" if measure.log else ""
     data = _design_rows(table, measure.name)
     if not data.empty:
-        rows += _anova_or_note(data, ["stage", "assistance"], 4, measure, rules, scale,
-                               contrast=ANOVA_2X2, effects=ANOVA_EFFECTS,
-                               cells="all four cells")
+        rows += _anova_or_note(
+            data,
+            ["stage", "assistance"],
+            4,
+            measure,
+            rules,
+            scale,
+            contrast=ANOVA_2X2,
+            effects=ANOVA_EFFECTS,
+            cells="all four cells",
+        )
     post = table[table["stage"] == "post"][["subject", "condition", measure.name]].dropna()
     levels = sorted(set(post["condition"]))
     if len(levels) >= 3:
         label = f"{POST_ANOVA} ({', '.join(levels)})"
-        rows += _anova_or_note(post.rename(columns={measure.name: "value"}), ["condition"],
-                               len(levels), measure, rules, scale, contrast=label,
-                               effects={"condition": label},
-                               cells=f"all {len(levels)} post-test conditions")
+        rows += _anova_or_note(
+            post.rename(columns={measure.name: "value"}),
+            ["condition"],
+            len(levels),
+            measure,
+            rules,
+            scale,
+            contrast=label,
+            effects={"condition": label},
+            cells=f"all {len(levels)} post-test conditions",
+        )
     return rows
 
 
@@ -161,21 +232,26 @@ def mixed_model_data(episodes: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame(columns=cols)
     e = episodes.sort_values(["subject", "session", "episode_id"], kind="stable").copy()
     e["practice"] = e.groupby(["subject", "session"]).cumcount().astype(float)
-    keep = (e["stage"].isin(["pre", "post"])
-            & (e.get("outcome", pd.Series(Outcome.SUCCESSFUL.value, index=e.index))
-               != Outcome.FAILED)
-            & (e["duration_s"] > 0))
+    keep = (
+        e["stage"].isin(["pre", "post"])
+        & (e.get("outcome", pd.Series(Outcome.SUCCESSFUL.value, index=e.index)) != Outcome.FAILED)
+        & (e["duration_s"] > 0)
+    )
     if "phase" in e:
         keep &= e["phase"] == "test"
     e = e[keep]
-    return pd.DataFrame({
-        "subject": e["subject"].astype(str), "stage": e["stage"].astype(str),
-        "condition": e["condition"].astype(str), "y": np.log(e["duration_s"].to_numpy(float)),
-        "practice": e["practice"],
-        "block": e["block"].astype(float) if "block" in e else 0.0,
-        "back": (e["direction"] == -1).astype(float) if "direction" in e else 0.0,
-        "assisted": (e["condition"] != "none").astype(float),
-    })[cols].reset_index(drop=True)
+    return pd.DataFrame(
+        {
+            "subject": e["subject"].astype(str),
+            "stage": e["stage"].astype(str),
+            "condition": e["condition"].astype(str),
+            "y": np.log(e["duration_s"].to_numpy(float)),
+            "practice": e["practice"],
+            "block": e["block"].astype(float) if "block" in e else 0.0,
+            "back": (e["direction"] == -1).astype(float) if "direction" in e else 0.0,
+            "assisted": (e["condition"] != "none").astype(float),
+        }
+    )[cols].reset_index(drop=True)
 
 
 DROPPABLE = {"block": "block order", "practice": "practice", "back": "direction"}
@@ -190,8 +266,7 @@ def _formula(data: pd.DataFrame) -> tuple[str, str]:
 
     terms = []
     if data["condition"].nunique() > 1:
-        terms.append("C(condition, Treatment('none'))" if "none" in set(data["condition"])
-                     else "C(condition)")
+        terms.append("C(condition, Treatment('none'))" if "none" in set(data["condition"]) else "C(condition)")
     if data["stage"].nunique() > 1:
         terms.append("C(stage, Treatment('pre'))")
     for column in ("practice", "block", "back"):
@@ -209,8 +284,7 @@ def _formula(data: pd.DataFrame) -> tuple[str, str]:
         if column in terms:
             terms.remove(column)
             dropped.append(DROPPABLE[column])
-    note = (f"{' and '.join(dropped)} left out: confounded with the other terms in this design"
-            if dropped else "")
+    note = f"{' and '.join(dropped)} left out: confounded with the other terms in this design" if dropped else ""
     return "y ~ " + (" + ".join(terms) if terms else "1"), note
 
 
@@ -226,30 +300,36 @@ def fit_mixed_model(data: pd.DataFrame, *, slope: bool) -> tuple[object, str]:
         with warnings.catch_warnings(record=True) as caught, np.errstate(all="ignore"):
             warnings.simplefilter("always")
             try:
-                model = smf.mixedlm(formula, data, groups=data["subject"],
-                                    re_formula="~assisted" if with_slope else None)
+                model = smf.mixedlm(
+                    formula, data, groups=data["subject"], re_formula="~assisted" if with_slope else None
+                )
                 fit = model.fit(reml=True)
             except Exception as exc:  # noqa: BLE001 - singular designs raise several types
                 problem = f"{'random-slope ' if with_slope else ''}fit failed: {exc}"
                 continue
-        trouble = [str(w.message).splitlines()[0][:120] for w in caught
-                   if "converge" in str(w.message).lower() or "boundary" in str(w.message).lower()
-                   or "singular" in str(w.message).lower()]
+        trouble = [
+            str(w.message).splitlines()[0][:120]
+            for w in caught
+            if "converge" in str(w.message).lower()
+            or "boundary" in str(w.message).lower()
+            or "singular" in str(w.message).lower()
+        ]
         converged = bool(getattr(fit, "converged", True)) and not any(
-            "failed to converge" in t.lower() or "did not converge" in t.lower() for t in trouble)
+            "failed to converge" in t.lower() or "did not converge" in t.lower() for t in trouble
+        )
         if with_slope and not converged:
             problem = "random slope dropped: the random-slope fit did not converge"
             continue
-        random = ("random intercept and assistance slope per subject" if with_slope
-                  else "random intercept per subject")
+        random = "random intercept and assistance slope per subject" if with_slope else "random intercept per subject"
         state = "converged" if converged else "did not converge"
         words = "; ".join(filter(None, [f"{random}; {state}", left_out, problem] + trouble[:1]))
         return fit, words
     return None, problem
 
 
-def mixed_model_rows(epochs: pd.DataFrame, measure: Measure, rules: StatsRules, *,
-                     episodes: pd.DataFrame | None = None) -> list[dict]:
+def mixed_model_rows(
+    epochs: pd.DataFrame, measure: Measure, rules: StatsRules, *, episodes: pd.DataFrame | None = None
+) -> list[dict]:
     """MixedLM on the log time of the test-stage episodes (only for time per epoch): one row per
     fixed effect (b on the log scale; exp(b) = ratio of times); the note gives the random
     structure, the convergence state and the subjects' intercept SD. `epochs` is unused (the
@@ -261,8 +341,11 @@ def mixed_model_rows(epochs: pd.DataFrame, measure: Measure, rules: StatsRules, 
     base = dict(n=len(data), n_a=n, n_b=len(data))
 
     def none_row(note: str) -> list[dict]:
-        return [new_row(measure, "group", None, "MixedLM", "MixedLM", **base,
-                        contrast=MIXED_LABEL, note=f"{NOT_ENOUGH}{note}")]
+        return [
+            new_row(
+                measure, "group", None, "MixedLM", "MixedLM", **base, contrast=MIXED_LABEL, note=f"{NOT_ENOUGH}{note}"
+            )
+        ]
 
     if episodes is None:
         return none_row("the mixed model needs the episodes table")
@@ -277,8 +360,7 @@ def mixed_model_rows(epochs: pd.DataFrame, measure: Measure, rules: StatsRules, 
     fit, state = fit_mixed_model(data, slope=n >= rules.min_n_slope)
     if fit is None:
         return none_row(f"the mixed model could not be fitted ({state})")
-    thin = (f"N={n} subjects: the between-subject variance rests on {n} groups"
-            if n < rules.min_n_mixed_stable else "")
+    thin = f"N={n} subjects: the between-subject variance rests on {n} groups" if n < rules.min_n_mixed_stable else ""
     variance = float(np.asarray(fit.cov_re)[0, 0]) if np.size(fit.cov_re) else np.nan
     spread = f"subject intercept SD {np.sqrt(max(variance, 0.0)):.3f} (log)"
     note = "; ".join(filter(None, [state, spread, thin]))
@@ -290,15 +372,39 @@ def mixed_model_rows(epochs: pd.DataFrame, measure: Measure, rules: StatsRules, 
             continue
         b, z, p = float(fit.params[term]), float(fit.tvalues[term]), float(fit.pvalues[term])
         if not (np.isfinite(z) and np.isfinite(p)):
-            rows.append(new_row(measure, "group", None, "MixedLM", "MixedLM", **base,
-                                contrast=label, estimate=b,
-                                note=f"{NOT_ENOUGH}the coefficient's standard error is "
-                                     f"undefined ({state})"))
+            rows.append(
+                new_row(
+                    measure,
+                    "group",
+                    None,
+                    "MixedLM",
+                    "MixedLM",
+                    **base,
+                    contrast=label,
+                    estimate=b,
+                    note=f"{NOT_ENOUGH}the coefficient's standard error is undefined ({state})",
+                )
+            )
             continue
-        rows.append(new_row(measure, "group", None, "MixedLM", "MixedLM", **base,
-                            contrast=label, statistic=z, p=p, estimate=b,
-                            estimate_name="coefficient b (log scale; exp(b) = ratio of times)",
-                            effect_size=float(np.exp(b)), effect_size_name="ratio exp(b)",
-                            ci_low=float(ci.loc[term, 0]), ci_high=float(ci.loc[term, 1]),
-                            ci_name=f"{level} CI of b (log scale)", note=note))
+        rows.append(
+            new_row(
+                measure,
+                "group",
+                None,
+                "MixedLM",
+                "MixedLM",
+                **base,
+                contrast=label,
+                statistic=z,
+                p=p,
+                estimate=b,
+                estimate_name="coefficient b (log scale; exp(b) = ratio of times)",
+                effect_size=float(np.exp(b)),
+                effect_size_name="ratio exp(b)",
+                ci_low=float(ci.loc[term, 0]),
+                ci_high=float(ci.loc[term, 1]),
+                ci_name=f"{level} CI of b (log scale)",
+                note=note,
+            )
+        )
     return rows

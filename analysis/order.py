@@ -39,17 +39,21 @@ def condition_orders(epochs: pd.DataFrame) -> pd.DataFrame:
         rows.append({"subject": subject, "stage": stage, "order": ", ".join(blocks)})
     out = pd.DataFrame(rows, columns=ORDER_COLUMNS)
     stage_rank = {s: i for i, s in enumerate(TEST_STAGES)}
-    return out.sort_values(["stage", "subject"], key=lambda c: c.map(stage_rank)
-                           if c.name == "stage" else c, kind="stable").reset_index(drop=True)
+    return out.sort_values(
+        ["stage", "subject"], key=lambda c: c.map(stage_rank) if c.name == "stage" else c, kind="stable"
+    ).reset_index(drop=True)
 
 
 def _block_values(tests: pd.DataFrame, stage: str) -> pd.DataFrame:
     """Per subject and block of `stage`: the mean log time per epoch, and the condition."""
     sel = tests[(tests["stage"] == stage)].dropna(subset=[TIME.name])
     sel = sel[sel[TIME.name] > 0]
-    return (sel.assign(y=np.log(sel[TIME.name].to_numpy(float)))
-            .groupby(["subject", "block"]).agg(y=("y", "mean"), condition=("condition", "first"))
-            .reset_index())
+    return (
+        sel.assign(y=np.log(sel[TIME.name].to_numpy(float)))
+        .groupby(["subject", "block"])
+        .agg(y=("y", "mean"), condition=("condition", "first"))
+        .reset_index()
+    )
 
 
 def order_rows(tests: pd.DataFrame, rules: StatsRules) -> list[dict]:
@@ -68,52 +72,108 @@ def order_rows(tests: pd.DataFrame, rules: StatsRules) -> list[dict]:
         label = f"period, {stage}: last block vs first block"
         base = dict(n=n, n_a=n, n_b=n)
         if n < rules.min_n_paired_t:
-            rows.append(new_row(TIME, "group", None, "period (paired t, log)", "order", **base,
-                                contrast=label,
-                                note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed"))
+            rows.append(
+                new_row(
+                    TIME,
+                    "group",
+                    None,
+                    "period (paired t, log)",
+                    "order",
+                    **base,
+                    contrast=label,
+                    note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed",
+                )
+            )
         elif nearly_constant(pairs[last] - pairs[first], scale=1.0):
-            rows.append(new_row(TIME, "group", None, "period (paired t, log)", "order", **base,
-                                contrast=label,
-                                note=f"{NOT_ENOUGH}the N={n} differences are all equal"))
+            rows.append(
+                new_row(
+                    TIME,
+                    "group",
+                    None,
+                    "period (paired t, log)",
+                    "order",
+                    **base,
+                    contrast=label,
+                    note=f"{NOT_ENOUGH}the N={n} differences are all equal",
+                )
+            )
         else:
             res, warned = call_noting_warnings(stats.ttest_rel, pairs[last], pairs[first])
             ci = res.confidence_interval(confidence_level=rules.ci_level)
-            rows.append(new_row(TIME, "group", None, "period (paired t, log)", "order", **base,
-                                contrast=label, statistic=float(res.statistic),
-                                df=float(res.df), p=float(res.pvalue),
-                                estimate=float(np.exp(np.mean(pairs[last] - pairs[first]))),
-                                estimate_name="ratio of geometric means last / first block",
-                                ci_low=float(np.exp(ci.low)), ci_high=float(np.exp(ci.high)),
-                                ci_name=f"{rules.ci_level:.0%} CI of the ratio", note=warned))
+            rows.append(
+                new_row(
+                    TIME,
+                    "group",
+                    None,
+                    "period (paired t, log)",
+                    "order",
+                    **base,
+                    contrast=label,
+                    statistic=float(res.statistic),
+                    df=float(res.df),
+                    p=float(res.pvalue),
+                    estimate=float(np.exp(np.mean(pairs[last] - pairs[first]))),
+                    estimate_name="ratio of geometric means last / first block",
+                    ci_low=float(np.exp(ci.low)),
+                    ci_high=float(np.exp(ci.high)),
+                    ci_name=f"{rules.ci_level:.0%} CI of the ratio",
+                    note=warned,
+                )
+            )
         if wide.shape[1] != 2:
             continue
         order = blocks.groupby("subject")["condition"].agg(lambda c: ", ".join(c))
         totals = wide.dropna().sum(axis=1)
-        groups = {o: totals[order.loc[totals.index] == o].to_numpy() for o in
-                  sorted(set(order.loc[totals.index]))}
+        groups = {o: totals[order.loc[totals.index] == o].to_numpy() for o in sorted(set(order.loc[totals.index]))}
         label = f"carryover, {stage}: block totals by order"
         sizes = [len(v) for v in groups.values()]
-        base = dict(n=int(sum(sizes)), n_a=sizes[0] if sizes else 0,
-                    n_b=sizes[1] if len(sizes) > 1 else 0)
+        base = dict(n=int(sum(sizes)), n_a=sizes[0] if sizes else 0, n_b=sizes[1] if len(sizes) > 1 else 0)
         if len(groups) != 2 or min(sizes) < 2:
             have = "; ".join(f"{o}: {len(v)}" for o, v in groups.items()) or "none"
-            rows.append(new_row(TIME, "group", None, "carryover (Student t, log)", "order",
-                                **base, contrast=label,
-                                note=f"{NOT_ENOUGH}both orders need >= 2 subjects "
-                                     f"(subjects per order: {have})"))
+            rows.append(
+                new_row(
+                    TIME,
+                    "group",
+                    None,
+                    "carryover (Student t, log)",
+                    "order",
+                    **base,
+                    contrast=label,
+                    note=f"{NOT_ENOUGH}both orders need >= 2 subjects (subjects per order: {have})",
+                )
+            )
             continue
         (name_a, a), (name_b, b) = groups.items()
         if nearly_constant(a) and nearly_constant(b):
-            rows.append(new_row(TIME, "group", None, "carryover (Student t, log)", "order",
-                                **base, contrast=label,
-                                note=f"{NOT_ENOUGH}zero variance in both orders"))
+            rows.append(
+                new_row(
+                    TIME,
+                    "group",
+                    None,
+                    "carryover (Student t, log)",
+                    "order",
+                    **base,
+                    contrast=label,
+                    note=f"{NOT_ENOUGH}zero variance in both orders",
+                )
+            )
             continue
         res, warned = call_noting_warnings(stats.ttest_ind, a, b, equal_var=True)
-        rows.append(new_row(TIME, "group", None, "carryover (Student t, log)", "order", **base,
-                            contrast=f"{label} ({name_a} vs {name_b})",
-                            statistic=float(res.statistic), df=float(res.df),
-                            p=float(res.pvalue), estimate=float(np.mean(a) - np.mean(b)),
-                            estimate_name="difference of mean block totals (log scale)",
-                            note=warned))
+        rows.append(
+            new_row(
+                TIME,
+                "group",
+                None,
+                "carryover (Student t, log)",
+                "order",
+                **base,
+                contrast=f"{label} ({name_a} vs {name_b})",
+                statistic=float(res.statistic),
+                df=float(res.df),
+                p=float(res.pvalue),
+                estimate=float(np.mean(a) - np.mean(b)),
+                estimate_name="difference of mean block totals (log scale)",
+                note=warned,
+            )
+        )
     return rows
-

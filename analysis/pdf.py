@@ -56,15 +56,24 @@ def _text_pages(pdf: PdfPages, blocks: list[tuple[str, str]]) -> None:
                 continue
             chunk, lines = lines[:room], lines[room:]
             # one text object per block and page: drawing text is what costs in a PDF
-            fig.text(MARGIN_IN / A4[0], 1 - (MARGIN_IN + y) / A4[1], "\n".join(chunk),
-                     fontsize=style["size"], fontweight=style["weight"],
-                     family=style["family"], va="top", ha="left", linespacing=1.35)
+            fig.text(
+                MARGIN_IN / A4[0],
+                1 - (MARGIN_IN + y) / A4[1],
+                "\n".join(chunk),
+                fontsize=style["size"],
+                fontweight=style["weight"],
+                family=style["family"],
+                va="top",
+                ha="left",
+                linespacing=1.35,
+            )
             y += len(chunk) * line_in
     pdf.savefig(fig)
 
 
-def write_pdf(path: str | Path, blocks: list[tuple[str, str]],
-              images: list[tuple[str, bytes]], *, title: str = "") -> Path:
+def write_pdf(
+    path: str | Path, blocks: list[tuple[str, str]], images: list[tuple[str, bytes]], *, title: str = ""
+) -> Path:
     """Write text `blocks` (kind, text), then one page per image (caption, PNG bytes), to `path`.
 
     Kinds: 'title', 'h1', 'h2', 'p' (wrapped), 'mono' (monospaced, one line per line). The
@@ -79,7 +88,7 @@ def write_pdf(path: str | Path, blocks: list[tuple[str, str]],
         for first in range(0, len(images), 2):
             page = Figure(figsize=A4)
             top = 1 - MARGIN_IN / A4[1]
-            for caption, png in images[first:first + 2]:
+            for caption, png in images[first : first + 2]:
                 image = imread(io.BytesIO(png), format="png")
                 height_px, width_px = image.shape[:2]
                 scale = min(box_w / width_px, box_h / height_px)
@@ -88,8 +97,15 @@ def write_pdf(path: str | Path, blocks: list[tuple[str, str]],
                 ax.imshow(image, interpolation="antialiased")
                 ax.axis("off")
                 wrapped = textwrap.wrap(caption, width=110)
-                page.text(MARGIN_IN / A4[0], top - h - 0.01, "\n".join(wrapped), fontsize=8.5,
-                          va="top", ha="left", linespacing=1.3)
+                page.text(
+                    MARGIN_IN / A4[0],
+                    top - h - 0.01,
+                    "\n".join(wrapped),
+                    fontsize=8.5,
+                    va="top",
+                    ha="left",
+                    linespacing=1.3,
+                )
                 top -= h + 0.02 + 0.0165 * len(wrapped) + 0.03
             pdf.savefig(page)
     return path

@@ -31,8 +31,18 @@ from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.sensitivity import detectable_dz
 from tahsc.analysis.stats import cells_of
 
-POWER_COLUMNS: list[str] = ["n", "spread", "contrast", "test", "alpha", "power", "ci_low",
-                            "ci_high", "simulations", "pool"]
+POWER_COLUMNS: list[str] = [
+    "n",
+    "spread",
+    "contrast",
+    "test",
+    "alpha",
+    "power",
+    "ci_low",
+    "ci_high",
+    "simulations",
+    "pool",
+]
 """Columns of `power_table` (and of power.csv):
 
 n: subjects per drawn study. spread: the pool's between-subject spread (NaN when unknown).
@@ -42,8 +52,7 @@ alpha: significance level of the test. power: share of the drawn studies with p 
 ci_low, ci_high: Clopper-Pearson 95% interval of that share.
 simulations: drawn studies at this N. pool: subjects in the pool the studies were drawn from.
 """
-DRAW_COLUMNS: list[str] = ["n", "simulation", "subjects", "contrast", "test", "p", "estimate",
-                           "effect_size", "note"]
+DRAW_COLUMNS: list[str] = ["n", "simulation", "subjects", "contrast", "test", "p", "estimate", "effect_size", "note"]
 """Columns of `resample_tests`: one row per drawn study. subjects: the drawn codes, sorted,
 joined by ``;``; p, estimate, effect_size and note as the planned test's row gives them (see
 `analysis.rows.STATS_COLUMNS`: for time per epoch the estimate is the ratio of geometric means
@@ -83,8 +92,9 @@ def pool_size(episodes: pd.DataFrame, primary: str | None = None) -> int:
     return len(pool_subjects(episodes, primary_contrast(episodes, primary)))
 
 
-def check_request(n_values: Sequence[int], simulations: int, pool: int, *, test: str = "paired t",
-                  rules: StatsRules | None = None) -> None:
+def check_request(
+    n_values: Sequence[int], simulations: int, pool: int, *, test: str = "paired t", rules: StatsRules | None = None
+) -> None:
     """Refuse a power request that cannot be answered, naming the option and what to do:
     N below the test's minimum, a pool smaller than the largest N, too few simulations."""
     rules = rules or StatsRules()
@@ -95,16 +105,19 @@ def check_request(n_values: Sequence[int], simulations: int, pool: int, *, test:
             raise ValueError(f"--n: study sizes are whole numbers of subjects, got {n!r}")
     low = minimum_n(test, rules)
     if min(n_values) < low:
-        raise ValueError(f"--n {min(n_values)} is below the {test}'s minimum of {low} subjects "
-                         f"(analysis rules): give study sizes of at least {low}")
-    if isinstance(simulations, bool) or not isinstance(simulations, (int, np.integer)) \
-            or simulations < 1:
+        raise ValueError(
+            f"--n {min(n_values)} is below the {test}'s minimum of {low} subjects "
+            f"(analysis rules): give study sizes of at least {low}"
+        )
+    if isinstance(simulations, bool) or not isinstance(simulations, (int, np.integer)) or simulations < 1:
         raise ValueError(f"--simulations must be a whole number >= 1, got {simulations!r}")
     if pool < max(n_values):
-        raise ValueError(f"the pool holds {pool} subjects, fewer than the largest study size "
-                         f"--n {max(n_values)}: a drawn study takes distinct subjects, so give "
-                         f"--pool {max(n_values)} or more (several times more is better: "
-                         f"docs/power.md)")
+        raise ValueError(
+            f"the pool holds {pool} subjects, fewer than the largest study size "
+            f"--n {max(n_values)}: a drawn study takes distinct subjects, so give "
+            f"--pool {max(n_values)} or more (several times more is better: "
+            f"docs/power.md)"
+        )
 
 
 def draw_studies(subjects: Sequence[str], n: int, simulations: int, seed: int) -> np.ndarray:
@@ -113,8 +126,9 @@ def draw_studies(subjects: Sequence[str], n: int, simulations: int, seed: int) -
     when other sizes are added."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(n)]))
     m = len(subjects)
-    return np.stack([rng.permutation(m)[:n] for _ in range(simulations)]) if simulations else \
-        np.empty((0, n), dtype=int)
+    return (
+        np.stack([rng.permutation(m)[:n] for _ in range(simulations)]) if simulations else np.empty((0, n), dtype=int)
+    )
 
 
 def subject_values(episodes: pd.DataFrame, contrast: Contrast) -> pd.DataFrame:
@@ -122,16 +136,23 @@ def subject_values(episodes: pd.DataFrame, contrast: Contrast) -> pd.DataFrame:
     (`analysis.primary.primary_values`, the code the planned test reads them with: the mean of log
     epoch times for time). Columns ``subject, value_a, value_b`` (sorted by subject; only
     subjects with both cells)."""
-    cells = pd.Series(list(zip(episodes["stage"].astype(str), episodes["condition"].astype(str))),
-                      index=episodes.index)
+    cells = pd.Series(list(zip(episodes["stage"].astype(str), episodes["condition"].astype(str))), index=episodes.index)
     two = episodes[cells.isin([contrast.a, contrast.b]).to_numpy()]
     subjects, a, b = primary_values(epoch_metrics(two), contrast)
     return pd.DataFrame({"subject": subjects, "value_a": a, "value_b": b})
 
 
-def resample_tests(episodes: pd.DataFrame, n_values: Sequence[int], *, simulations: int,
-                   seed: int = 0, primary: str | None = None, rules: StatsRules | None = None,
-                   verify: int = 3, progress: Progress | None = None) -> pd.DataFrame:
+def resample_tests(
+    episodes: pd.DataFrame,
+    n_values: Sequence[int],
+    *,
+    simulations: int,
+    seed: int = 0,
+    primary: str | None = None,
+    rules: StatsRules | None = None,
+    verify: int = 3,
+    progress: Progress | None = None,
+) -> pd.DataFrame:
     """Draw `simulations` studies of each N from the pool and run the planned test of the
     primary contrast on each; one row per drawn study (`DRAW_COLUMNS`).
 
@@ -164,19 +185,26 @@ def resample_tests(episodes: pd.DataFrame, n_values: Sequence[int], *, simulatio
             row = tested.get(chosen)
             if row is None:
                 idx = list(chosen)
-                row = tested[chosen] = paired_t_row(a_all[idx], b_all[idx], PRIMARY_MEASURE,
-                                                    contrast, rules)
+                row = tested[chosen] = paired_t_row(a_all[idx], b_all[idx], PRIMARY_MEASURE, contrast, rules)
                 if checked < verify:
                     names = [subjects[i] for i in chosen]
-                    _verify(row, primary_test(episodes[np.isin(codes, names)],
-                                              primary=contrast.name, rules=rules), names)
+                    _verify(
+                        row, primary_test(episodes[np.isin(codes, names)], primary=contrast.name, rules=rules), names
+                    )
                     checked += 1
-            out.append({"n": int(n), "simulation": k,
-                        "subjects": ";".join(subjects[i] for i in chosen),
-                        "contrast": row["contrast"], "test": row["test"],
-                        "p": float(row["p"]), "estimate": float(row["estimate"]),
-                        "effect_size": float(row["effect_size"]),
-                        "note": str(row["note"] or "")})
+            out.append(
+                {
+                    "n": int(n),
+                    "simulation": k,
+                    "subjects": ";".join(subjects[i] for i in chosen),
+                    "contrast": row["contrast"],
+                    "test": row["test"],
+                    "p": float(row["p"]),
+                    "estimate": float(row["estimate"]),
+                    "effect_size": float(row["effect_size"]),
+                    "note": str(row["note"] or ""),
+                }
+            )
             done += 1
             if progress is not None:
                 progress(done, total)
@@ -187,19 +215,26 @@ def _verify(fast: dict, full: dict, subjects: list[str]) -> None:
     """Stop when a drawn study's row differs from `primary_test`'s on its episodes."""
     for key in ("contrast", "test", "p", "estimate", "effect_size"):
         x, y = fast[key], full[key]
-        same = (x == y) or (isinstance(x, float) and isinstance(y, float)
-                            and (math.isnan(x) and math.isnan(y) or math.isclose(x, y, rel_tol=1e-9)))
+        same = (x == y) or (
+            isinstance(x, float)
+            and isinstance(y, float)
+            and (math.isnan(x) and math.isnan(y) or math.isclose(x, y, rel_tol=1e-9))
+        )
         if not same:
-            raise RuntimeError(f"the power analysis' test of the study {';'.join(subjects)} gives "
-                               f"{key} = {x!r}, the planned test (analysis.primary) {y!r}: the two "
-                               f"have diverged; report this as a bug")
+            raise RuntimeError(
+                f"the power analysis' test of the study {';'.join(subjects)} gives "
+                f"{key} = {x!r}, the planned test (analysis.primary) {y!r}: the two "
+                f"have diverged; report this as a bug"
+            )
 
 
 def distinct_studies(draws: pd.DataFrame) -> pd.DataFrame:
     """Per N, how many of the drawn studies are different sets of subjects. Columns
     ``n, simulations, distinct``."""
-    rows = [{"n": int(n), "simulations": len(g), "distinct": int(g["subjects"].nunique())}
-            for n, g in draws.groupby("n", sort=True)]
+    rows = [
+        {"n": int(n), "simulations": len(g), "distinct": int(g["subjects"].nunique())}
+        for n, g in draws.groupby("n", sort=True)
+    ]
     return pd.DataFrame(rows, columns=["n", "simulations", "distinct"])
 
 
@@ -211,8 +246,9 @@ def clopper_pearson(successes: int, trials: int, level: float = CI_LEVEL) -> tup
     return float(low), float(high)
 
 
-def power_table(draws: pd.DataFrame, *, pool: int, spread: float = math.nan,
-                rules: StatsRules | None = None) -> pd.DataFrame:
+def power_table(
+    draws: pd.DataFrame, *, pool: int, spread: float = math.nan, rules: StatsRules | None = None
+) -> pd.DataFrame:
     """Power per N from `resample_tests`' rows (`POWER_COLUMNS`): the share with p < alpha."""
     rules = rules or StatsRules()
     rows = []
@@ -220,11 +256,20 @@ def power_table(draws: pd.DataFrame, *, pool: int, spread: float = math.nan,
         p = group["p"].to_numpy(dtype=float)
         hits = int(np.sum(np.isfinite(p) & (p < rules.alpha)))
         low, high = clopper_pearson(hits, len(group))
-        rows.append({"n": int(n), "spread": float(spread),
-                     "contrast": "; ".join(sorted(group["contrast"].astype(str).unique())),
-                     "test": "; ".join(sorted(group["test"].astype(str).unique())),
-                     "alpha": rules.alpha, "power": hits / len(group), "ci_low": low,
-                     "ci_high": high, "simulations": len(group), "pool": int(pool)})
+        rows.append(
+            {
+                "n": int(n),
+                "spread": float(spread),
+                "contrast": "; ".join(sorted(group["contrast"].astype(str).unique())),
+                "test": "; ".join(sorted(group["test"].astype(str).unique())),
+                "alpha": rules.alpha,
+                "power": hits / len(group),
+                "ci_low": low,
+                "ci_high": high,
+                "simulations": len(group),
+                "pool": int(pool),
+            }
+        )
     return pd.DataFrame(rows, columns=POWER_COLUMNS)
 
 
@@ -235,20 +280,26 @@ def smallest_n(table: pd.DataFrame, target: float = TARGET_POWER) -> pd.DataFram
     for spread, group in table.groupby("spread", sort=True, dropna=False):
         reached = group[group["power"] >= target].sort_values("n")
         best = reached.iloc[0] if len(reached) else None
-        rows.append({"spread": spread, "n": int(best["n"]) if best is not None else math.nan,
-                     "power": float(best["power"]) if best is not None else math.nan,
-                     "ci_low": float(best["ci_low"]) if best is not None else math.nan,
-                     "ci_high": float(best["ci_high"]) if best is not None else math.nan})
+        rows.append(
+            {
+                "spread": spread,
+                "n": int(best["n"]) if best is not None else math.nan,
+                "power": float(best["power"]) if best is not None else math.nan,
+                "ci_low": float(best["ci_low"]) if best is not None else math.nan,
+                "ci_high": float(best["ci_high"]) if best is not None else math.nan,
+            }
+        )
     return pd.DataFrame(rows, columns=["spread", "n", "power", "ci_low", "ci_high"])
 
 
-def analytic_sensitivity(n_values: Sequence[int], *, alpha: float = 0.05,
-                         power: float = TARGET_POWER) -> pd.DataFrame:
+def analytic_sensitivity(n_values: Sequence[int], *, alpha: float = 0.05, power: float = TARGET_POWER) -> pd.DataFrame:
     """The smallest effect d_z a two-sided paired t detects with `power` at each N
     (`analysis.sensitivity.detectable_dz`: statsmodels TTestPower, the noncentral t). Columns
     ``n, alpha, power, d_z``."""
-    rows = [{"n": int(n), "alpha": alpha, "power": power,
-             "d_z": detectable_dz(int(n), power=power, alpha=alpha)} for n in n_values]
+    rows = [
+        {"n": int(n), "alpha": alpha, "power": power, "d_z": detectable_dz(int(n), power=power, alpha=alpha)}
+        for n in n_values
+    ]
     return pd.DataFrame(rows, columns=["n", "alpha", "power", "d_z"])
 
 
@@ -256,10 +307,17 @@ def analytic_power(d_z: float, n_values: Sequence[int], *, alpha: float = 0.05) 
     """The power of a two-sided paired t at each N for a true effect `d_z`. Columns
     ``n, alpha, d_z, power``."""
     solver = TTestPower()
-    rows = [{"n": int(n), "alpha": alpha, "d_z": float(d_z),
-             "power": float(solver.power(effect_size=abs(d_z), nobs=int(n), alpha=alpha,
-                                         alternative="two-sided"))
-             if np.isfinite(d_z) else math.nan} for n in n_values]
+    rows = [
+        {
+            "n": int(n),
+            "alpha": alpha,
+            "d_z": float(d_z),
+            "power": float(solver.power(effect_size=abs(d_z), nobs=int(n), alpha=alpha, alternative="two-sided"))
+            if np.isfinite(d_z)
+            else math.nan,
+        }
+        for n in n_values
+    ]
     return pd.DataFrame(rows, columns=["n", "alpha", "d_z", "power"])
 
 
@@ -280,21 +338,20 @@ def power_figure(table: pd.DataFrame, *, target: float = TARGET_POWER):
         half, top = float(table["pool"].iloc[0]) / 2, float(table["n"].max())
         if top > half:
             ax.axvspan(half, top + 0.5, color="#EEEEEE", zorder=0)
-            ax.text(top + 0.4, 0.97, "N > pool / 2:\nstudies overlap", ha="right", va="top",
-                    fontsize=7, color="#777777")
+            ax.text(
+                top + 0.4, 0.97, "N > pool / 2:\nstudies overlap", ha="right", va="top", fontsize=7, color="#777777"
+            )
     ax.axhline(target, color="#444444", linestyle="--", linewidth=0.8)
     ax.text(ax.get_xlim()[0], target, f" {target:.0%}", va="bottom", fontsize=8, color="#444444")
     if len(table):
         alpha = float(table["alpha"].iloc[0])
         ax.axhline(alpha, color="#999999", linestyle=":", linewidth=0.8)
-        ax.text(ax.get_xlim()[0], alpha, f" alpha {alpha:g}", va="bottom", fontsize=8,
-                color="#777777")
+        ax.text(ax.get_xlim()[0], alpha, f" alpha {alpha:g}", va="bottom", fontsize=8, color="#777777")
         contrast = "; ".join(sorted(table["contrast"].astype(str).unique()))
         test = "; ".join(sorted(table["test"].astype(str).unique()))
         pool = "; ".join(str(p) for p in sorted(table["pool"].unique()))
         sims = "; ".join(str(s) for s in sorted(table["simulations"].unique()))
-        ax.set_title(f"{contrast} ({test})\n{sims} drawn studies per N from a pool of {pool}",
-                     fontsize=9)
+        ax.set_title(f"{contrast} ({test})\n{sims} drawn studies per N from a pool of {pool}", fontsize=9)
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("subjects per study (N)")
     ax.set_ylabel("power (share with p < alpha)")
@@ -315,7 +372,25 @@ def save_figure(fig, path: str | Path) -> Path:
     return Path(path)
 
 
-__all__ = ["CI_LEVEL", "DRAW_COLUMNS", "POWER_COLUMNS", "TARGET_POWER", "analytic_power",
-           "analytic_sensitivity", "check_request", "clopper_pearson", "distinct_studies", "draw_studies",
-           "minimum_n", "pool_size", "pool_subjects", "power_figure", "power_table",
-           "primary_contrast", "resample_tests", "save_figure", "smallest_n", "subject_values"]
+__all__ = [
+    "CI_LEVEL",
+    "DRAW_COLUMNS",
+    "POWER_COLUMNS",
+    "TARGET_POWER",
+    "analytic_power",
+    "analytic_sensitivity",
+    "check_request",
+    "clopper_pearson",
+    "distinct_studies",
+    "draw_studies",
+    "minimum_n",
+    "pool_size",
+    "pool_subjects",
+    "power_figure",
+    "power_table",
+    "primary_contrast",
+    "resample_tests",
+    "save_figure",
+    "smallest_n",
+    "subject_values",
+]

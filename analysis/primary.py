@@ -24,8 +24,15 @@ import numpy as np
 import pandas as pd
 
 from tahsc.analysis.apa import apa
-from tahsc.analysis.design import (PERSONALIZATION_CONTRAST, PLANNED_CONTRASTS, PRIMARY_CONTRAST,
-                             TEST_STAGES, TIME, Cell, Contrast)
+from tahsc.analysis.design import (
+    PERSONALIZATION_CONTRAST,
+    PLANNED_CONTRASTS,
+    PRIMARY_CONTRAST,
+    TEST_STAGES,
+    TIME,
+    Cell,
+    Contrast,
+)
 from tahsc.analysis.group import cell_means, paired_t_row, paired_values
 from tahsc.analysis.metrics import epoch_metrics
 from tahsc.analysis.rows import STATS_COLUMNS
@@ -59,8 +66,10 @@ def resolve_primary(cells: set[tuple[str, str]], declared: str | None = None) ->
     if declared is not None and str(declared).strip():
         name = " ".join(str(declared).split())
         if name not in by_name:
-            raise ValueError(f"the primary contrast {declared!r} is not a planned contrast; "
-                             f"use one of: {', '.join(valid_primary_names())}")
+            raise ValueError(
+                f"the primary contrast {declared!r} is not a planned contrast; "
+                f"use one of: {', '.join(valid_primary_names())}"
+            )
         chosen = by_name[name]
     elif PERSONALIZATION_CONTRAST.a in cells and PERSONALIZATION_CONTRAST.b in cells:
         chosen = PERSONALIZATION_CONTRAST
@@ -101,8 +110,12 @@ def with_roles(contrasts: Iterable[Contrast], primary: Contrast) -> list[Contras
 def is_primary_row(row: Mapping, primary: Contrast) -> bool:
     """Whether a stats row is the primary test: the group paired t of the primary contrast on
     the primary measure."""
-    return (row["measure"] == PRIMARY_MEASURE.name and row["level"] == "group"
-            and row["contrast"] == primary.name and str(row["test"]).startswith("paired t"))
+    return (
+        row["measure"] == PRIMARY_MEASURE.name
+        and row["level"] == "group"
+        and row["contrast"] == primary.name
+        and str(row["test"]).startswith("paired t")
+    )
 
 
 def assign_families(table: pd.DataFrame, primary: Contrast) -> pd.DataFrame:
@@ -137,8 +150,7 @@ def primary_row(tests: pd.DataFrame, primary: Contrast, rules: StatsRules) -> di
     return paired_t_row(a, b, PRIMARY_MEASURE, primary, rules)
 
 
-def primary_test(episodes: pd.DataFrame, *, primary: str | None = None,
-                 rules: StatsRules | None = None) -> dict:
+def primary_test(episodes: pd.DataFrame, *, primary: str | None = None, rules: StatsRules | None = None) -> dict:
     """The group-level planned test of the primary contrast, as stats.csv holds it.
 
     episodes: the tidy episodes table (docs/data-tables.md).

@@ -15,7 +15,7 @@ import platform
 import sys
 import textwrap
 from collections.abc import Mapping
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
@@ -23,14 +23,37 @@ import numpy as np
 import pandas as pd
 
 from tahsc.analysis.apa import fmt_number, fmt_p
-from tahsc.analysis.design import (FORCE, MEASURES, PRIMARY_MEASURES, RAW_TLX, SPEED, TEST_STAGES,
-                             TIME, Contrast, Measure, cell_label)
-from tahsc.analysis.figures import (fig_condition_distributions, fig_differences, fig_group_cells,
-                              fig_learning_curves, fig_learning_curves_by_subject,
-                              fig_subject_results, fig_trajectory, figure_png)
-from tahsc.analysis.methods import (data_warnings, describe_design, describe_protocol,
-                              describe_statistics, force_unit, protocol_toml)
-from tahsc.analysis.metrics import epoch_metrics, episode_metrics, subject_summary
+from tahsc.analysis.design import (
+    FORCE,
+    MEASURES,
+    PRIMARY_MEASURES,
+    RAW_TLX,
+    SPEED,
+    TEST_STAGES,
+    TIME,
+    Contrast,
+    Measure,
+    cell_label,
+)
+from tahsc.analysis.figures import (
+    fig_condition_distributions,
+    fig_differences,
+    fig_group_cells,
+    fig_learning_curves,
+    fig_learning_curves_by_subject,
+    fig_subject_results,
+    fig_trajectory,
+    figure_png,
+)
+from tahsc.analysis.methods import (
+    data_warnings,
+    describe_design,
+    describe_protocol,
+    describe_statistics,
+    force_unit,
+    protocol_toml,
+)
+from tahsc.analysis.metrics import episode_metrics, epoch_metrics, subject_summary
 from tahsc.analysis.order import condition_orders
 from tahsc.analysis.pdf import write_pdf
 from tahsc.analysis.primary import primary_from_protocol, resolve_primary
@@ -56,8 +79,9 @@ def collect_software_versions() -> dict[str, str]:
 # content (shared by the HTML and the PDF)
 
 
-def headline(table: pd.DataFrame, measures: list[Measure], rules: StatsRules,
-             primary: Contrast | None = None) -> list[str]:
+def headline(
+    table: pd.DataFrame, measures: list[Measure], rules: StatsRules, primary: Contrast | None = None
+) -> list[str]:
     """The primary test first (its own family), then one sentence per measure for the paper's
     contrast (across subjects), and how many subjects' epochs show the primary effect."""
     lines: list[str] = []
@@ -66,26 +90,40 @@ def headline(table: pd.DataFrame, measures: list[Measure], rules: StatsRules,
     first = table[table["family"].str.startswith("primary")]
     if len(first):
         row = first.iloc[0]
-        lines.append(f"Primary test ({row['contrast']}, {row['measure_label'].lower()}, "
-                     f"{row['test']}, N = {int(row['n'])}, a family of its own): {row['apa']}.")
+        lines.append(
+            f"Primary test ({row['contrast']}, {row['measure_label'].lower()}, "
+            f"{row['test']}, N = {int(row['n'])}, a family of its own): {row['apa']}."
+        )
     for measure in measures:
-        rows = table[(table["measure"] == measure.name) & (table["level"] == "group")
-                     & table["role"].isin(["primary", "paper"])
-                     & table["test"].str.startswith("paired t")
-                     & ~table["family"].str.startswith("primary")]
+        rows = table[
+            (table["measure"] == measure.name)
+            & (table["level"] == "group")
+            & table["role"].isin(["primary", "paper"])
+            & table["test"].str.startswith("paired t")
+            & ~table["family"].str.startswith("primary")
+        ]
         for _, row in rows.iterrows():
             result = row["apa"]
             if np.isfinite(row["p_adj"]):
                 result += f", Holm {fmt_p(row['p_adj'], 'p')}"
-            wil = table[(table["measure"] == measure.name) & (table["level"] == "group")
-                        & (table["contrast"] == row["contrast"])
-                        & table["test"].str.startswith("Wilcoxon")]
+            wil = table[
+                (table["measure"] == measure.name)
+                & (table["level"] == "group")
+                & (table["contrast"] == row["contrast"])
+                & table["test"].str.startswith("Wilcoxon")
+            ]
             if len(wil):
                 result += f"; Wilcoxon: {wil.iloc[0]['apa']}"
-            lines.append(f"{measure.label} ({row['role']} contrast, {row['contrast']}, "
-                         f"{row['family'].split(' | ')[0]}): {result}.")
-        within = table[(table["measure"] == measure.name) & (table["level"] == "subject")
-                       & (table["role"] == "primary") & table["test"].str.startswith("Student")]
+            lines.append(
+                f"{measure.label} ({row['role']} contrast, {row['contrast']}, "
+                f"{row['family'].split(' | ')[0]}): {result}."
+            )
+        within = table[
+            (table["measure"] == measure.name)
+            & (table["level"] == "subject")
+            & (table["role"] == "primary")
+            & table["test"].str.startswith("Student")
+        ]
         ran = within[np.isfinite(within["p"].astype(float))]
         if len(within):
             significant = ran[(ran["p_adj"] < rules.alpha)]
@@ -93,52 +131,87 @@ def headline(table: pd.DataFrame, measures: list[Measure], rules: StatsRules,
             lower = int((significant["estimate"] < no_change).sum())
             higher = int((significant["estimate"] > no_change).sum())
             alpha = fmt_number(rules.alpha, 2, leading_zero=False)
-            lines.append(f"{measure.label}, primary contrast within subjects (describes each "
-                         f"subject's epochs, not a population): tested in {len(ran)} of "
-                         f"{len(within)} subjects; Holm p < {alpha} with a lower value in "
-                         f"{lower} and a higher value in {higher}.")
+            lines.append(
+                f"{measure.label}, primary contrast within subjects (describes each "
+                f"subject's epochs, not a population): tested in {len(ran)} of "
+                f"{len(within)} subjects; Holm p < {alpha} with a lower value in "
+                f"{lower} and a higher value in {higher}."
+            )
     return lines
 
 
-def _figures(epochs: pd.DataFrame, samples: pd.DataFrame | None, episodes: pd.DataFrame,
-             trajectory_episode: int | None, table: pd.DataFrame,
-             measures: tuple[Measure, ...] = (TIME, SPEED, FORCE)
-             ) -> list[tuple[str, str, object]]:
+def _figures(
+    epochs: pd.DataFrame,
+    samples: pd.DataFrame | None,
+    episodes: pd.DataFrame,
+    trajectory_episode: int | None,
+    table: pd.DataFrame,
+    measures: tuple[Measure, ...] = (TIME, SPEED, FORCE),
+) -> list[tuple[str, str, object]]:
     figs: list[tuple[str, str, object]] = [
-        ("group_cells", "Group results per test cell: mean over subjects with its 95% CI "
-         "(large markers; open = pre-training, filled = post-training; colour = condition) and "
-         "one thin grey line per subject joining that subject's cells within a stage (the "
-         "pairing the tests use). Time: geometric means on a log axis.",
-         fig_group_cells(epochs, measures)),
-        ("differences", "Within-subject differences in time per epoch as ratios a / b (log "
-         "axis; 1 = no difference, < 1 = a faster): per subject the ratio of geometric means "
-         "over its epochs with the 95% CI of its within-subject t (grey; describes that "
-         "subject's epochs), and the group ratio with the 95% CI of the paired t across "
-         "subjects (black).", fig_differences(table, TIME)),
-        ("subject_results", "Results for the different subjects (the paper's figure): (a) time "
-         "per epoch (geometric mean, log axis), (b) mean speed of the haptic tip, (c) mean "
-         "assistive force, per subject. Open markers = pre-training tests, small = policy "
-         "training, filled = post-training tests; error bars = 95% CI over the subject's "
-         "epochs. Markers only: no line joins different subjects.",
-         fig_subject_results(epochs, measures)),
-        ("learning_curves", "Learning curves of the policy-training stage: mean over subjects "
-         "with 95% CI bands (time: geometric mean, log axis); red = training epochs, blue = "
-         "testing epochs.",
-         fig_learning_curves(epochs)),
-        ("learning_curves_reward_by_subject", "Epoch reward per training epoch, per subject "
-         "(dots: testing epochs).", fig_learning_curves_by_subject(epochs, "reward")),
-        ("learning_curves_time_by_subject", "Time per epoch per training epoch, per subject "
-         "(dots: testing epochs; log axis).", fig_learning_curves_by_subject(epochs, "time_per_epoch_s")),
+        (
+            "group_cells",
+            "Group results per test cell: mean over subjects with its 95% CI "
+            "(large markers; open = pre-training, filled = post-training; colour = condition) and "
+            "one thin grey line per subject joining that subject's cells within a stage (the "
+            "pairing the tests use). Time: geometric means on a log axis.",
+            fig_group_cells(epochs, measures),
+        ),
+        (
+            "differences",
+            "Within-subject differences in time per epoch as ratios a / b (log "
+            "axis; 1 = no difference, < 1 = a faster): per subject the ratio of geometric means "
+            "over its epochs with the 95% CI of its within-subject t (grey; describes that "
+            "subject's epochs), and the group ratio with the 95% CI of the paired t across "
+            "subjects (black).",
+            fig_differences(table, TIME),
+        ),
+        (
+            "subject_results",
+            "Results for the different subjects (the paper's figure): (a) time "
+            "per epoch (geometric mean, log axis), (b) mean speed of the haptic tip, (c) mean "
+            "assistive force, per subject. Open markers = pre-training tests, small = policy "
+            "training, filled = post-training tests; error bars = 95% CI over the subject's "
+            "epochs. Markers only: no line joins different subjects.",
+            fig_subject_results(epochs, measures),
+        ),
+        (
+            "learning_curves",
+            "Learning curves of the policy-training stage: mean over subjects "
+            "with 95% CI bands (time: geometric mean, log axis); red = training epochs, blue = "
+            "testing epochs.",
+            fig_learning_curves(epochs),
+        ),
+        (
+            "learning_curves_reward_by_subject",
+            "Epoch reward per training epoch, per subject (dots: testing epochs).",
+            fig_learning_curves_by_subject(epochs, "reward"),
+        ),
+        (
+            "learning_curves_time_by_subject",
+            "Time per epoch per training epoch, per subject (dots: testing epochs; log axis).",
+            fig_learning_curves_by_subject(epochs, "time_per_epoch_s"),
+        ),
     ]
     for measure in measures:
-        figs.append((f"distribution_{measure.name}", f"{measure.label} per subject and test "
-                     "cell; boxes dashed for pre-training, solid for post-training; points are "
-                     "epochs" + ("; log axis." if measure.log else "."),
-                     fig_condition_distributions(epochs, measure)))
+        figs.append(
+            (
+                f"distribution_{measure.name}",
+                f"{measure.label} per subject and test "
+                "cell; boxes dashed for pre-training, solid for post-training; points are "
+                "epochs" + ("; log axis." if measure.log else "."),
+                fig_condition_distributions(epochs, measure),
+            )
+        )
     if samples is not None and len(samples):
-        figs.append(("trajectory", "One episode's haptic tip path with the assistive force "
-                     "drawn along it (arrows, coloured by magnitude).",
-                     fig_trajectory(samples, trajectory_episode, episodes=episodes)))
+        figs.append(
+            (
+                "trajectory",
+                "One episode's haptic tip path with the assistive force "
+                "drawn along it (arrows, coloured by magnitude).",
+                fig_trajectory(samples, trajectory_episode, episodes=episodes),
+            )
+        )
     return figs
 
 
@@ -147,11 +220,13 @@ def _descriptives(summary: pd.DataFrame, measure: Measure) -> pd.DataFrame:
     if sel.empty:
         return pd.DataFrame()
     sel = sel.copy()
-    sel["cell"] = [f"{cell_label((s, c))} ({p})" for s, c, p in
-                   zip(sel["stage"], sel["condition"], sel["phase"])]
-    sel["text"] = [f"{fmt_number(m, measure.decimals)} ± {fmt_number(sd, measure.decimals)} "
-                   f"(n={n})" if np.isfinite(sd) else f"{fmt_number(m, measure.decimals)} (n={n})"
-                   for m, sd, n in zip(sel["mean"], sel["sd"], sel["n"])]
+    sel["cell"] = [f"{cell_label((s, c))} ({p})" for s, c, p in zip(sel["stage"], sel["condition"], sel["phase"])]
+    sel["text"] = [
+        f"{fmt_number(m, measure.decimals)} ± {fmt_number(sd, measure.decimals)} (n={n})"
+        if np.isfinite(sd)
+        else f"{fmt_number(m, measure.decimals)} (n={n})"
+        for m, sd, n in zip(sel["mean"], sel["sd"], sel["n"])
+    ]
     order = list(dict.fromkeys(sel["cell"]))
     wide = sel.pivot_table(index="subject", columns="cell", values="text", aggfunc="first")
     return wide.reindex(columns=order).fillna("").reset_index()
@@ -161,14 +236,18 @@ def _group_rows(table: pd.DataFrame, measure: Measure) -> pd.DataFrame:
     sel = table[(table["measure"] == measure.name) & (table["level"] == "group")]
     if sel.empty:
         return pd.DataFrame()
-    return pd.DataFrame({
-        "Contrast / effect": sel["contrast"], "Role": sel["role"],
-        "Family": [f.split(" | ")[0] for f in sel["family"]], "Test": sel["test"],
-        "N": sel["n_a"].astype(int),
-        "Result": sel["apa"],
-        "Holm p": [fmt_p(p, "p") if np.isfinite(p) else "" for p in sel["p_adj"]],
-        "Note": [n if not str(n).startswith(NOT_ENOUGH) else "" for n in sel["note"]],
-    })
+    return pd.DataFrame(
+        {
+            "Contrast / effect": sel["contrast"],
+            "Role": sel["role"],
+            "Family": [f.split(" | ")[0] for f in sel["family"]],
+            "Test": sel["test"],
+            "N": sel["n_a"].astype(int),
+            "Result": sel["apa"],
+            "Holm p": [fmt_p(p, "p") if np.isfinite(p) else "" for p in sel["p_adj"]],
+            "Note": [n if not str(n).startswith(NOT_ENOUGH) else "" for n in sel["note"]],
+        }
+    )
 
 
 def _within_rows(table: pd.DataFrame, measure: Measure) -> pd.DataFrame:
@@ -177,15 +256,19 @@ def _within_rows(table: pd.DataFrame, measure: Measure) -> pd.DataFrame:
         return pd.DataFrame()
     student = sel[sel["test"].str.startswith("Student")].set_index(["scope", "contrast"])
     mwu = sel[sel["test"].str.startswith("Mann")].set_index(["scope", "contrast"])
-    out = pd.DataFrame({
-        "Subject": [k[0] for k in student.index], "Contrast": [k[1] for k in student.index],
-        "n (a / b)": [f"{int(a)} / {int(b)}" for a, b in zip(student["n_a"], student["n_b"])],
-        ("Ratio a / b" if measure.log else "Difference a - b"):
-            [fmt_number(e, 3 if measure.log else measure.decimals) for e in student["estimate"]],
-        "Student t" + (" (log)" if measure.log else ""): student["apa"].to_numpy(),
-        "Holm p": [fmt_p(p, "p") if np.isfinite(p) else "" for p in student["p_adj"]],
-        "Mann-Whitney U": mwu["apa"].reindex(student.index).fillna("").to_numpy(),
-    })
+    out = pd.DataFrame(
+        {
+            "Subject": [k[0] for k in student.index],
+            "Contrast": [k[1] for k in student.index],
+            "n (a / b)": [f"{int(a)} / {int(b)}" for a, b in zip(student["n_a"], student["n_b"])],
+            ("Ratio a / b" if measure.log else "Difference a - b"): [
+                fmt_number(e, 3 if measure.log else measure.decimals) for e in student["estimate"]
+            ],
+            "Student t" + (" (log)" if measure.log else ""): student["apa"].to_numpy(),
+            "Holm p": [fmt_p(p, "p") if np.isfinite(p) else "" for p in student["p_adj"]],
+            "Mann-Whitney U": mwu["apa"].reindex(student.index).fillna("").to_numpy(),
+        }
+    )
     return out
 
 
@@ -225,18 +308,18 @@ def _table(df: pd.DataFrame) -> str:
 
 def _img(png: bytes, caption: str, name: str) -> str:
     data = base64.b64encode(png).decode("ascii")
-    return (f'<figure id="fig-{html.escape(name)}"><img alt="{html.escape(name)}" '
-            f'src="data:image/png;base64,{data}"/><figcaption>{html.escape(caption)}'
-            "</figcaption></figure>")
+    return (
+        f'<figure id="fig-{html.escape(name)}"><img alt="{html.escape(name)}" '
+        f'src="data:image/png;base64,{data}"/><figcaption>{html.escape(caption)}'
+        "</figcaption></figure>"
+    )
 
 
 def _versions_table(versions: Mapping[str, str]) -> pd.DataFrame:
-    return pd.DataFrame({"Software": list(versions), "Version": [str(v) for v in
-                                                                 versions.values()]})
+    return pd.DataFrame({"Software": list(versions), "Version": [str(v) for v in versions.values()]})
 
 
-POLICY_COLUMNS = ("policy_id", "subject", "name", "version", "parent_id", "created_at",
-                  "sha256")
+POLICY_COLUMNS = ("policy_id", "subject", "name", "version", "parent_id", "created_at", "sha256")
 """Policy columns shown in the report (the full table, with lineage and hyperparameters, is
 written to policies.csv)."""
 
@@ -283,23 +366,30 @@ def _with_force_unit(table: pd.DataFrame, unit: str) -> pd.DataFrame:
     rows = out["unit"] == "N"
     out.loc[rows, "unit"] = unit
     for column in ("ci_name", "estimate_name"):
-        out.loc[rows, column] = out.loc[rows, column].str.replace("(N)", f"({unit})",
-                                                                  regex=False)
+        out.loc[rows, column] = out.loc[rows, column].str.replace("(N)", f"({unit})", regex=False)
     return out
 
 
 # ---------------------------------------------------------------------------------------------
 
 
-def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: str | Path, *,
-                 protocol_text: str | Mapping | None = None,
-                 questionnaires: pd.DataFrame | None = None,
-                 policies: pd.DataFrame | None = None,
-                 software_versions: Mapping[str, str] | None = None,
-                 rules: StatsRules | None = None, title: str = "TAHSC study report",
-                 dpi: int = 130, trajectory_episode: int | None = None,
-                 withdrawn: int = 0, primary: str | None = None,
-                 rig: str | None = None) -> dict[str, Path]:
+def build_report(
+    episodes: pd.DataFrame,
+    samples: pd.DataFrame | None,
+    out_dir: str | Path,
+    *,
+    protocol_text: str | Mapping | None = None,
+    questionnaires: pd.DataFrame | None = None,
+    policies: pd.DataFrame | None = None,
+    software_versions: Mapping[str, str] | None = None,
+    rules: StatsRules | None = None,
+    title: str = "TAHSC study report",
+    dpi: int = 130,
+    trajectory_episode: int | None = None,
+    withdrawn: int = 0,
+    primary: str | None = None,
+    rig: str | None = None,
+) -> dict[str, Path]:
     """Analyse the study and write the report files into `out_dir`.
 
     episodes, samples: the tidy tables (samples may be None: the sample-derived measures and the
@@ -329,7 +419,7 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     versions = dict(software_versions) if software_versions else collect_software_versions()
-    generated = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
 
     has_samples = samples is not None and len(samples) > 0
     metrics = episode_metrics(samples) if has_samples else None
@@ -340,17 +430,15 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
         primary_contrast = resolve_primary(cells_of(test_epochs), declared)
     except ValueError as exc:
         raise ValueError(f"the protocol's [analysis] primary: {exc}") from None
-    table = stats_table(episodes, samples, questionnaires=questionnaires, rules=rules,
-                        epochs=epochs, primary=primary_contrast.name)
+    table = stats_table(
+        episodes, samples, questionnaires=questionnaires, rules=rules, epochs=epochs, primary=primary_contrast.name
+    )
     unit = force_unit(rig if rig is not None else _rig_of(episodes, policies))
     table = _with_force_unit(table, unit)
-    relabel = {m.name: dataclasses.replace(m, unit=unit) for m in MEASURES.values()
-               if m.unit == "N"}
-    measured = [relabel.get(m, MEASURES[m]) for m in dict.fromkeys(table["measure"])] \
-        if len(table) else []
+    relabel = {m.name: dataclasses.replace(m, unit=unit) for m in MEASURES.values() if m.unit == "N"}
+    measured = [relabel.get(m, MEASURES[m]) for m in dict.fromkeys(table["measure"])] if len(table) else []
     figure_measures = tuple(relabel.get(m.name, m) for m in (TIME, SPEED, FORCE))
-    summary = subject_summary(epochs, [m.name for m in measured if m.source == "epochs"]
-                              or None)
+    summary = subject_summary(epochs, [m.name for m in measured if m.source == "epochs"] or None)
     orders = condition_orders(epochs)
     n_tested = int(test_epochs["subject"].nunique()) if len(test_epochs) else 0
 
@@ -368,52 +456,62 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
     summary.to_csv(paths["summary"], index=False)
 
     images: list[tuple[str, str, bytes]] = []
-    for name, caption, fig in _figures(epochs, samples, episodes, trajectory_episode, table,
-                                       figure_measures):
+    for name, caption, fig in _figures(epochs, samples, episodes, trajectory_episode, table, figure_measures):
         png = figure_png(fig, dpi=dpi)
         path = fig_dir / f"{name}.png"
         path.write_bytes(png)
         paths[f"figure_{name}"] = path
         images.append((name, caption, png))
 
-    study = ", ".join(sorted(set(map(str, episodes.get("study", pd.Series(dtype=str))
-                                     .dropna())))) if len(episodes) else ""
-    contrasts = design_contrasts(cells_of(epochs[epochs["stage"].isin(TEST_STAGES)])
-                                 if len(epochs) else set())
+    study = (
+        ", ".join(sorted(set(map(str, episodes.get("study", pd.Series(dtype=str)).dropna())))) if len(episodes) else ""
+    )
+    contrasts = design_contrasts(cells_of(epochs[epochs["stage"].isin(TEST_STAGES)]) if len(epochs) else set())
     design_cells = list(dict.fromkeys(c for k in contrasts for c in (k.a, k.b)))
     warnings = data_warnings(epochs, design_cells)
-    head = headline(table, [m for m in measured
-                            if m.name in {x.name for x in (*PRIMARY_MEASURES, RAW_TLX)}],
-                    rules, primary_contrast)
+    head = headline(
+        table,
+        [m for m in measured if m.name in {x.name for x in (*PRIMARY_MEASURES, RAW_TLX)}],
+        rules,
+        primary_contrast,
+    )
     head.append(sensitivity_statement(n_tested, rules))
     toml_text = protocol_toml(protocol_text)
     protocol = describe_protocol(protocol_text) if toml_text is None else []
     design = describe_design(epochs, episodes)
-    statistics = describe_statistics(rules, primary_contrast, n_subjects=n_tested,
-                                     declared=declared is not None, force=unit)
+    statistics = describe_statistics(
+        rules, primary_contrast, n_subjects=n_tested, declared=declared is not None, force=unit
+    )
     policy_table = _policies_table(policies)
     n_subjects = int(epochs["subject"].nunique()) if len(epochs) else 0
-    gone = (f" ({withdrawn} more withdrew consent; their data are deleted)" if withdrawn > 0 else "")
-    meta = (f"Study: {study or 'n/a'} · {n_subjects} subjects{gone} · {len(episodes)} episodes · "
-            f"{len(epochs)} epochs · generated {generated}")
+    gone = f" ({withdrawn} more withdrew consent; their data are deleted)" if withdrawn > 0 else ""
+    meta = (
+        f"Study: {study or 'n/a'} · {n_subjects} subjects{gone} · {len(episodes)} episodes · "
+        f"{len(epochs)} epochs · generated {generated}"
+    )
 
     # --- HTML ---------------------------------------------------------------------------------
-    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
-             f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
-             f"<h1>{html.escape(title)}</h1>", _p(meta, "meta"),
-             "<h2>Summary</h2>", "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in head)
-             + "</ul>"]
+    parts = [
+        f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+        f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+        _p(meta, "meta"),
+        "<h2>Summary</h2>",
+        "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in head) + "</ul>",
+    ]
     if warnings:
-        parts.append("<h3>Data remarks</h3><ul>" + "".join(
-            f"<li class='warn'>{html.escape(w)}</li>" for w in warnings) + "</ul>")
+        parts.append(
+            "<h3>Data remarks</h3><ul>" + "".join(f"<li class='warn'>{html.escape(w)}</li>" for w in warnings) + "</ul>"
+        )
     parts.append("<h2>Methods</h2><h3>Protocol</h3>" + "".join(_p(t) for t in protocol))
     if toml_text is not None:
         parts.append(f"<pre class='toml'><code>{html.escape(toml_text)}</code></pre>")
     parts.append("<h3>Data</h3>" + "".join(_p(t) for t in design))
     if not orders.empty:
-        parts.append("<p><b>Condition order per subject</b> (blocks of each test stage, in the "
-                     "order given; also condition_orders.csv)</p>"
-                     + _table(_orders_wide(orders)))
+        parts.append(
+            "<p><b>Condition order per subject</b> (blocks of each test stage, in the "
+            "order given; also condition_orders.csv)</p>" + _table(_orders_wide(orders))
+        )
     parts.append("<h3>Statistical analysis</h3>" + "".join(_p(t) for t in statistics))
     parts.append("<h2>Results</h2>")
     by_name = {name: (caption, png) for name, caption, png in images}
@@ -423,29 +521,36 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
         parts.append(f"<h3>{html.escape(measure.label_with_unit)}</h3>")
         parts.append("<p><b>Across subjects</b></p>" + _table(_group_rows(table, measure)))
         if measure.within and measure.source == "epochs":
-            parts.append(f"<details><summary>Within each subject ({html.escape(measure.label)})"
-                         f"</summary>{_table(_within_rows(table, measure))}</details>")
-            parts.append(f"<details><summary>Descriptives per subject "
-                         f"({html.escape(measure.label_with_unit)}: mean ± SD (n epochs))"
-                         f"</summary>{_table(_descriptives(summary, measure))}</details>")
+            parts.append(
+                f"<details><summary>Within each subject ({html.escape(measure.label)})"
+                f"</summary>{_table(_within_rows(table, measure))}</details>"
+            )
+            parts.append(
+                f"<details><summary>Descriptives per subject "
+                f"({html.escape(measure.label_with_unit)}: mean ± SD (n epochs))"
+                f"</summary>{_table(_descriptives(summary, measure))}</details>"
+            )
         dist = by_name.get(f"distribution_{measure.name}")
         if dist:
             parts.append(_img(dist[1], dist[0], f"distribution_{measure.name}"))
     parts.append("<h2>Learning curves</h2>")
-    for name in ("learning_curves", "learning_curves_reward_by_subject",
-                 "learning_curves_time_by_subject"):
+    for name in ("learning_curves", "learning_curves_reward_by_subject", "learning_curves_time_by_subject"):
         parts.append(_img(by_name[name][1], by_name[name][0], name))
     if "trajectory" in by_name:
-        parts.append("<h2>Trajectory</h2>" + _img(by_name["trajectory"][1],
-                                                  by_name["trajectory"][0], "trajectory"))
+        parts.append("<h2>Trajectory</h2>" + _img(by_name["trajectory"][1], by_name["trajectory"][0], "trajectory"))
     parts.append("<h2>Policies</h2>")
-    parts.append(policy_table.to_html(index=False, escape=True, border=0,
-                                      classes="policies") if not policy_table.empty
-                 else _p("No policy table was given.", "meta"))
+    parts.append(
+        policy_table.to_html(index=False, escape=True, border=0, classes="policies")
+        if not policy_table.empty
+        else _p("No policy table was given.", "meta")
+    )
     parts.append("<h2>Software</h2>" + _table(_versions_table(versions)))
-    parts.append("<h2>All tests</h2><details><summary>Stats table "
-                 f"({len(table)} rows; also stats.csv)</summary>"
-                 + _table(table.drop(columns=["family"]).round(6)) + "</details>")
+    parts.append(
+        "<h2>All tests</h2><details><summary>Stats table "
+        f"({len(table)} rows; also stats.csv)</summary>"
+        + _table(table.drop(columns=["family"]).round(6))
+        + "</details>"
+    )
     parts.append("</body></html>")
     paths["html"] = out / "report.html"
     paths["html"].write_text("\n".join(parts), encoding="utf-8")
@@ -462,9 +567,15 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
     if not orders.empty:
         wide = _orders_wide(orders)
         blocks.append(("p", "Condition order per subject (blocks of each test stage):"))
-        blocks.append(("mono", "\n".join("  ".join(f"{str(v):<24}" for v in row).rstrip()
-                                         for row in [list(wide.columns),
-                                                     *wide.to_numpy().tolist()])))
+        blocks.append(
+            (
+                "mono",
+                "\n".join(
+                    "  ".join(f"{str(v):<24}" for v in row).rstrip()
+                    for row in [list(wide.columns), *wide.to_numpy().tolist()]
+                ),
+            )
+        )
     blocks += [("h2", "Statistical analysis")] + [("p", t) for t in statistics]
     blocks.append(("h1", "Results across subjects"))
     for measure in measured:
@@ -477,15 +588,13 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
             result = r["Result"] + (f"; Holm {r['Holm p']}" if r["Holm p"] else "")
             lines.append(f"{r['Contrast / effect']}  |  {r['Test']}  |  N = {r['N']}")
             # wrapped: a mono line longer than the page is cut off
-            lines += textwrap.wrap(result, width=108, initial_indent="    ",
-                                   subsequent_indent="      ")
+            lines += textwrap.wrap(result, width=108, initial_indent="    ", subsequent_indent="      ")
         blocks.append(("mono", "\n".join(lines)))
     blocks.append(("h1", "Policies"))
     if policy_table.empty:
         blocks.append(("p", "No policy table was given."))
     else:
-        cols = [c for c in ("policy_id", "subject", "sha256") if c in policy_table] or list(
-            policy_table.columns[:3])
+        cols = [c for c in ("policy_id", "subject", "sha256") if c in policy_table] or list(policy_table.columns[:3])
         # two lines per policy so the 64-character checksum fits the page width
         lines = []
         for row in policy_table[cols].to_numpy():
@@ -496,9 +605,6 @@ def build_report(episodes: pd.DataFrame, samples: pd.DataFrame | None, out_dir: 
         blocks.append(("mono", "\n".join(lines)))
     blocks.append(("h1", "Software"))
     blocks.append(("mono", "\n".join(f"{k:<14} {v}" for k, v in versions.items())))
-    blocks.append(("p", "The per-subject tests and the full stats table are in report.html and "
-                        "stats.csv."))
-    paths["pdf"] = write_pdf(out / "report.pdf", blocks,
-                             [(caption, png) for _, caption, png in images], title=title)
+    blocks.append(("p", "The per-subject tests and the full stats table are in report.html and stats.csv."))
+    paths["pdf"] = write_pdf(out / "report.pdf", blocks, [(caption, png) for _, caption, png in images], title=title)
     return paths
-

@@ -12,11 +12,39 @@ import numpy as np
 from tahsc.analysis.design import Contrast, Measure, cell_name
 
 STATS_COLUMNS: list[str] = [
-    "measure", "measure_label", "unit", "scope", "level", "contrast", "role", "cell_a", "cell_b",
-    "test", "family", "statistic", "df", "df2", "p", "p_adj", "effect_size", "effect_size_name",
-    "effect_ci_low", "effect_ci_high", "effect_ci_name",
-    "ci_low", "ci_high", "ci_name", "estimate", "estimate_name", "n", "n_a", "n_b", "mean_a",
-    "mean_b", "note", "apa",
+    "measure",
+    "measure_label",
+    "unit",
+    "scope",
+    "level",
+    "contrast",
+    "role",
+    "cell_a",
+    "cell_b",
+    "test",
+    "family",
+    "statistic",
+    "df",
+    "df2",
+    "p",
+    "p_adj",
+    "effect_size",
+    "effect_size_name",
+    "effect_ci_low",
+    "effect_ci_high",
+    "effect_ci_name",
+    "ci_low",
+    "ci_high",
+    "ci_name",
+    "estimate",
+    "estimate_name",
+    "n",
+    "n_a",
+    "n_b",
+    "mean_a",
+    "mean_b",
+    "note",
+    "apa",
 ]
 """Columns of `analysis.stats.stats_table`:
 
@@ -56,8 +84,9 @@ apa: the result in APA style (the note when not run).
 """
 
 
-def new_row(measure: Measure, scope: str, planned: Contrast | None, test: str, kind: str,
-            **values: object) -> dict[str, object]:
+def new_row(
+    measure: Measure, scope: str, planned: Contrast | None, test: str, kind: str, **values: object
+) -> dict[str, object]:
     """A row with every column present; `values` override the NaN/empty defaults.
 
     planned: the planned contrast the row tests, or None for a model term (then pass
@@ -66,18 +95,39 @@ def new_row(measure: Measure, scope: str, planned: Contrast | None, test: str, k
     """
     nan = math.nan
     row: dict[str, object] = {
-        "measure": measure.name, "measure_label": measure.label, "unit": measure.unit,
-        "scope": scope, "level": "group" if scope == "group" else "subject",
-        "contrast": planned.name if planned else "", "role": planned.role if planned else "model",
+        "measure": measure.name,
+        "measure_label": measure.label,
+        "unit": measure.unit,
+        "scope": scope,
+        "level": "group" if scope == "group" else "subject",
+        "contrast": planned.name if planned else "",
+        "role": planned.role if planned else "model",
         "cell_a": cell_name(planned.a) if planned else "",
         "cell_b": cell_name(planned.b) if planned else "",
-        "test": test, "family": f"{measure.name} | {scope} | {kind}",
-        "statistic": nan, "df": nan, "df2": nan, "p": nan, "p_adj": nan,
-        "effect_size": nan, "effect_size_name": "", "effect_ci_low": nan, "effect_ci_high": nan,
-        "effect_ci_name": "", "ci_low": nan, "ci_high": nan, "ci_name": "",
-        "estimate": nan, "estimate_name": "", "n": 0, "n_a": 0, "n_b": 0, "mean_a": nan,
+        "test": test,
+        "family": f"{measure.name} | {scope} | {kind}",
+        "statistic": nan,
+        "df": nan,
+        "df2": nan,
+        "p": nan,
+        "p_adj": nan,
+        "effect_size": nan,
+        "effect_size_name": "",
+        "effect_ci_low": nan,
+        "effect_ci_high": nan,
+        "effect_ci_name": "",
+        "ci_low": nan,
+        "ci_high": nan,
+        "ci_name": "",
+        "estimate": nan,
+        "estimate_name": "",
+        "n": 0,
+        "n_a": 0,
+        "n_b": 0,
+        "mean_a": nan,
         "mean_b": nan,
-        "note": "", "apa": "",
+        "note": "",
+        "apa": "",
     }
     row.update(values)
     return row
@@ -107,4 +157,3 @@ def difference_ci(ci: Any, log: bool, ci_level: float, unit: str) -> tuple[float
     if log:
         return float(np.exp(ci.low)), float(np.exp(ci.high)), f"{level} CI of the ratio a / b"
     return float(ci.low), float(ci.high), f"{level} CI of the mean difference ({unit})"
-

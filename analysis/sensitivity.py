@@ -24,8 +24,9 @@ def detectable_dz(n: int, *, power: float = 0.8, alpha: float = 0.05) -> float:
         return math.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return float(TTestPower().solve_power(effect_size=None, nobs=n, alpha=alpha,
-                                              power=power, alternative="two-sided"))
+        return float(
+            TTestPower().solve_power(effect_size=None, nobs=n, alpha=alpha, power=power, alternative="two-sided")
+        )
 
 
 def significant_dz(n: int, *, alpha: float = 0.05) -> float:
@@ -36,18 +37,21 @@ def significant_dz(n: int, *, alpha: float = 0.05) -> float:
     return float(stats.t.ppf(1 - alpha / 2, n - 1) / math.sqrt(n))
 
 
-def sensitivity_statement(n: int, rules: StatsRules | None = None, *,
-                          power: float = 0.8) -> str:
+def sensitivity_statement(n: int, rules: StatsRules | None = None, *, power: float = 0.8) -> str:
     """One sentence for the report, e.g. for N = 3: "With N = 3 subjects, a two-sided paired
     t test at alpha = .05 detects |d_z| >= 3.07 with 80% power, and no sample with |d_z| <
     2.48 can reach p < .05 ..."."""
     rules = rules or StatsRules()
     alpha = f"{rules.alpha:g}".lstrip("0")
     if n < 2:
-        return (f"With N = {n} subject{'s' if n != 1 else ''}, no paired test across subjects "
-                "can be run: the results describe single subjects only.")
-    return (f"Sensitivity: with N = {n} subjects, a two-sided paired t test at alpha = {alpha} "
-            f"detects a true effect of |d_z| >= {detectable_dz(n, power=power, alpha=rules.alpha):.2f} "
-            f"with {power:.0%} power, and only a sample |d_z| >= "
-            f"{significant_dz(n, alpha=rules.alpha):.2f} can reach p < {alpha} at all; a "
-            "non-significant result at this N does not show that there is no effect.")
+        return (
+            f"With N = {n} subject{'s' if n != 1 else ''}, no paired test across subjects "
+            "can be run: the results describe single subjects only."
+        )
+    return (
+        f"Sensitivity: with N = {n} subjects, a two-sided paired t test at alpha = {alpha} "
+        f"detects a true effect of |d_z| >= {detectable_dz(n, power=power, alpha=rules.alpha):.2f} "
+        f"with {power:.0%} power, and only a sample |d_z| >= "
+        f"{significant_dz(n, alpha=rules.alpha):.2f} can reach p < {alpha} at all; a "
+        "non-significant result at this N does not show that there is no effect."
+    )

@@ -33,8 +33,9 @@ def curve_summary(curves: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def plot_learning_curves(curves: pd.DataFrame, unassisted_time_s: float | None = None,
-                         unassisted_reward: float | None = None):
+def plot_learning_curves(
+    curves: pd.DataFrame, unassisted_time_s: float | None = None, unassisted_reward: float | None = None
+):
     """Two panels, reward and time per epoch; training (line) and testing (markers), 95% CI bands."""
     s = curve_summary(curves)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
@@ -47,8 +48,14 @@ def plot_learning_curves(curves: pd.DataFrame, unassisted_time_s: float | None =
             if g.empty:
                 continue
             ax.plot(g.epoch, g[f"{col}_mean"], label=f"{phase}ing (mean)", **style)
-            ax.fill_between(g.epoch, g[f"{col}_ci_low"], g[f"{col}_ci_high"], color=style["color"], alpha=0.2,
-                            label=f"{phase}ing 95% CI")
+            ax.fill_between(
+                g.epoch,
+                g[f"{col}_ci_low"],
+                g[f"{col}_ci_high"],
+                color=style["color"],
+                alpha=0.2,
+                label=f"{phase}ing 95% CI",
+            )
         if base is not None:
             ax.axhline(base, color="k", ls="--", lw=1, label="no assistance")
         ax.set_xlabel("Epoch")

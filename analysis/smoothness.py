@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def sparc(speed: np.ndarray, fs_hz: float, *, pad_level: int = 4, cutoff_hz: float = 10.0,
-          amplitude_threshold: float = 0.05) -> float:
+def sparc(
+    speed: np.ndarray, fs_hz: float, *, pad_level: int = 4, cutoff_hz: float = 10.0, amplitude_threshold: float = 0.05
+) -> float:
     """Spectral arc length of a speed profile.
 
     speed: the tip speed |v| at a fixed rate, shape (n,), any unit (it is normalised).
@@ -33,8 +34,8 @@ def sparc(speed: np.ndarray, fs_hz: float, *, pad_level: int = 4, cutoff_hz: flo
     keep = freqs <= cutoff_hz
     freqs, magnitude = freqs[keep], magnitude[keep]
     above = np.flatnonzero(magnitude >= amplitude_threshold)
-    freqs = freqs[above[0]: above[-1] + 1]
-    magnitude = magnitude[above[0]: above[-1] + 1]
+    freqs = freqs[above[0] : above[-1] + 1]
+    magnitude = magnitude[above[0] : above[-1] + 1]
     if freqs.size < 2:
         return float("nan")
     d_freq = np.diff(freqs) / (freqs[-1] - freqs[0])

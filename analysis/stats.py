@@ -21,14 +21,23 @@ import pandas as pd
 from statsmodels.stats.multitest import multipletests
 
 from tahsc.analysis.apa import apa
-from tahsc.analysis.design import (MEASURES, PLANNED_CONTRASTS, PRIMARY_MEASURES, RAW_TLX,
-                             SAMPLE_MEASURES, SUCCESS, TEST_STAGES, Cell, Contrast, Measure)
+from tahsc.analysis.design import (
+    MEASURES,
+    PLANNED_CONTRASTS,
+    PRIMARY_MEASURES,
+    RAW_TLX,
+    SAMPLE_MEASURES,
+    SUCCESS,
+    TEST_STAGES,
+    Cell,
+    Contrast,
+    Measure,
+)
 from tahsc.analysis.group import cell_means, group_tests
-from tahsc.analysis.metrics import epoch_metrics, episode_metrics
+from tahsc.analysis.metrics import episode_metrics, epoch_metrics
 from tahsc.analysis.models import mixed_model_rows, rm_anova_rows
 from tahsc.analysis.order import order_rows
-from tahsc.analysis.primary import (assign_families, cells_of, is_primary_row, resolve_primary,
-                              with_roles)
+from tahsc.analysis.primary import assign_families, cells_of, is_primary_row, resolve_primary, with_roles
 from tahsc.analysis.rows import STATS_COLUMNS
 from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.within import within_subject_tests
@@ -84,10 +93,16 @@ def default_measures(epochs: pd.DataFrame, questionnaires: pd.DataFrame | None) 
     return measures
 
 
-def stats_table(episodes: pd.DataFrame, samples: pd.DataFrame | None = None, *,
-                questionnaires: pd.DataFrame | None = None, rules: StatsRules | None = None,
-                measures: list[str | Measure] | None = None,
-                epochs: pd.DataFrame | None = None, primary: str | None = None) -> pd.DataFrame:
+def stats_table(
+    episodes: pd.DataFrame,
+    samples: pd.DataFrame | None = None,
+    *,
+    questionnaires: pd.DataFrame | None = None,
+    rules: StatsRules | None = None,
+    measures: list[str | Measure] | None = None,
+    epochs: pd.DataFrame | None = None,
+    primary: str | None = None,
+) -> pd.DataFrame:
     """Every test of the study, one row each (columns `analysis.rows.STATS_COLUMNS`).
 
     episodes: the tidy episodes table.
@@ -123,8 +138,9 @@ def stats_table(episodes: pd.DataFrame, samples: pd.DataFrame | None = None, *,
         epoch_measures = [m for m in chosen if m.source == "epochs" and m.name in tests]
         contrasts = design_contrasts(cells_of(tests), primary_contrast)
         rows += within_subject_tests(tests, epoch_measures, contrasts, rules)
-        rows += group_tests({m.name: cell_means(tests, m.name, log=m.log)
-                             for m in epoch_measures}, epoch_measures, contrasts, rules)
+        rows += group_tests(
+            {m.name: cell_means(tests, m.name, log=m.log) for m in epoch_measures}, epoch_measures, contrasts, rules
+        )
         for measure in epoch_measures:
             rows += rm_anova_rows(tests, measure, rules)
             rows += mixed_model_rows(tests, measure, rules, episodes=episodes)
@@ -135,10 +151,12 @@ def stats_table(episodes: pd.DataFrame, samples: pd.DataFrame | None = None, *,
         q = questionnaires.copy()
         q["subject"] = q["subject"].astype(str)
         q = q[q["stage"].isin(TEST_STAGES)]
-        contrasts = [c for c in design_contrasts(cells_of(q), primary_contrast)
-                     if c.a in cells_of(q) and c.b in cells_of(q)]
-        rows += group_tests({m.name: cell_means(q, m.name, log=m.log) for m in q_measures},
-                            q_measures, contrasts, rules)
+        contrasts = [
+            c for c in design_contrasts(cells_of(q), primary_contrast) if c.a in cells_of(q) and c.b in cells_of(q)
+        ]
+        rows += group_tests(
+            {m.name: cell_means(q, m.name, log=m.log) for m in q_measures}, q_measures, contrasts, rules
+        )
         for measure in q_measures:
             rows += rm_anova_rows(q, measure, rules)
 
@@ -158,14 +176,16 @@ def _ordered(table: pd.DataFrame, measures: list[Measure], primary: Contrast) ->
     contrast_order = {c.name: i + 1 for i, c in enumerate(PLANNED_CONTRASTS)}
     contrast_order[primary.name] = 0
     first = [0 if is_primary_row(r, primary) else 1 for r in table.to_dict("records")]
-    keys = pd.DataFrame({
-        "first": first,
-        "m": table["measure"].map(measure_order).fillna(len(measure_order)),
-        "level": (table["level"] != "group").astype(int),
-        "model": (table["role"] == "model").astype(int),
-        "scope": table["scope"],
-        "c": table["contrast"].map(contrast_order).fillna(len(contrast_order)),
-    })
+    keys = pd.DataFrame(
+        {
+            "first": first,
+            "m": table["measure"].map(measure_order).fillna(len(measure_order)),
+            "level": (table["level"] != "group").astype(int),
+            "model": (table["role"] == "model").astype(int),
+            "scope": table["scope"],
+            "c": table["contrast"].map(contrast_order).fillna(len(contrast_order)),
+        }
+    )
     order = keys.sort_values(["first", "m", "level", "model", "scope", "c"], kind="stable").index
     return table.loc[order].reset_index(drop=True)
 

@@ -9,7 +9,7 @@ x1.10 to x0.85.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pandas as pd
@@ -44,24 +44,22 @@ class SyntheticDesign:
     seed: int = 0
 
 
-def _trajectory(n: int, duration: float, direction: int, wobble: float,
-                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _trajectory(
+    n: int, duration: float, direction: int, wobble: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Minimum-jerk path over an obstacle between (0, 0, 0) and (150, 0, 0) mm."""
     t = np.linspace(0.0, duration, n)
     tau = t / duration
     s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
     if direction < 0:
         s = 1.0 - s
-    tremor = rng.uniform(0.2, 0.6) * np.sin(2 * np.pi * rng.uniform(3, 6) * t
-                                              + rng.uniform(0, 2 * np.pi))
-    pos = np.stack([150.0 * s, wobble * np.sin(2 * np.pi * s) + tremor,
-                    40.0 * np.sin(np.pi * s)], axis=1)
+    tremor = rng.uniform(0.2, 0.6) * np.sin(2 * np.pi * rng.uniform(3, 6) * t + rng.uniform(0, 2 * np.pi))
+    pos = np.stack([150.0 * s, wobble * np.sin(2 * np.pi * s) + tremor, 40.0 * np.sin(np.pi * s)], axis=1)
     vel = np.gradient(pos, t, axis=0)
     return t, pos, vel
 
 
-def synthetic_study(design: SyntheticDesign = SyntheticDesign()
-                    ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+def synthetic_study(design: SyntheticDesign = SyntheticDesign()) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """``(episodes, samples, questionnaires)`` in the schema of docs/data-tables.md."""
     rng = np.random.default_rng(design.seed)
     effect = dict(design.effect)
@@ -69,7 +67,7 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
     chunks: list[dict[str, np.ndarray]] = []
     questionnaires: list[dict] = []
     episode_id = 0
-    clock = datetime(2025, 1, 6, 9, 0, tzinfo=timezone.utc)
+    clock = datetime(2025, 1, 6, 9, 0, tzinfo=UTC)
 
     for i in range(design.n_subjects):
         subject = f"S{i:02d}"
@@ -91,8 +89,7 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
                 plan.append(("training", 0, "own", e, "test", 1.05 - 0.25 * progress))
         for block, condition in enumerate(post_order):
             for e in range(1, design.pre_epochs + 1):
-                plan.append(("post", block, condition, e, "test",
-                             effect[condition] * design.post_learning))
+                plan.append(("post", block, condition, e, "test", effect[condition] * design.post_learning))
         for stage, block, condition, epoch, phase, factor in plan:
             for episode in (0, 1):
                 direction = 1 if episode == 0 else -1
@@ -113,23 +110,42 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
                         force = magnitude * unit + rng.normal(0, noise, vel.shape)
                     f_mag = np.linalg.norm(force, axis=1)
                     reward = -0.3 * f_mag - 0.08 * (1.0 + factor)
-                    outcome = Outcome.FAILED if failed else (
-                        Outcome.SUCCESSFUL if rng.random() > 0.05 else Outcome.UNSUCCESSFUL)
+                    outcome = (
+                        Outcome.FAILED
+                        if failed
+                        else (Outcome.SUCCESSFUL if rng.random() > 0.05 else Outcome.UNSUCCESSFUL)
+                    )
                     if not failed:
                         reward[-1] += 10.0 if outcome == Outcome.SUCCESSFUL else -10.0
                     episode_id += 1
                     clock += timedelta(seconds=duration + 2.0)
-                    episodes.append({
-                        "study": "synthetic", "subject": subject, "session": 1, "stage": stage,
-                        "block": block, "condition": condition, "epoch": epoch, "phase": phase,
-                        "episode": episode, "episode_id": episode_id, "direction": direction,
-                        "outcome": outcome.value, "timeout": False, "duration_s": duration,
-                        "reward": float(reward.sum()),
-                        "mean_speed": float(speed.mean()), "mean_force": float(f_mag.mean()),
-                        "policy_id": "" if condition == "none" else
-                        ("P-zero" if condition == "policy-zero" else f"P-{subject}"),
-                        "x_mm_s": 120.0, "started_at": clock.isoformat(), "task_image": "",
-                    })
+                    episodes.append(
+                        {
+                            "study": "synthetic",
+                            "subject": subject,
+                            "session": 1,
+                            "stage": stage,
+                            "block": block,
+                            "condition": condition,
+                            "epoch": epoch,
+                            "phase": phase,
+                            "episode": episode,
+                            "episode_id": episode_id,
+                            "direction": direction,
+                            "outcome": outcome.value,
+                            "timeout": False,
+                            "duration_s": duration,
+                            "reward": float(reward.sum()),
+                            "mean_speed": float(speed.mean()),
+                            "mean_force": float(f_mag.mean()),
+                            "policy_id": ""
+                            if condition == "none"
+                            else ("P-zero" if condition == "policy-zero" else f"P-{subject}"),
+                            "x_mm_s": 120.0,
+                            "started_at": clock.isoformat(),
+                            "task_image": "",
+                        }
+                    )
                     manip = pos * 1.2 + np.array([200.0, 0.0, -30.0])
                     values = np.empty((n, len(SAMPLE_VALUE_COLUMNS)))
                     values[:, Samples.TIME] = t
@@ -138,16 +154,20 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()
                     values[:, Samples.FORCE] = force
                     values[:, Samples.MANIP_POS] = manip
                     values[:, Samples.REWARD] = reward
-                    chunks.append({"episode_id": np.full(n, episode_id), "step": np.arange(n),
-                                   **dict(zip(SAMPLE_VALUE_COLUMNS, values.T))})
+                    chunks.append(
+                        {
+                            "episode_id": np.full(n, episode_id),
+                            "step": np.arange(n),
+                            **dict(zip(SAMPLE_VALUE_COLUMNS, values.T)),
+                        }
+                    )
                     if not failed:
                         break
         for stage, conditions in (("pre", order), ("post", post_order)):
             for condition in conditions:
                 scales = np.clip(rng.normal(45 * effect[condition], 10, 6), 0, 100)
                 names = ["mental", "physical", "temporal", "performance", "effort", "frustration"]
-                row = {"subject": subject, "stage": stage, "condition": condition,
-                       **dict(zip(names, scales.round(1)))}
+                row = {"subject": subject, "stage": stage, "condition": condition, **dict(zip(names, scales.round(1)))}
                 row["raw_tlx"] = float(np.mean(scales.round(1)))
                 questionnaires.append(row)
 

@@ -32,9 +32,7 @@ from scipy import stats
 from tahsc.analysis.design import Cell, Contrast, Measure
 from tahsc.analysis.effects import rank_biserial_independent, row_rng
 from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
-from tahsc.analysis.rules import (NOT_ENOUGH, StatsRules, format_p_floor, min_exact_mannwhitney_p,
-                            nearly_constant)
-
+from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, format_p_floor, min_exact_mannwhitney_p, nearly_constant
 
 NO_WITHIN_EFFECT_SIZE = "none: no standardized effect within one subject"
 """``effect_size_name`` of the within-subject Student t rows, whose ``effect_size`` and effect CI are
@@ -45,8 +43,7 @@ epoch-to-epoch SD, not the spread of people (docs/analysis.md, "Within one subje
 def cell_epoch_values(epochs: pd.DataFrame, subject: str, cell: Cell, measure: str) -> np.ndarray:
     """The subject's epoch values of `measure` in `cell` (NaN dropped)."""
     stage, condition = cell
-    sel = epochs[(epochs["subject"] == subject) & (epochs["stage"] == stage)
-                 & (epochs["condition"] == condition)]
+    sel = epochs[(epochs["subject"] == subject) & (epochs["stage"] == stage) & (epochs["condition"] == condition)]
     if measure not in sel:
         return np.array([], dtype=float)
     return sel[measure].dropna().to_numpy(dtype=float)
@@ -57,8 +54,9 @@ def student_test_name(measure: Measure) -> str:
     return "Student t (log)" if measure.log else "Student t"
 
 
-def student_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast,
-                rules: StatsRules) -> dict[str, object]:
+def student_row(
+    a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast, rules: StatsRules
+) -> dict[str, object]:
     """Student's t of a vs b (log values when `measure.log`) with the estimate and its CI.
 
     For a log measure mean_a / mean_b are geometric means and the estimate is their ratio a / b
@@ -71,64 +69,120 @@ def student_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, cont
     no_effect = dict(effect_size_name=NO_WITHIN_EFFECT_SIZE)
     positive = measure.log and len(a) and len(b) and np.all(a > 0) and np.all(b > 0)
     if positive:
-        common = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b),
-                      mean_a=float(np.exp(np.mean(np.log(a)))),
-                      mean_b=float(np.exp(np.mean(np.log(b)))),
-                      estimate_name="ratio of geometric means a / b", **no_effect)
+        common = dict(
+            n=len(a) + len(b),
+            n_a=len(a),
+            n_b=len(b),
+            mean_a=float(np.exp(np.mean(np.log(a)))),
+            mean_b=float(np.exp(np.mean(np.log(b)))),
+            estimate_name="ratio of geometric means a / b",
+            **no_effect,
+        )
         common["estimate"] = common["mean_a"] / common["mean_b"]
     else:
-        common = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b), **no_effect,
-                      mean_a=float(np.mean(a)) if len(a) else np.nan,
-                      mean_b=float(np.mean(b)) if len(b) else np.nan,
-                      estimate_name=f"mean difference a - b ({unit})")
+        common = dict(
+            n=len(a) + len(b),
+            n_a=len(a),
+            n_b=len(b),
+            **no_effect,
+            mean_a=float(np.mean(a)) if len(a) else np.nan,
+            mean_b=float(np.mean(b)) if len(b) else np.nan,
+            estimate_name=f"mean difference a - b ({unit})",
+        )
         if len(a) and len(b):
             common["estimate"] = common["mean_a"] - common["mean_b"]
     if len(a) < rules.min_n_welch or len(b) < rules.min_n_welch:
-        return new_row(measure, scope, contrast, test, "t", **common,
-                       note=f"{NOT_ENOUGH}n_a={len(a)}, n_b={len(b)} epochs "
-                            f"(< {rules.min_n_welch} in a cell)")
+        return new_row(
+            measure,
+            scope,
+            contrast,
+            test,
+            "t",
+            **common,
+            note=f"{NOT_ENOUGH}n_a={len(a)}, n_b={len(b)} epochs (< {rules.min_n_welch} in a cell)",
+        )
     if measure.log and not positive:
-        return new_row(measure, scope, contrast, test, "t", **common,
-                       note=f"{NOT_ENOUGH}non-positive values cannot be log-transformed")
+        return new_row(
+            measure,
+            scope,
+            contrast,
+            test,
+            "t",
+            **common,
+            note=f"{NOT_ENOUGH}non-positive values cannot be log-transformed",
+        )
     xa, xb = (np.log(a), np.log(b)) if measure.log else (a, b)
     if nearly_constant(xa) and nearly_constant(xb):
-        return new_row(measure, scope, contrast, test, "t", **common,
-                       note=f"{NOT_ENOUGH}zero variance in both cells (all values equal)")
+        return new_row(
+            measure,
+            scope,
+            contrast,
+            test,
+            "t",
+            **common,
+            note=f"{NOT_ENOUGH}zero variance in both cells (all values equal)",
+        )
     res, warned = call_noting_warnings(stats.ttest_ind, xa, xb, equal_var=True)
     ci = res.confidence_interval(confidence_level=rules.ci_level)
     ci_low, ci_high, ci_name = difference_ci(ci, measure.log, rules.ci_level, unit)
-    return new_row(measure, scope, contrast, test, "t", **common,
-                   statistic=float(res.statistic), df=float(res.df), p=float(res.pvalue),
-                   ci_low=ci_low, ci_high=ci_high, ci_name=ci_name, note=warned)
+    return new_row(
+        measure,
+        scope,
+        contrast,
+        test,
+        "t",
+        **common,
+        statistic=float(res.statistic),
+        df=float(res.df),
+        p=float(res.pvalue),
+        ci_low=ci_low,
+        ci_high=ci_high,
+        ci_name=ci_name,
+        note=warned,
+    )
 
 
-def mannwhitney_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str,
-                    contrast: Contrast, rules: StatsRules) -> dict[str, object]:
+def mannwhitney_row(
+    a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast, rules: StatsRules
+) -> dict[str, object]:
     """Mann-Whitney U of a vs b: exact without ties; with ties the exact permutation p when all
     arrangements fit in `rules.n_permutations`, else the tie-corrected normal approximation."""
-    common = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b),
-                  mean_a=float(np.mean(a)) if len(a) else np.nan,
-                  mean_b=float(np.mean(b)) if len(b) else np.nan,
-                  estimate_name=f"mean difference a - b ({measure.unit or 'unit'})")
+    common = dict(
+        n=len(a) + len(b),
+        n_a=len(a),
+        n_b=len(b),
+        mean_a=float(np.mean(a)) if len(a) else np.nan,
+        mean_b=float(np.mean(b)) if len(b) else np.nan,
+        estimate_name=f"mean difference a - b ({measure.unit or 'unit'})",
+    )
     if len(a) and len(b):
         common["estimate"] = common["mean_a"] - common["mean_b"]
     if measure.log and len(a) and len(b) and np.all(a > 0) and np.all(b > 0):
         # ranks are the same on the log scale; report the same geometric means as the t row
-        common.update(mean_a=float(np.exp(np.mean(np.log(a)))),
-                      mean_b=float(np.exp(np.mean(np.log(b)))),
-                      estimate_name="ratio of geometric means a / b")
+        common.update(
+            mean_a=float(np.exp(np.mean(np.log(a)))),
+            mean_b=float(np.exp(np.mean(np.log(b)))),
+            estimate_name="ratio of geometric means a / b",
+        )
         common["estimate"] = common["mean_a"] / common["mean_b"]
     floor = min_exact_mannwhitney_p(len(a), len(b))
     if floor >= rules.alpha:
-        return new_row(measure, scope, contrast, "Mann-Whitney U", "Mann-Whitney U", **common,
-                       note=f"{NOT_ENOUGH}n_a={len(a)}, n_b={len(b)}: the smallest exact "
-                            f"two-sided p is {format_p_floor(floor)} "
-                            f">= {format_p_floor(rules.alpha)}")
+        return new_row(
+            measure,
+            scope,
+            contrast,
+            "Mann-Whitney U",
+            "Mann-Whitney U",
+            **common,
+            note=f"{NOT_ENOUGH}n_a={len(a)}, n_b={len(b)}: the smallest exact "
+            f"two-sided p is {format_p_floor(floor)} "
+            f">= {format_p_floor(rules.alpha)}",
+        )
     ties = np.unique(np.concatenate([a, b])).size < len(a) + len(b)
     if ties and comb(len(a) + len(b), len(a)) <= rules.n_permutations:
         method = stats.PermutationMethod(
-            n_resamples=rules.n_permutations,
-            rng=row_rng(rules.seed, measure.name, scope, contrast.name, "U"))
+            n_resamples=rules.n_permutations, rng=row_rng(rules.seed, measure.name, scope, contrast.name, "U")
+        )
         test, note = "Mann-Whitney U (permutation)", "ties: exact permutation p"
     elif ties:
         # too many arrangements to enumerate: the tie-corrected normal approximation
@@ -136,17 +190,26 @@ def mannwhitney_row(a: np.ndarray, b: np.ndarray, measure: Measure, scope: str,
         note = "ties: tie-corrected normal approximation"
     else:
         method, test, note = "exact", "Mann-Whitney U (exact)", ""
-    res, warned = call_noting_warnings(stats.mannwhitneyu, a, b, alternative="two-sided",
-                                       method=method)
+    res, warned = call_noting_warnings(stats.mannwhitneyu, a, b, alternative="two-sided", method=method)
     note = join_notes(note, warned)
-    return new_row(measure, scope, contrast, test, "Mann-Whitney U", **common,
-                   statistic=float(res.statistic), p=float(res.pvalue),
-                   effect_size=rank_biserial_independent(float(res.statistic), len(a), len(b)),
-                   effect_size_name="r_rb (rank-biserial)", note=note)
+    return new_row(
+        measure,
+        scope,
+        contrast,
+        test,
+        "Mann-Whitney U",
+        **common,
+        statistic=float(res.statistic),
+        p=float(res.pvalue),
+        effect_size=rank_biserial_independent(float(res.statistic), len(a), len(b)),
+        effect_size_name="r_rb (rank-biserial)",
+        note=note,
+    )
 
 
-def within_subject_tests(epochs: pd.DataFrame, measures: list[Measure],
-                         contrasts: list[Contrast], rules: StatsRules) -> list[dict[str, object]]:
+def within_subject_tests(
+    epochs: pd.DataFrame, measures: list[Measure], contrasts: list[Contrast], rules: StatsRules
+) -> list[dict[str, object]]:
     """Rows of the stats table for every subject x measure x contrast x test.
 
     epochs: `analysis.metrics.epoch_metrics` output.
@@ -174,4 +237,3 @@ def within_subject_tests(epochs: pd.DataFrame, measures: list[Measure],
                 rows.append(student_row(a, b, measure, subject, contrast, rules))
                 rows.append(mannwhitney_row(a, b, measure, subject, contrast, rules))
     return rows
-

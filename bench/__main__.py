@@ -37,8 +37,13 @@ def make_ours():
     ag = DDPG(7)
     rng = np.random.default_rng(0)
     m = 20_000
-    ag.buffer.add_batch(rng.normal(size=(m, 7)), rng.uniform(-0.5, 0.5, (m, 3)), rng.normal(size=m),
-                        rng.normal(size=(m, 7)), np.zeros(m))
+    ag.buffer.add_batch(
+        rng.normal(size=(m, 7)),
+        rng.uniform(-0.5, 0.5, (m, 3)),
+        rng.normal(size=m),
+        rng.normal(size=(m, 7)),
+        np.zeros(m),
+    )
 
     def step(n):
         for _ in range(n):
@@ -66,8 +71,15 @@ def make_sb3():
         def step(self, a):
             return np.random.randn(7).astype(np.float32), 0.0, False, False, {}
 
-    model = SB3DDPG("MlpPolicy", Env(), batch_size=64, policy_kwargs=dict(net_arch=[400, 300]),
-                    learning_starts=0, device="cpu", verbose=0)
+    model = SB3DDPG(
+        "MlpPolicy",
+        Env(),
+        batch_size=64,
+        policy_kwargs=dict(net_arch=[400, 300]),
+        learning_starts=0,
+        device="cpu",
+        verbose=0,
+    )
     model.learn(2000)
     obs = np.zeros(7, np.float32)
     return (lambda n: model.train(gradient_steps=n, batch_size=64)), (lambda: model.predict(obs, deterministic=True))
@@ -120,8 +132,9 @@ def reproduction(check: bool = False, **options) -> tuple[float, dict]:
         wall = time.perf_counter() - t
         figures = summary["figures"]
         if check:
-            figures["fresh_scenes"] = {str(s): sim_check(Path(d) / "policies" / f"seed-{s}.pt")
-                                       for s in summary["seeds"]}
+            figures["fresh_scenes"] = {
+                str(s): sim_check(Path(d) / "policies" / f"seed-{s}.pt") for s in summary["seeds"]
+            }
         return wall, figures
 
 
@@ -132,28 +145,50 @@ def command(args: list[str]) -> tuple[float, int]:
     return time.perf_counter() - t, code
 
 
-SECTIONS = ("updates", "store", "vision", "runtimes", "loop", "app", "report", "repro", "camera",
-            "ceiling", "fit", "power")
+SECTIONS = (
+    "updates",
+    "store",
+    "vision",
+    "runtimes",
+    "loop",
+    "app",
+    "report",
+    "repro",
+    "camera",
+    "ceiling",
+    "fit",
+    "power",
+)
 """The sections, in the order they run; BENCH_SKIP takes these names."""
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="sections: " + ", ".join(SECTIONS))
+    parser = argparse.ArgumentParser(
+        prog="python -m bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="sections: " + ", ".join(SECTIONS),
+    )
     parser.parse_args(argv)
     unknown = SKIP - set(SECTIONS)
     if unknown:
-        raise SystemExit(f"BENCH_SKIP names no section {', '.join(sorted(unknown))}; the sections: "
-                         + ", ".join(SECTIONS))
+        raise SystemExit(
+            f"BENCH_SKIP names no section {', '.join(sorted(unknown))}; the sections: " + ", ".join(SECTIONS)
+        )
     if "updates" not in SKIP:
         section("DDPG updates (batch 64, 400-300 networks, one thread) and action latency")
         r = bench_updates()
         RESULTS["ddpg"] = r
-        print(f"TAHSC DDPG: {r['updates_per_s']:.0f} updates/s; act p50 {r['act_p50_us']:.1f} us, p99 {r['act_p99_us']:.1f} us (target p99 < 100 us)")
+        print(
+            f"TAHSC DDPG: {r['updates_per_s']:.0f} updates/s; act p50 {r['act_p50_us']:.1f} us, p99 {r['act_p99_us']:.1f} us (target p99 < 100 us)"
+        )
         if "sb3_updates_per_s" in r:
-            print(f"SB3 DDPG train(): {r['sb3_updates_per_s']:.0f} updates/s; predict() p50 {r['sb3_predict_p50_us']:.1f} us, p99 {r['sb3_predict_p99_us']:.1f} us")
-            print(f"ratio updates/s TAHSC / SB3: {r['updates_per_s'] / r['sb3_updates_per_s']:.2f}x (target >= 1.5x, stretch 3x)")
+            print(
+                f"SB3 DDPG train(): {r['sb3_updates_per_s']:.0f} updates/s; predict() p50 {r['sb3_predict_p50_us']:.1f} us, p99 {r['sb3_predict_p99_us']:.1f} us"
+            )
+            print(
+                f"ratio updates/s TAHSC / SB3: {r['updates_per_s'] / r['sb3_updates_per_s']:.2f}x (target >= 1.5x, stretch 3x)"
+            )
         else:
             print("stable-baselines3 not installed: `pip install -e .[bench]`")
 
@@ -183,8 +218,11 @@ def main(argv: list[str] | None = None) -> int:
         from bench.vgg16_runtimes import PATHS, available, cold, steady, summary
 
         paths = available(PATHS)
-        r = {"load_before": [round(v, 2) for v in os.getloadavg()], "steady": steady(paths, rounds=12),
-             "cold": cold(paths, reps=3)}
+        r = {
+            "load_before": [round(v, 2) for v in os.getloadavg()],
+            "steady": steady(paths, rounds=12),
+            "cold": cold(paths, reps=3),
+        }
         r["load_after"] = [round(v, 2) for v in os.getloadavg()]
         RESULTS["runtimes"] = r
         print(summary(r), "(target: steady p50 < 150 ms; features within 1e-4 of the scale)")
@@ -227,19 +265,30 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wall time {wall:.0f} s; unassisted {figs['unassisted_epoch_time_s']:.2f} s per epoch")
         for e in (20, 25):
             g = figs[f"test_epoch_{e}"]
-            print(f"testing epoch {e}: {g['time_s']:.2f} s, {100 * g['reduction_vs_unassisted']:.1f}% below "
-                  f"unassisted (target >= 20%), {g['timeouts']} timeouts")
+            print(
+                f"testing epoch {e}: {g['time_s']:.2f} s, {100 * g['reduction_vs_unassisted']:.1f}% below "
+                f"unassisted (target >= 20%), {g['timeouts']} timeouts"
+            )
         print("push along the path (N, mean +- standard error over each direction's episodes; target > 0 both ways):")
         for seed, push in figs["push_along_path_n"].items():
-            print(f"  seed {seed}: " + ", ".join(
-                f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} of "
-                f"{push['episodes']} episodes > 0)" for d in ("+1", "-1")))
+            print(
+                f"  seed {seed}: "
+                + ", ".join(
+                    f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} of "
+                    f"{push['episodes']} episodes > 0)"
+                    for d in ("+1", "-1")
+                )
+            )
         print("the same policies on fresh scenes (tahsc sim check, simulator seed 1000):")
         for seed, chk in figs["fresh_scenes"].items():
             push = chk["push_along_path_n"]
-            print(f"  seed {seed}: {100 * chk['reduction_vs_unassisted']:.1f}% below unassisted; push " + ", ".join(
-                f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} > 0)"
-                for d in ("+1", "-1")))
+            print(
+                f"  seed {seed}: {100 * chk['reduction_vs_unassisted']:.1f}% below unassisted; push "
+                + ", ".join(
+                    f"{d} {push[d]:+.2f} +- {push['se'][d]:.2f} ({push['episodes_positive'][d]:.0%} > 0)"
+                    for d in ("+1", "-1")
+                )
+            )
 
     tahsc = str(Path(sys.executable).with_name("tahsc"))
     if "ceiling" not in SKIP:
@@ -247,31 +296,77 @@ def main(argv: list[str] | None = None) -> int:
         RESULTS["ceiling"] = {}
         for spread in ("1", "0"):
             out = f"runs/bench-ceiling-{spread}"
-            wall, code = command([tahsc, "population", "ceiling", "--protocol", "personalization",
-                                  "--subjects", "8", "--spread", spread, "--out", out])
+            wall, code = command(
+                [
+                    tahsc,
+                    "population",
+                    "ceiling",
+                    "--protocol",
+                    "personalization",
+                    "--subjects",
+                    "8",
+                    "--spread",
+                    spread,
+                    "--out",
+                    out,
+                ]
+            )
             import pandas as pd
 
             table = pd.read_csv(Path(out) / "ceiling.csv") if code == 0 else None
             gain = None if table is None else table[table["subject"] != "S00"]["personal_gain_s"]
-            RESULTS["ceiling"][spread] = {"wall_s": wall, "exit": code,
-                                          "median_gain_s": None if gain is None else float(gain.median()),
-                                          "subjects_gain_ge_0_2": None if gain is None else int((gain >= 0.2).sum())}
-            print(f"spread {spread}: {RESULTS['ceiling'][spread]} (target: spread 1 gain >= 0.2 s for most "
-                  f"subjects; spread 0 ~0)")
+            RESULTS["ceiling"][spread] = {
+                "wall_s": wall,
+                "exit": code,
+                "median_gain_s": None if gain is None else float(gain.median()),
+                "subjects_gain_ge_0_2": None if gain is None else int((gain >= 0.2).sum()),
+            }
+            print(
+                f"spread {spread}: {RESULTS['ceiling'][spread]} (target: spread 1 gain >= 0.2 s for most "
+                f"subjects; spread 0 ~0)"
+            )
 
     if "fit" not in SKIP:
         section("Subject fit: parameter recovery over 12 simulated subjects (python -m protocol.fit recovery)")
-        wall, code = command([sys.executable, "-m", "tahsc.protocol.fit", "recovery", "--subjects", "12",
-                              "--out", "runs/bench-fit-recovery"])
+        wall, code = command(
+            [
+                sys.executable,
+                "-m",
+                "tahsc.protocol.fit",
+                "recovery",
+                "--subjects",
+                "12",
+                "--out",
+                "runs/bench-fit-recovery",
+            ]
+        )
         RESULTS["fit"] = {"wall_s": wall, "exit": code}
         print(f"wall time {wall:.0f} s (the median relative errors per trait are in the table above)")
 
     if "power" not in SKIP:
         section("Power analysis, quick run (tahsc study power, personalization-quick protocol)")
         out = tempfile.mkdtemp(prefix="bench-power-")  # a fresh pool (an existing one is continued)
-        args = [tahsc, "study", "power", "--protocol", "personalization-quick", "--n", "3,4,6,8",
-                "--spread", "0,1", "--pool", "12", "--pz-seeds", "3", "--simulations", "2000",
-                "--seed", "0", "--out", out]
+        args = [
+            tahsc,
+            "study",
+            "power",
+            "--protocol",
+            "personalization-quick",
+            "--n",
+            "3,4,6,8",
+            "--spread",
+            "0,1",
+            "--pool",
+            "12",
+            "--pz-seeds",
+            "3",
+            "--simulations",
+            "2000",
+            "--seed",
+            "0",
+            "--out",
+            out,
+        ]
         wall, code = command(args)
         RESULTS["power"] = {"wall_s": wall, "exit": code, "command": " ".join(args[1:])}
         print(f"wall time {wall:.0f} s (target < 20 min = 1200 s)")

@@ -101,13 +101,18 @@ def page_jitter(refreshes: tuple[str, ...] = ("none", "1.0", "0.25")) -> list[di
 
     out = []
     for refresh in refreshes:
-        p = subprocess.run([sys.executable, "-m", "bench.app_jitter", "--one", refresh], cwd=ROOT,
-                           capture_output=True, text=True, timeout=600)
+        p = subprocess.run(
+            [sys.executable, "-m", "bench.app_jitter", "--one", refresh],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
         if p.returncode != 0 or not lines:
             out.append({"refresh_s": refresh, "error": (p.stderr.strip().splitlines() or ["?"])[-1]})
             continue
-        r = json.loads(lines[-1][len("RESULT "):])
+        r = json.loads(lines[-1][len("RESULT ") :])
         out.append({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
     return out
 

@@ -1,6 +1,6 @@
 """Loop jitter of the 100 Hz real-time loop with the emulated rig (`make bench`, "Control loop").
 
-    python -m bench.loop            # 5 s with the emulated arm; target p99 < 1 ms
+python -m bench.loop            # 5 s with the emulated arm; target p99 < 1 ms
 """
 
 from __future__ import annotations
@@ -16,8 +16,15 @@ from tahsc.rig.realtime import RealTimeClock, WatchdogMaster
 from tahsc.rig.sim import SimConfig, SimulatedUser
 
 
-def bench_loop_jitter(seconds: float = 5.0, *, arm: bool = True, period_s: float = 0.01,
-                      spin_s: float = 0.001, k_m: float = 10.0, verbose: bool = False) -> dict:
+def bench_loop_jitter(
+    seconds: float = 5.0,
+    *,
+    arm: bool = True,
+    period_s: float = 0.01,
+    spin_s: float = 0.001,
+    k_m: float = 10.0,
+    verbose: bool = False,
+) -> dict:
     """Loop jitter of the real-time loop at 1/period_s (100 Hz), training not running.
 
     arm=True: the emulated rig with the simulated user following a demo of direction +1 and the
@@ -62,9 +69,11 @@ def bench_loop_jitter(seconds: float = 5.0, *, arm: bool = True, period_s: float
     out = {**stats, "arm": arm, "seconds": seconds, "spin_ms": spin_s * 1e3}
     if verbose:
         what = "emulated rig (simulated user + emulated Dobot)" if arm else "clock + simulated user only"
-        print(f"loop jitter, {what}, spin {spin_s * 1e3:g} ms, {1 / period_s:.0f} Hz for {seconds:.0f} s: p50 {stats['p50_ms']:.3f} ms, "
-              f"p99 {stats['p99_ms']:.3f} ms, max {stats['max_ms']:.3f} ms, overruns {stats['overruns']} "
-              f"of {stats['ticks']} ticks")
+        print(
+            f"loop jitter, {what}, spin {spin_s * 1e3:g} ms, {1 / period_s:.0f} Hz for {seconds:.0f} s: p50 {stats['p50_ms']:.3f} ms, "
+            f"p99 {stats['p99_ms']:.3f} ms, max {stats['max_ms']:.3f} ms, overruns {stats['overruns']} "
+            f"of {stats['ticks']} ticks"
+        )
     return out
 
 

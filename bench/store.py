@@ -36,10 +36,23 @@ def synthetic_samples(n_steps: int = 300, *, seed: int = 0, dt_s: float = 0.01) 
 def synthetic_episode_meta(session_id: int, **overrides: Any) -> dict[str, Any]:
     """A valid `Store.add_episode` meta for an unassisted pre-training test episode."""
     meta: dict[str, Any] = {
-        "session_id": session_id, "stage": "pre", "block": 0, "condition": "none", "epoch": 1,
-        "phase": "test", "episode": 0, "direction": 1, "outcome": Outcome.SUCCESSFUL.value, "timeout": False,
-        "duration_s": 3.0, "reward": -120.5, "mean_speed_mm_s": 85.0, "mean_force_n": 0.0,
-        "policy_id": None, "x_mm_s": 140.0, "started_at": datetime.now(UTC),
+        "session_id": session_id,
+        "stage": "pre",
+        "block": 0,
+        "condition": "none",
+        "epoch": 1,
+        "phase": "test",
+        "episode": 0,
+        "direction": 1,
+        "outcome": Outcome.SUCCESSFUL.value,
+        "timeout": False,
+        "duration_s": 3.0,
+        "reward": -120.5,
+        "mean_speed_mm_s": 85.0,
+        "mean_force_n": 0.0,
+        "policy_id": None,
+        "x_mm_s": 140.0,
+        "started_at": datetime.now(UTC),
         "info": {"jitter_p99_ms": 0.4, "overruns": 0},
     }
     meta.update(overrides)
@@ -47,7 +60,11 @@ def synthetic_episode_meta(session_id: int, **overrides: Any) -> dict[str, Any]:
 
 
 def bench_commit_episode(
-    tmp_dir: str | os.PathLike[str], *, n_episodes: int = 200, n_steps: int = 300, warmup: int = 10,
+    tmp_dir: str | os.PathLike[str],
+    *,
+    n_episodes: int = 200,
+    n_steps: int = 300,
+    warmup: int = 10,
     synchronous: str = "FULL",
 ) -> dict[str, Any]:
     """Median and p95 wall time (ms) of `Store.add_episode` for one `n_steps`-sample episode on a
@@ -61,8 +78,9 @@ def bench_commit_episode(
         samples = synthetic_samples(n_steps)
         times_ms: list[float] = []
         for i in range(warmup + n_episodes):
-            meta = synthetic_episode_meta(session_id, epoch=1 + i // 2, episode=i % 2,
-                                          direction=1 if i % 2 == 0 else -1)
+            meta = synthetic_episode_meta(
+                session_id, epoch=1 + i // 2, episode=i % 2, direction=1 if i % 2 == 0 else -1
+            )
             start = time.perf_counter()
             store.add_episode(meta, samples)
             if i >= warmup:

@@ -57,18 +57,30 @@ def onnx_model_bytes(state_dict: dict, size_px: int = 160) -> bytes:
         i = next(convs)
         for key in (f"{i}.weight", f"{i}.bias"):
             inits.append(numpy_helper.from_array(np.ascontiguousarray(sd[key].numpy(), np.float32), key))
-        nodes.append(helper.make_node("Conv", [x, f"{i}.weight", f"{i}.bias"], [f"conv{n}"],
-                                      kernel_shape=[3, 3], pads=[1, 1, 1, 1], strides=[1, 1]))
+        nodes.append(
+            helper.make_node(
+                "Conv",
+                [x, f"{i}.weight", f"{i}.bias"],
+                [f"conv{n}"],
+                kernel_shape=[3, 3],
+                pads=[1, 1, 1, 1],
+                strides=[1, 1],
+            )
+        )
         nodes.append(helper.make_node("Relu", [f"conv{n}"], [f"relu{n}"]))
         x = f"relu{n}"
     nodes.append(helper.make_node("GlobalAveragePool", [x], ["gap"]))
     nodes.append(helper.make_node("Flatten", ["gap"], [ONNX_OUTPUT], axis=1))
     graph = helper.make_graph(
-        nodes, "vgg16_base",
+        nodes,
+        "vgg16_base",
         [helper.make_tensor_value_info(ONNX_INPUT, TensorProto.FLOAT, [1, 3, size_px, size_px])],
-        [helper.make_tensor_value_info(ONNX_OUTPUT, TensorProto.FLOAT, [1, FEATURE_DIM])], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", ONNX_OPSET)],
-                              producer_name="tahsc bench.vgg16_runtimes")
+        [helper.make_tensor_value_info(ONNX_OUTPUT, TensorProto.FLOAT, [1, FEATURE_DIM])],
+        inits,
+    )
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", ONNX_OPSET)], producer_name="tahsc bench.vgg16_runtimes"
+    )
     model.ir_version = 8
     onnx.checker.check_model(model)
     return model.SerializeToString()
@@ -83,8 +95,7 @@ def cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "tahsc"
 
 
-def onnx_model_file(key: str, state_dict: Callable[[], dict], root: Path | None = None,
-                    size_px: int = 160) -> Path:
+def onnx_model_file(key: str, state_dict: Callable[[], dict], root: Path | None = None, size_px: int = 160) -> Path:
     """The ONNX model of the weights named `key` (e.g. "seed0", or a weights file's sha256),
     kept as `<root>/vgg16-<key>-<size_px>-opset17.onnx` (58 MB, never in the repository) with its
     sha256 in a `.sha256` file beside it, both written with `tahsc.files.atomic_write`. A file whose
@@ -173,8 +184,12 @@ def frames(n: int, seed: int = 0) -> list[np.ndarray]:
 
 def _stats(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms)
-    return {"p50_ms": round(float(np.percentile(a, 50)), 1), "p90_ms": round(float(np.percentile(a, 90)), 1),
-            "min_ms": round(float(a.min()), 1), "n": int(a.size)}
+    return {
+        "p50_ms": round(float(np.percentile(a, 50)), 1),
+        "p90_ms": round(float(np.percentile(a, 90)), 1),
+        "min_ms": round(float(a.min()), 1),
+        "n": int(a.size),
+    }
 
 
 def steady(paths: tuple[str, ...], rounds: int = 20, seed: int = 0, warmup: int = 2) -> dict:
@@ -191,7 +206,7 @@ def steady(paths: tuple[str, ...], rounds: int = 20, seed: int = 0, warmup: int 
     cpu: dict[str, list[float]] = {p: [] for p in paths}
     diff: dict[str, float] = dict.fromkeys(paths, 0.0)
     for r in range(rounds):
-        order = paths[r % len(paths):] + paths[:r % len(paths)]
+        order = paths[r % len(paths) :] + paths[: r % len(paths)]
         for p in order:
             x = xs[r % 4]
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -200,8 +215,10 @@ def steady(paths: tuple[str, ...], rounds: int = 20, seed: int = 0, warmup: int 
             cpu[p].append((time.thread_time() - c0) * 1e3)
             diff[p] = max(diff[p], float(np.abs(out - refs[r % 4]).max()))
     scale = max(float(np.abs(f).max()) for f in refs)
-    return {p: {"wall": _stats(wall[p]), "cpu": _stats(cpu[p]), "max_abs_diff": diff[p],
-                "max_rel_diff": diff[p] / scale} for p in paths} | {"feature_scale": scale}
+    return {
+        p: {"wall": _stats(wall[p]), "cpu": _stats(cpu[p]), "max_abs_diff": diff[p], "max_rel_diff": diff[p] / scale}
+        for p in paths
+    } | {"feature_scale": scale}
 
 
 def cold_once(path: str, seed: int = 0) -> dict[str, float]:
@@ -217,8 +234,12 @@ def cold_once(path: str, seed: int = 0) -> dict[str, float]:
     t1 = time.perf_counter()
     run(x)
     t2, c2 = time.perf_counter(), time.process_time()
-    return {"build_ms": (t1 - t0) * 1e3, "first_ms": (t2 - t1) * 1e3, "cold_ms": (t2 - t0) * 1e3,
-            "cold_cpu_ms": (c2 - c0) * 1e3}
+    return {
+        "build_ms": (t1 - t0) * 1e3,
+        "first_ms": (t2 - t1) * 1e3,
+        "cold_ms": (t2 - t0) * 1e3,
+        "cold_cpu_ms": (c2 - c0) * 1e3,
+    }
 
 
 def cold(paths: tuple[str, ...], reps: int = 5, seed: int = 0) -> dict:
@@ -228,14 +249,18 @@ def cold(paths: tuple[str, ...], reps: int = 5, seed: int = 0) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     root = Path(__file__).resolve().parent.parent
     for r in range(reps):
-        order = paths[r % len(paths):] + paths[:r % len(paths)]
+        order = paths[r % len(paths) :] + paths[: r % len(paths)]
         for p in order:
-            res = subprocess.run([sys.executable, "-m", "bench.vgg16_runtimes", "--cold-one", p,
-                                  "--seed", str(seed)], capture_output=True, text=True, env=env,
-                                 cwd=root, check=True)
+            res = subprocess.run(
+                [sys.executable, "-m", "bench.vgg16_runtimes", "--cold-one", p, "--seed", str(seed)],
+                capture_output=True,
+                text=True,
+                env=env,
+                cwd=root,
+                check=True,
+            )
             out[p].append(json.loads(res.stdout.strip().splitlines()[-1]))
-    return {p: {k: round(float(np.median([d[k] for d in v])), 1) for k in v[0]} | {"n": len(v)}
-            for p, v in out.items()}
+    return {p: {k: round(float(np.median([d[k] for d in v])), 1) for k in v[0]} | {"n": len(v)} for p, v in out.items()}
 
 
 def available(paths: tuple[str, ...]) -> tuple[str, ...]:
@@ -249,8 +274,7 @@ def available(paths: tuple[str, ...]) -> tuple[str, ...]:
             raise SystemExit(f"--paths: unknown path {p!r}; choose from {', '.join(PATHS)}")
         missing = [m for m in needs.get(p, ()) if importlib.util.find_spec(m) is None]
         if missing:
-            print(f"{p}: skipped, {' and '.join(missing)} not installed (pip install -e '.[bench]')",
-                  file=sys.stderr)
+            print(f"{p}: skipped, {' and '.join(missing)} not installed (pip install -e '.[bench]')", file=sys.stderr)
         else:
             ok.append(p)
     return tuple(ok)
@@ -283,18 +307,24 @@ def main(argv: list[str] | None = None) -> int:
 
 def summary(result: dict) -> str:
     """The figures as a few lines: per path, steady wall / CPU p50 (ms), cold, difference."""
-    lines = [f"load average {result['load_before']} -> {result['load_after']}; "
-             f"feature scale (max |reference feature|) {result['steady']['feature_scale']:.3g}"]
+    lines = [
+        f"load average {result['load_before']} -> {result['load_after']}; "
+        f"feature scale (max |reference feature|) {result['steady']['feature_scale']:.3g}"
+    ]
     for p, r in result["steady"].items():
         if p == "feature_scale":
             continue
-        line = (f"{p:12s} steady p50 {r['wall']['p50_ms']:6.1f} ms wall (min {r['wall']['min_ms']:.1f}), "
-                f"CPU p50 {r['cpu']['p50_ms']:6.1f} ms; max |diff| {r['max_abs_diff']:.2e} "
-                f"({r['max_rel_diff']:.1e} of the scale)")
+        line = (
+            f"{p:12s} steady p50 {r['wall']['p50_ms']:6.1f} ms wall (min {r['wall']['min_ms']:.1f}), "
+            f"CPU p50 {r['cpu']['p50_ms']:6.1f} ms; max |diff| {r['max_abs_diff']:.2e} "
+            f"({r['max_rel_diff']:.1e} of the scale)"
+        )
         if p in result.get("cold", {}):
             c = result["cold"][p]
-            line += (f"; cold {c['cold_ms']:.0f} ms (build {c['build_ms']:.0f} + first {c['first_ms']:.0f}, "
-                     f"CPU {c['cold_cpu_ms']:.0f}, median of {c['n']})")
+            line += (
+                f"; cold {c['cold_ms']:.0f} ms (build {c['build_ms']:.0f} + first {c['first_ms']:.0f}, "
+                f"CPU {c['cold_cpu_ms']:.0f}, median of {c['n']})"
+            )
         lines.append(line)
     return "\n".join(lines)
 

@@ -20,8 +20,13 @@ from tahsc.controller.vgg16 import ConvBackend, VGG16Base, nnpack_works
 
 
 def bench_feature_extraction(
-    n_frames: int = 30, *, conv_backend: ConvBackend = "auto", warmup: int = 3,
-    frame_size: tuple[int, int] = (640, 480), seed: int = 0, verbose: bool = True,
+    n_frames: int = 30,
+    *,
+    conv_backend: ConvBackend = "auto",
+    warmup: int = 3,
+    frame_size: tuple[int, int] = (640, 480),
+    seed: int = 0,
+    verbose: bool = True,
 ) -> dict:
     """Time the first-frame feature extraction (resize + preprocess + VGG16 + pooling) on one
     thread, frames of `frame_size` (width, height). Returns wall-clock ms per frame (p50_ms, p99_ms,
@@ -42,12 +47,17 @@ def bench_feature_extraction(
         cpu_ms.append((time.thread_time() - c0) * 1e3)
     t, c = np.asarray(wall_ms), np.asarray(cpu_ms)
     result = {
-        "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-        "mean_ms": float(t.mean()), "min_ms": float(t.min()),
-        "cpu_p50_ms": float(np.percentile(c, 50)), "cpu_p99_ms": float(np.percentile(c, 99)),
+        "p50_ms": float(np.percentile(t, 50)),
+        "p99_ms": float(np.percentile(t, 99)),
+        "mean_ms": float(t.mean()),
+        "min_ms": float(t.min()),
+        "cpu_p50_ms": float(np.percentile(c, 50)),
+        "cpu_p99_ms": float(np.percentile(c, 99)),
         "n_frames": int(n_frames),
-        "threads": torch.get_num_threads(), "conv_backend": detector.base.conv_backend,
-        "input_px": TASK_IMAGE_SIZE_PX, "frame_size": tuple(frame_size),
+        "threads": torch.get_num_threads(),
+        "conv_backend": detector.base.conv_backend,
+        "input_px": TASK_IMAGE_SIZE_PX,
+        "frame_size": tuple(frame_size),
     }
     if verbose:
         print(
@@ -69,8 +79,14 @@ def bench_backends(n_frames: int = 30) -> dict:
         for backend in ("mkldnn", "nnpack", "winograd", "auto"):
             if backend == "nnpack" and not nnpack_works():
                 continue
-            others[backend] = round(bench_feature_extraction(n_frames, conv_backend=backend,  # type: ignore[arg-type]
-                                                             verbose=False)["p50_ms"], 1)
+            others[backend] = round(
+                bench_feature_extraction(
+                    n_frames,
+                    conv_backend=backend,  # type: ignore[arg-type]
+                    verbose=False,
+                )["p50_ms"],
+                1,
+            )
     result["plan"] = ",".join(VGG16Base("auto").layer_plan())
     return dict(result, p50_ms_by_backend=others)
 

@@ -40,7 +40,7 @@ BACKEND_ENV_VAR = "TAHSC_VGG16_BACKEND"
 DetectorMode = Literal["first", "first+current"]
 
 HOW_TO_GET_WEIGHTS = (
-    "To get the ImageNet weights, on a machine with internet run: python -c \"import torch, "
+    'To get the ImageNet weights, on a machine with internet run: python -c "import torch, '
     "torchvision; torch.save(torchvision.models.vgg16(weights='IMAGENET1K_V1').features.state_dict(), "
     "'vgg16_features_imagenet.pt')\" (58 MB), copy the file here and pass its path as weights_path "
     f"or set {WEIGHTS_ENV_VAR}; or convert Keras' vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5 "
@@ -61,9 +61,7 @@ def preprocess(frame_bgr: np.ndarray) -> torch.Tensor:
     """
     frame = np.asarray(frame_bgr)
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-        raise ValueError(
-            f"task image must be an HxWx3 uint8 BGR frame, got shape {frame.shape} dtype {frame.dtype}"
-        )
+        raise ValueError(f"task image must be an HxWx3 uint8 BGR frame, got shape {frame.shape} dtype {frame.dtype}")
     size = (TASK_IMAGE_SIZE_PX, TASK_IMAGE_SIZE_PX)
     shrinking = frame.shape[0] >= size[1] and frame.shape[1] >= size[0]
     resized = cv2.resize(frame, size, interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
@@ -112,8 +110,10 @@ class TaskDetector:
         env_backend = os.environ.get(BACKEND_ENV_VAR, "").strip()
         if conv_backend == "auto" and env_backend:
             if env_backend not in ("auto", "nnpack", "mkldnn", "winograd"):
-                raise ValueError(f"{BACKEND_ENV_VAR}={env_backend!r}: must be auto, nnpack, mkldnn or "
-                                 "winograd (`python -m bench.vision` shows which is fastest here), or unset")
+                raise ValueError(
+                    f"{BACKEND_ENV_VAR}={env_backend!r}: must be auto, nnpack, mkldnn or "
+                    "winograd (`python -m bench.vision` shows which is fastest here), or unset"
+                )
             conv_backend = env_backend  # type: ignore[assignment]
         self.base = VGG16Base(conv_backend=conv_backend, seed=seed)
         if weights_path is None:
@@ -122,8 +122,7 @@ class TaskDetector:
                 weights_path = env
                 if not Path(env).is_file():
                     raise FileNotFoundError(
-                        f"{WEIGHTS_ENV_VAR}={env!r} names no file; fix the path or unset it. "
-                        + HOW_TO_GET_WEIGHTS
+                        f"{WEIGHTS_ENV_VAR}={env!r} names no file; fix the path or unset it. " + HOW_TO_GET_WEIGHTS
                     )
         if weights_path is None:
             warnings.warn(
@@ -136,7 +135,9 @@ class TaskDetector:
         else:
             self.base.load_vgg16_state_dict(load_vgg16_weights(weights_path, input_convention))
             self.weights_info = {
-                "source": "file", "seed": None, "path": str(Path(weights_path).resolve()),
+                "source": "file",
+                "seed": None,
+                "path": str(Path(weights_path).resolve()),
                 "sha256": file_sha256(weights_path),
             }
         self._cache: OrderedDict[Hashable, np.ndarray] = OrderedDict()
@@ -183,9 +184,7 @@ class TaskDetector:
         if self.mode == "first":
             return first.copy()
         if current_frame is None:
-            raise ValueError(
-                "mode 'first+current' needs current_frame (at the first step, pass the first frame)"
-            )
+            raise ValueError("mode 'first+current' needs current_frame (at the first step, pass the first frame)")
         return np.concatenate([first, self.features(current_frame)])
 
     def clear_cache(self) -> None:
@@ -202,7 +201,12 @@ def detector_seed_for_policy(meta: dict, where: str) -> int:
     detector = meta.get("architecture", {}).get("detector")  # a `tahsc sim train` policy
     if identity:
         weights = identity.get("weights") or {}
-        source, seed, sha, mode = weights.get("source"), weights.get("seed"), weights.get("sha256"), identity.get("mode")
+        source, seed, sha, mode = (
+            weights.get("source"),
+            weights.get("seed"),
+            weights.get("sha256"),
+            identity.get("mode"),
+        )
     elif detector:
         source, seed, sha, mode = detector.get("weights"), detector.get("seed"), None, detector.get("mode")
     else:
@@ -212,8 +216,10 @@ def detector_seed_for_policy(meta: dict, where: str) -> int:
     env = os.environ.get(WEIGHTS_ENV_VAR, "").strip()
     if source == "random":
         if env:
-            raise ValueError(f"{where}: trained on RANDOM VGG16 weights (seed {seed}), but ${WEIGHTS_ENV_VAR} names "
-                             f"a weights file ({env}): unset it to check this policy on the features it learned")
+            raise ValueError(
+                f"{where}: trained on RANDOM VGG16 weights (seed {seed}), but ${WEIGHTS_ENV_VAR} names "
+                f"a weights file ({env}): unset it to check this policy on the features it learned"
+            )
         return int(seed or 0)
     if source == "file":
         if not env:
@@ -221,8 +227,9 @@ def detector_seed_for_policy(meta: dict, where: str) -> int:
         if not Path(env).is_file():
             raise FileNotFoundError(f"${WEIGHTS_ENV_VAR}={env!r} names no file")
         if sha and file_sha256(env) != sha:
-            raise ValueError(f"{where}: trained on the VGG16 weights file with sha256 {sha[:16]}..., "
-                             f"but ${WEIGHTS_ENV_VAR} names another ({env})")
+            raise ValueError(
+                f"{where}: trained on the VGG16 weights file with sha256 {sha[:16]}..., "
+                f"but ${WEIGHTS_ENV_VAR} names another ({env})"
+            )
         return int(seed or 0)
     raise ValueError(f"{where}: unknown VGG16 weights source {source!r} in its metadata")
-

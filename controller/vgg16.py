@@ -32,7 +32,24 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 VGG16_CONFIG: tuple[int | str, ...] = (
-    64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M",
+    64,
+    64,
+    "M",
+    128,
+    128,
+    "M",
+    256,
+    256,
+    256,
+    "M",
+    512,
+    512,
+    512,
+    "M",
+    512,
+    512,
+    512,
+    "M",
 )
 """Output channels of each 3x3 convolution (each followed by ReLU); "M": 2x2 max-pool, stride 2."""
 
@@ -125,11 +142,12 @@ class VGG16Base(nn.Module):
         self.requires_grad_(False)
         self.eval()
         if conv_backend not in ("auto", "nnpack", "mkldnn", "winograd"):
-            raise ValueError("conv_backend must be 'auto', 'nnpack', 'mkldnn' or 'winograd', "
-                             f"got {conv_backend!r}")
+            raise ValueError(f"conv_backend must be 'auto', 'nnpack', 'mkldnn' or 'winograd', got {conv_backend!r}")
         if conv_backend == "nnpack" and not nnpack_works():
-            raise RuntimeError("conv_backend='nnpack' asked for, but this torch build's NNPACK does not "
-                               "work here; use conv_backend='mkldnn' or 'auto'")
+            raise RuntimeError(
+                "conv_backend='nnpack' asked for, but this torch build's NNPACK does not "
+                "work here; use conv_backend='mkldnn' or 'auto'"
+            )
         self.conv_backend: ConvBackend = conv_backend
         self._nnpack = conv_backend in ("auto", "nnpack") and nnpack_works()
         # NNPACK's own inference entry point with the kernel transform done once (NNPACKConv3x3),
@@ -256,12 +274,31 @@ class VGG16Base(nn.Module):
 
 # Winograd F(4x4, 3x3) (Lavin & Gray 2016): a 6x6 input tile d gives the 4x4 output tile
 # A^T [(G g G^T) * (B^T d B)] A of the 3x3 cross-correlation with g; 36 products instead of 144.
-_WINO_BT = torch.tensor([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
-                         [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]], dtype=torch.float64)
-_WINO_G = torch.tensor([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
-                        [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], dtype=torch.float64)
-_WINO_AT = torch.tensor([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0],
-                         [0, 1, -1, 8, -8, 1]], dtype=torch.float64)
+_WINO_BT = torch.tensor(
+    [
+        [4, 0, -5, 0, 1, 0],
+        [0, -4, -4, 1, 1, 0],
+        [0, 4, -4, -1, 1, 0],
+        [0, -2, -1, 2, 1, 0],
+        [0, 2, -1, -2, 1, 0],
+        [0, 4, 0, -5, 0, 1],
+    ],
+    dtype=torch.float64,
+)
+_WINO_G = torch.tensor(
+    [
+        [1 / 4, 0, 0],
+        [-1 / 6, -1 / 6, -1 / 6],
+        [-1 / 6, 1 / 6, -1 / 6],
+        [1 / 24, 1 / 12, 1 / 6],
+        [1 / 24, -1 / 12, 1 / 6],
+        [0, 0, 1],
+    ],
+    dtype=torch.float64,
+)
+_WINO_AT = torch.tensor(
+    [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]], dtype=torch.float64
+)
 _WINO_KB = torch.kron(_WINO_BT, _WINO_BT).float()  # vec(B^T d B) = KB vec(d), row-major vec
 _WINO_KA = torch.kron(_WINO_AT, _WINO_AT).float()  # vec(A^T m A) = KA vec(m)
 
@@ -316,8 +353,12 @@ class _Size(ctypes.Structure):
 
 
 class _Padding(ctypes.Structure):
-    _fields_ = [("top", ctypes.c_size_t), ("right", ctypes.c_size_t),
-                ("bottom", ctypes.c_size_t), ("left", ctypes.c_size_t)]
+    _fields_ = [
+        ("top", ctypes.c_size_t),
+        ("right", ctypes.c_size_t),
+        ("bottom", ctypes.c_size_t),
+        ("left", ctypes.c_size_t),
+    ]
 
 
 # NNPACK's enums (include/nnpack.h)
@@ -343,9 +384,26 @@ def _nnp_convolution_inference():
             return None
         p = ctypes.c_void_p
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_size_t, ctypes.c_size_t, _Size, _Padding,
-                       _Size, _Size, p, p, p, p, p, ctypes.POINTER(ctypes.c_size_t), ctypes.c_int, p,
-                       p, p]
+        fn.argtypes = [
+            ctypes.c_int,
+            ctypes.c_int,
+            ctypes.c_size_t,
+            ctypes.c_size_t,
+            _Size,
+            _Padding,
+            _Size,
+            _Size,
+            p,
+            p,
+            p,
+            p,
+            p,
+            ctypes.POINTER(ctypes.c_size_t),
+            ctypes.c_int,
+            p,
+            p,
+            p,
+        ]
         return fn
     return None
 
@@ -388,19 +446,38 @@ class NNPACKConv3x3:
             return None if t is None else ctypes.c_void_p(t.data_ptr())
 
         status = self._fn(
-            _NNP_WT8X8, strategy, self.in_channels, self.out_channels, _Size(self.width, self.height),
-            _Padding(1, 1, 1, 1), _Size(3, 3), _Size(1, 1), ptr(x), ptr(kernel), ptr(bias), ptr(out),
-            ptr(workspace), ctypes.byref(workspace_size), _NNP_RELU, None, None, None)
+            _NNP_WT8X8,
+            strategy,
+            self.in_channels,
+            self.out_channels,
+            _Size(self.width, self.height),
+            _Padding(1, 1, 1, 1),
+            _Size(3, 3),
+            _Size(1, 1),
+            ptr(x),
+            ptr(kernel),
+            ptr(bias),
+            ptr(out),
+            ptr(workspace),
+            ctypes.byref(workspace_size),
+            _NNP_RELU,
+            None,
+            None,
+            None,
+        )
         if status != 0:
-            raise RuntimeError(f"nnp_convolution_inference failed with NNPACK status {status} "
-                               f"({self.in_channels}->{self.out_channels} channels, "
-                               f"{self.height}x{self.width})")
+            raise RuntimeError(
+                f"nnp_convolution_inference failed with NNPACK status {status} "
+                f"({self.in_channels}->{self.out_channels} channels, "
+                f"{self.height}x{self.width})"
+            )
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C_in, H, W) -> (N, C_out, H, W), NCHW, ReLU applied."""
         if x.dim() != 4 or tuple(x.shape[1:]) != (self.in_channels, self.height, self.width):
-            raise ValueError(f"NNPACKConv3x3 for ({self.in_channels}, {self.height}, {self.width}) "
-                             f"got {tuple(x.shape)}")
+            raise ValueError(
+                f"NNPACKConv3x3 for ({self.in_channels}, {self.height}, {self.width}) got {tuple(x.shape)}"
+            )
         x = x.detach().to(torch.float32).contiguous()
         out = torch.empty(x.shape[0], self.out_channels, self.height, self.width)
         with _NNP_WORKSPACE_LOCK:
@@ -491,9 +568,7 @@ def validate_state_dict(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.
         if not isinstance(value, torch.Tensor):
             raise VGG16WeightsError(f"value of key {key!r} is a {type(value).__name__}, not a tensor")
         if tuple(value.shape) != expected[name]:
-            raise VGG16WeightsError(
-                f"key {key!r} has shape {tuple(value.shape)}, VGG16 needs {expected[name]}"
-            )
+            raise VGG16WeightsError(f"key {key!r} has shape {tuple(value.shape)}, VGG16 needs {expected[name]}")
         if not torch.isfinite(value).all():
             raise VGG16WeightsError(f"key {key!r} holds non-finite values")
         out[name] = value.detach().to(torch.float32)
@@ -539,8 +614,14 @@ def save_vgg16_weights(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": WEIGHTS_FORMAT, "input_convention": input_convention,
-                "state_dict": {k: v.contiguous() for k, v in sd.items()}}, tmp)
+    torch.save(
+        {
+            "format": WEIGHTS_FORMAT,
+            "input_convention": input_convention,
+            "state_dict": {k: v.contiguous() for k, v in sd.items()},
+        },
+        tmp,
+    )
     os.replace(tmp, path)
     return path
 

@@ -40,8 +40,7 @@ def test_motion_file_names_and_sidecars(export):
     stem = root / "sub-S01" / "motion" / f"sub-S01_task-pickplace_tracksys-haptic_run-{episode_id}"
     for suffix in ("_motion.tsv", "_motion.json", "_channels.tsv", "_channels.json"):
         assert stem.with_name(stem.name + suffix).exists(), suffix
-    manip = stem.with_name(stem.name.replace("tracksys-haptic", "tracksys-manipulator")
-                           + "_motion.tsv")
+    manip = stem.with_name(stem.name.replace("tracksys-haptic", "tracksys-manipulator") + "_motion.tsv")
     assert manip.exists()
     assert len(result["motion"]) == 2 * len(episodes)
 
@@ -71,13 +70,18 @@ def test_motion_file_names_and_sidecars(export):
 def test_scans_and_derivatives(export):
     episodes, _, root, _ = export
     scans = pd.read_csv(root / "sub-S00" / "sub-S00_scans.tsv", sep="\t")
-    assert scans["filename"].str.match(r"motion/sub-S00_task-pickplace_tracksys-\w+_run-\d+"
-                                       r"_motion\.tsv").all()
+    assert (
+        scans["filename"]
+        .str.match(
+            r"motion/sub-S00_task-pickplace_tracksys-\w+_run-\d+"
+            r"_motion\.tsv"
+        )
+        .all()
+    )
     assert {"stage", "condition", "epoch", "outcome", "acq_time"} <= set(scans.columns)
     assert (scans["outcome"] == "failed").any()  # failed episodes are exported, flagged
     derivatives = root / "derivatives" / "tahsc"
-    assert json.loads((derivatives / "dataset_description.json").read_text())[
-        "DatasetType"] == "derivative"
+    assert json.loads((derivatives / "dataset_description.json").read_text())["DatasetType"] == "derivative"
     epochs = pd.read_csv(derivatives / "epochs.tsv", sep="\t")
     assert "time_per_epoch_s" in epochs and "sparc" in epochs
     assert json.loads((derivatives / "epochs.json").read_text())["time_per_epoch_s"]["Units"] == "s"
@@ -86,15 +90,19 @@ def test_scans_and_derivatives(export):
 
 
 def test_sessions_and_labels(tmp_path):
-    episodes, samples = make_study(1, epochs_per_cell=1, training_epochs=0, n_samples=10,
-                                   fail_every=0)
+    episodes, samples = make_study(1, epochs_per_cell=1, training_epochs=0, n_samples=10, fail_every=0)
     second = episodes.assign(session=2, episode_id=episodes["episode_id"] + 1000)
     samples2 = samples.assign(episode_id=samples["episode_id"] + 1000)
     samples2.loc[samples2.index[0], "force_x_n"] = float("nan")  # a dropped reading
     write_bids(pd.concat([episodes, second]), pd.concat([samples, samples2]), tmp_path)
     first = int(second["episode_id"].iloc[0])
-    motion = (tmp_path / "sub-S00" / "ses-2" / "motion"
-              / f"sub-S00_ses-2_task-pickplace_tracksys-haptic_run-{first}_motion.tsv")
+    motion = (
+        tmp_path
+        / "sub-S00"
+        / "ses-2"
+        / "motion"
+        / f"sub-S00_ses-2_task-pickplace_tracksys-haptic_run-{first}_motion.tsv"
+    )
     assert motion.read_text().splitlines()[0].split("\t")[7] == "n/a"
     assert (tmp_path / "sub-S00" / "ses-2" / "motion").is_dir()
     assert list((tmp_path / "sub-S00" / "ses-1" / "motion").glob("sub-S00_ses-1_task-*_motion.tsv"))

@@ -15,10 +15,16 @@ from tahsc.analysis.intervals import paired_dz_ci
 NAN = math.nan
 
 
-def _row(p, statistic, effect=(NAN, NAN), ci=(NAN, NAN), ci_name="95% CI of the mean "
-         "difference (s)"):
-    return {"p": p, "statistic": statistic, "effect_ci_low": effect[0],
-            "effect_ci_high": effect[1], "ci_low": ci[0], "ci_high": ci[1], "ci_name": ci_name}
+def _row(p, statistic, effect=(NAN, NAN), ci=(NAN, NAN), ci_name="95% CI of the mean difference (s)"):
+    return {
+        "p": p,
+        "statistic": statistic,
+        "effect_ci_low": effect[0],
+        "effect_ci_high": effect[1],
+        "ci_low": ci[0],
+        "ci_high": ci[1],
+        "ci_name": ci_name,
+    }
 
 
 def _table(*rows, index=None):
@@ -36,8 +42,8 @@ def test_agreeing_rows_pass():
         _row(0.40, -0.9, (-2.1, 0.8), (0.7, 1.2), "95% CI of the ratio a / b"),
         _row(0.01, -3.0, ci=(0.6, 0.9), ci_name="95% CI of the ratio a / b"),
         _row(0.02, 2.4, ci=(0.01, 0.3), ci_name="95% CI of b (log scale)"),
-        _row(NAN, NAN),                              # not run: skipped
-        _row(0.03, 12.0),                            # a test without a CI (Wilcoxon, F)
+        _row(NAN, NAN),  # not run: skipped
+        _row(0.03, 12.0),  # a test without a CI (Wilcoxon, F)
     )
     assert res.pvalue < 0.05 and low > 0
     assert interval_disagreements(table) == []
@@ -65,8 +71,9 @@ def test_a_ratio_ci_judged_against_one_not_zero():
 
 
 def test_a_ci_on_the_other_side_of_the_statistic():
-    table = _table(_row(0.001, -5.0, effect=(0.4, 3.0)),
-                   _row(0.001, 5.0, ci=(0.2, 0.8), ci_name="95% CI of the ratio a / b"))
+    table = _table(
+        _row(0.001, -5.0, effect=(0.4, 3.0)), _row(0.001, 5.0, ci=(0.2, 0.8), ci_name="95% CI of the ratio a / b")
+    )
     found = interval_disagreements(table)
     assert [f.index for f in found] == [0, 1]
     assert all("other side" in f.reason for f in found)
@@ -79,8 +86,12 @@ def test_alpha_is_the_callers():
 
 
 def test_largest_bound_keeps_its_sign_and_row():
-    table = _table(_row(0.1, 1.0, effect=(-3.0, 20.0)), _row(0.01, -4.0, effect=(-48.5, -2.0)),
-                   _row(NAN, NAN), index=["a", "b", "c"])
+    table = _table(
+        _row(0.1, 1.0, effect=(-3.0, 20.0)),
+        _row(0.01, -4.0, effect=(-48.5, -2.0)),
+        _row(NAN, NAN),
+        index=["a", "b", "c"],
+    )
     largest = largest_effect_bound(table)
     assert largest.value == pytest.approx(-48.5) and largest.index == "b"
     none = largest_effect_bound(_table(_row(0.2, 1.0, ci=(1.0, 2.0))))

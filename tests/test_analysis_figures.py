@@ -4,16 +4,23 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import stats
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.quiver import Quiver
+from scipy import stats
 
 from tahsc.analysis.design import FORCE, TIME
-from tahsc.analysis.figures import (fig_condition_distributions, fig_differences, fig_group_cells,
-                              fig_learning_curves, fig_learning_curves_by_subject,
-                              fig_subject_results, fig_trajectory, save_figures)
-from tahsc.analysis.metrics import epoch_metrics, episode_metrics
+from tahsc.analysis.figures import (
+    fig_condition_distributions,
+    fig_differences,
+    fig_group_cells,
+    fig_learning_curves,
+    fig_learning_curves_by_subject,
+    fig_subject_results,
+    fig_trajectory,
+    save_figures,
+)
+from tahsc.analysis.metrics import episode_metrics, epoch_metrics
 from tahsc.analysis.stats import stats_table
 
 try:
@@ -50,8 +57,7 @@ def test_subject_results_series_and_styles(data):
     assert [t.get_text() for t in time_ax.get_xticklabels()] == ["S00", "S01", "S02"]
     assert time_ax.get_yscale() == "log" and speed_ax.get_yscale() == "linear"
     # the y values are each subject's geometric mean time per epoch, from the episodes directly
-    ok = episodes[(episodes["outcome"] != "failed") & (episodes["stage"] == "post")
-                  & (episodes["condition"] == "own")]
+    ok = episodes[(episodes["outcome"] != "failed") & (episodes["stage"] == "post") & (episodes["condition"] == "own")]
     per_epoch = ok.groupby(["subject", "block", "epoch"])["duration_s"].sum()
     expected = np.exp(np.log(per_epoch).groupby("subject").mean())
     np.testing.assert_allclose(lines["post:own"].get_ydata(), expected.to_numpy())
@@ -67,15 +73,17 @@ def test_group_cells_pairs_each_subject_and_shows_the_group_ci(data):
     fig = fig_group_cells(epochs)
     time_ax = fig.axes[0]
     lines = _lines(time_ax)
-    subject_lines = {g: l for g, l in lines.items() if g.startswith("subject:")}
+    subject_lines = {g: line for g, line in lines.items() if g.startswith("subject:")}
     assert set(subject_lines) == {f"subject:S0{i}:{s}" for i in range(3) for s in ("pre", "post")}
     # one thin line per subject and stage joins that subject's two cells of the stage
-    assert all(len(l.get_xdata()) == 2 for l in subject_lines.values())
+    assert all(len(line.get_xdata()) == 2 for line in subject_lines.values())
     ticks = [t.get_text() for t in time_ax.get_xticklabels()]
     assert ticks == ["pre\nnone", "pre\npolicy-zero", "post\nnone", "post\nown"]
-    log_t = np.log(epochs[(epochs["stage"] == "post") & (epochs["condition"] == "own")]
-                   .groupby("subject")["time_per_epoch_s"].apply(lambda v: np.exp(np.log(v)
-                                                                                .mean())))
+    log_t = np.log(
+        epochs[(epochs["stage"] == "post") & (epochs["condition"] == "own")]
+        .groupby("subject")["time_per_epoch_s"]
+        .apply(lambda v: np.exp(np.log(v).mean()))
+    )
     mean = float(lines["group:post:own"].get_ydata()[0])
     assert mean == pytest.approx(np.exp(log_t.mean()))
     low, high = stats.t.interval(0.95, 2, loc=log_t.mean(), scale=stats.sem(log_t))
@@ -93,14 +101,18 @@ def test_differences_come_from_the_stats_table(data):
     fig = fig_differences(table)
     ax = fig.axes[0]
     assert ax.get_title(loc="left") == "post:own vs post:none"
-    row = table[(table["level"] == "group") & (table["contrast"] == "post:own vs post:none")
-                & (table["test"] == "paired t (log)")].iloc[0]
-    assert _lines(ax)["post:own vs post:none:group"].get_xdata()[0] == pytest.approx(
-        row["estimate"])
-    s1 = table[(table["scope"] == "S01") & (table["contrast"] == "post:own vs post:none")
-               & table["test"].str.startswith("Student")].iloc[0]
-    assert _lines(ax)["post:own vs post:none:S01"].get_xdata()[0] == pytest.approx(
-        s1["estimate"])
+    row = table[
+        (table["level"] == "group")
+        & (table["contrast"] == "post:own vs post:none")
+        & (table["test"] == "paired t (log)")
+    ].iloc[0]
+    assert _lines(ax)["post:own vs post:none:group"].get_xdata()[0] == pytest.approx(row["estimate"])
+    s1 = table[
+        (table["scope"] == "S01")
+        & (table["contrast"] == "post:own vs post:none")
+        & table["test"].str.startswith("Student")
+    ].iloc[0]
+    assert _lines(ax)["post:own vs post:none:S01"].get_xdata()[0] == pytest.approx(s1["estimate"])
     assert ax.get_xscale() == "log"
 
 
@@ -148,9 +160,11 @@ def test_trajectory_draws_the_force_along_the_path(data):
 
 def test_empty_inputs_give_a_figure_and_save(data, tmp_path):
     _, _, epochs = data
-    figs = {"results": fig_subject_results(epochs.iloc[:0]),
-            "learning": fig_learning_curves(epochs[epochs["stage"] != "training"]),
-            "trajectory": fig_trajectory(None)}
+    figs = {
+        "results": fig_subject_results(epochs.iloc[:0]),
+        "learning": fig_learning_curves(epochs[epochs["stage"] != "training"]),
+        "trajectory": fig_trajectory(None),
+    }
     paths = save_figures(figs, tmp_path, formats=("png", "pdf"), dpi=60)
     assert all(p.read_bytes().startswith(b"\x89PNG") for p in paths.values())
     assert (tmp_path / "results.pdf").read_bytes().startswith(b"%PDF")

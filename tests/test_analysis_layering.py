@@ -25,12 +25,12 @@ def imported(path: Path) -> set[str]:
 def test_analysis_imports_only_down():
     files = sorted(PACKAGE.glob("*.py"))
     assert len(files) >= 15
-    offenders = {f.name: sorted(n for n in imported(f) if n.removeprefix("tahsc.").split(".")[0] in FORBIDDEN)
-                 for f in files}
+    offenders = {
+        f.name: sorted(n for n in imported(f) if n.removeprefix("tahsc.").split(".")[0] in FORBIDDEN) for f in files
+    }
     assert {k: v for k, v in offenders.items() if v} == {}
 
 
 def test_report_pipeline_does_not_use_pyplot():
-    users = {f.name for f in PACKAGE.glob("*.py") if f.name not in NOT_OURS
-             and "matplotlib.pyplot" in imported(f)}
+    users = {f.name for f in PACKAGE.glob("*.py") if f.name not in NOT_OURS and "matplotlib.pyplot" in imported(f)}
     assert users == set()

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tahsc.analysis.metrics import EPOCH_KEY, epoch_metrics, episode_metrics, subject_summary
+from tahsc.analysis.metrics import EPOCH_KEY, episode_metrics, epoch_metrics, subject_summary
 from tahsc.analysis.smoothness import log_dimensionless_jerk, sparc
 
 try:
@@ -18,12 +18,23 @@ except ImportError:  # pragma: no cover - package-style test collection
 def _straight_episode(episode_id=1, n=101, duration=1.0, force=(0.0, 0.0, 0.0)):
     t = np.linspace(0, duration, n)
     x = 100.0 * t / duration  # 100 mm at constant speed
-    return pd.DataFrame({
-        "episode_id": episode_id, "step": np.arange(n), "time_s": t,
-        "haptic_x_mm": x, "haptic_y_mm": 0.0, "haptic_z_mm": 0.0,
-        "haptic_vx_mm_s": 100.0 / duration, "haptic_vy_mm_s": 0.0, "haptic_vz_mm_s": 0.0,
-        "force_x_n": force[0], "force_y_n": force[1], "force_z_n": force[2], "reward": -0.1,
-    })
+    return pd.DataFrame(
+        {
+            "episode_id": episode_id,
+            "step": np.arange(n),
+            "time_s": t,
+            "haptic_x_mm": x,
+            "haptic_y_mm": 0.0,
+            "haptic_z_mm": 0.0,
+            "haptic_vx_mm_s": 100.0 / duration,
+            "haptic_vy_mm_s": 0.0,
+            "haptic_vz_mm_s": 0.0,
+            "force_x_n": force[0],
+            "force_y_n": force[1],
+            "force_z_n": force[2],
+            "reward": -0.1,
+        }
+    )
 
 
 def test_straight_constant_speed_episode():
@@ -63,8 +74,7 @@ def test_smoothness_prefers_the_smooth_profile():
 
 
 def test_epoch_time_is_the_sum_of_the_two_non_failed_episodes():
-    episodes, samples = make_study(2, epochs_per_cell=3, training_epochs=5, n_samples=20,
-                                   fail_every=7)
+    episodes, samples = make_study(2, epochs_per_cell=3, training_epochs=5, n_samples=20, fail_every=7)
     epochs = epoch_metrics(episodes, episode_metrics(samples))
     assert not epochs.duplicated(EPOCH_KEY).any()
     ok = episodes[episodes["outcome"] != "failed"]
@@ -83,13 +93,18 @@ def test_epoch_time_is_the_sum_of_the_two_non_failed_episodes():
 
 def test_incomplete_epoch_has_no_time_and_summary_counts():
     episodes, _ = make_study(1, epochs_per_cell=3, training_epochs=5, n_samples=20, fail_every=0)
-    drop = episodes[(episodes["stage"] == "pre") & (episodes["condition"] == "none")
-                    & (episodes["epoch"] == 2) & (episodes["episode"] == 1)].index
+    drop = episodes[
+        (episodes["stage"] == "pre")
+        & (episodes["condition"] == "none")
+        & (episodes["epoch"] == 2)
+        & (episodes["episode"] == 1)
+    ].index
     epochs = epoch_metrics(episodes.drop(drop))
     incomplete = epochs[~epochs["complete"]]
     assert len(incomplete) == 1 and incomplete["time_per_epoch_s"].isna().all()
     summary = subject_summary(epochs)
-    pre_none = summary[(summary["stage"] == "pre") & (summary["condition"] == "none")
-                       & (summary["measure"] == "time_per_epoch_s")]
+    pre_none = summary[
+        (summary["stage"] == "pre") & (summary["condition"] == "none") & (summary["measure"] == "time_per_epoch_s")
+    ]
     assert pre_none["n"].item() == 2
     assert epoch_metrics(episodes.iloc[:0]).empty

@@ -9,8 +9,7 @@ import pytest
 from scipy import stats
 from statsmodels.stats.anova import AnovaRM
 
-from tahsc.analysis.primary import (primary_from_protocol, primary_test, resolve_primary,
-                              valid_primary_names)
+from tahsc.analysis.primary import primary_from_protocol, primary_test, resolve_primary, valid_primary_names
 from tahsc.analysis.stats import stats_table
 from tahsc.analysis.synthetic import SyntheticDesign, synthetic_study
 
@@ -19,8 +18,9 @@ VS_NONE = "post:own vs post:none"
 FACTOR = {"none": 1.0, "policy-zero": 0.9, "own": 0.8}
 
 
-def episodes_table(n_subjects: int, post: tuple[str, ...], *, epochs: int = 3, seed: int = 3,
-                   own_noise: float = 0.08) -> pd.DataFrame:
+def episodes_table(
+    n_subjects: int, post: tuple[str, ...], *, epochs: int = 3, seed: int = 3, own_noise: float = 0.08
+) -> pd.DataFrame:
     """A tidy episodes table: pre (none, policy-zero) and post (`post` conditions), `epochs`
     epochs per block, lognormal episode times; own policy x0.8 with a subject-level spread."""
     rng = np.random.default_rng(seed)
@@ -35,15 +35,31 @@ def episodes_table(n_subjects: int, post: tuple[str, ...], *, epochs: int = 3, s
                 for epoch in range(1, epochs + 1):
                     for episode, direction in ((0, 1), (1, -1)):
                         eid += 1
-                        rows.append({
-                            "study": "t", "subject": subject, "session": 1, "stage": stage,
-                            "block": block, "condition": condition, "epoch": epoch,
-                            "phase": "test", "episode": episode, "episode_id": eid,
-                            "direction": direction, "outcome": "successful", "timeout": False,
-                            "duration_s": base * factor * np.exp(rng.normal(0, 0.05)),
-                            "reward": -1.0, "mean_speed": 100.0, "mean_force": 0.3,
-                            "policy_id": "", "x_mm_s": 100.0, "started_at": "",
-                            "task_image": ""})
+                        rows.append(
+                            {
+                                "study": "t",
+                                "subject": subject,
+                                "session": 1,
+                                "stage": stage,
+                                "block": block,
+                                "condition": condition,
+                                "epoch": epoch,
+                                "phase": "test",
+                                "episode": episode,
+                                "episode_id": eid,
+                                "direction": direction,
+                                "outcome": "successful",
+                                "timeout": False,
+                                "duration_s": base * factor * np.exp(rng.normal(0, 0.05)),
+                                "reward": -1.0,
+                                "mean_speed": 100.0,
+                                "mean_force": 0.3,
+                                "policy_id": "",
+                                "x_mm_s": 100.0,
+                                "started_at": "",
+                                "task_image": "",
+                            }
+                        )
     return pd.DataFrame(rows)
 
 
@@ -71,8 +87,7 @@ def test_an_undeclared_contrast_is_refused_naming_the_valid_ones():
 
 
 def test_primary_from_protocol_text():
-    assert primary_from_protocol('name = "x"\n[analysis]\nprimary = "post:own vs post:none"\n') \
-        == VS_NONE
+    assert primary_from_protocol('name = "x"\n[analysis]\nprimary = "post:own vs post:none"\n') == VS_NONE
     assert primary_from_protocol('name = "x"\n') is None
     assert primary_from_protocol("Free text.\n\nNot TOML at all: [") is None
     assert primary_from_protocol({"analysis": {"primary": PERSONAL}}) == PERSONAL
@@ -102,10 +117,23 @@ def test_primary_test_is_the_row_stats_csv_holds_and_its_own_family():
     first = table.iloc[0]
     row = primary_test(episodes)
     assert first["contrast"] == PERSONAL and first["role"] == "primary"
-    for key in ("test", "statistic", "df", "p", "p_adj", "estimate", "ci_low", "ci_high",
-                "effect_size", "effect_ci_low", "effect_ci_high", "n", "apa", "family"):
-        assert first[key] == pytest.approx(row[key]) if isinstance(row[key], float) \
-            else first[key] == row[key], key
+    for key in (
+        "test",
+        "statistic",
+        "df",
+        "p",
+        "p_adj",
+        "estimate",
+        "ci_low",
+        "ci_high",
+        "effect_size",
+        "effect_ci_low",
+        "effect_ci_high",
+        "n",
+        "apa",
+        "family",
+    ):
+        assert first[key] == pytest.approx(row[key]) if isinstance(row[key], float) else first[key] == row[key], key
     family = table[table["family"] == first["family"]]
     assert len(family) == 1  # adjusted on its own
     secondary = table[table["family"] == "secondary | time_per_epoch_s | group | paired t"]

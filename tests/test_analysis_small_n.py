@@ -20,8 +20,7 @@ except ImportError:  # pragma: no cover
     from tests.test_analysis_synth import make_study
 
 
-def _with_post_policy_zero(episodes: pd.DataFrame, factor: float = 0.8, seed: int = 5
-                           ) -> pd.DataFrame:
+def _with_post_policy_zero(episodes: pd.DataFrame, factor: float = 0.8, seed: int = 5) -> pd.DataFrame:
     """A third post-test block (policy-zero) after the two of `make_study`: the post:none
     episodes again, faster by `factor` with their own noise and new ids."""
     rng = np.random.default_rng(seed)
@@ -70,13 +69,15 @@ def test_mixed_model_at_n3_against_the_formula(three):
     e["y"] = np.log(e["duration_s"])
     e["back"] = (e["direction"] == -1).astype(float)
     # as in make_study, the block position is a function of condition and stage: left out
-    fit = smf.mixedlm("y ~ C(condition, Treatment('none')) + C(stage, Treatment('pre')) "
-                      "+ practice + back", e, groups=e["subject"]).fit(reml=True)
+    fit = smf.mixedlm(
+        "y ~ C(condition, Treatment('none')) + C(stage, Treatment('pre')) + practice + back", e, groups=e["subject"]
+    ).fit(reml=True)
     mixed = table[table["test"] == "MixedLM"].set_index("contrast")
-    for term, label in (("C(condition, Treatment('none'))[T.own]", "condition: own vs none"),
-                        ("C(condition, Treatment('none'))[T.policy-zero]",
-                         "condition: policy-zero vs none"),
-                        ("practice", "practice (per episode within the session)")):
+    for term, label in (
+        ("C(condition, Treatment('none'))[T.own]", "condition: own vs none"),
+        ("C(condition, Treatment('none'))[T.policy-zero]", "condition: policy-zero vs none"),
+        ("practice", "practice (per episode within the session)"),
+    ):
         row = mixed.loc[label]
         assert row["n"] == len(e)
         assert row["estimate"] == pytest.approx(fit.params[term], rel=1e-4, abs=1e-8)
@@ -101,13 +102,15 @@ def test_paired_dz_interval_at_n3_by_bisection(three):
             lo, hi = (mid, hi) if stats.nct.cdf(t, 2, mid) > target else (lo, mid)
         return (lo + hi) / 2
 
-    [row] = table[(table["contrast"] == "post:own vs post:none")
-                  & (table["test"] == "paired t (log)")].to_dict("records")
+    [row] = table[(table["contrast"] == "post:own vs post:none") & (table["test"] == "paired t (log)")].to_dict(
+        "records"
+    )
     # with policy-zero in the post-test the primary contrast is own vs policy-zero
     assert row["family"] == "secondary | time_per_epoch_s | group | paired t"
     primary = table[table["family"].str.startswith("primary | ")]
     assert primary["contrast"].tolist() == ["post:own vs post:policy-zero"]
     assert row["effect_size"] == pytest.approx(diff.mean() / diff.std(ddof=1))
     assert (row["effect_ci_low"], row["effect_ci_high"]) == pytest.approx(
-        (root(0.975) / np.sqrt(3), root(0.025) / np.sqrt(3)), abs=1e-6)
+        (root(0.975) / np.sqrt(3), root(0.025) / np.sqrt(3)), abs=1e-6
+    )
     assert interval_disagreements(table) == []

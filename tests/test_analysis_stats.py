@@ -14,7 +14,7 @@ from statsmodels.stats.anova import AnovaRM
 from statsmodels.stats.multitest import multipletests
 
 from tahsc.analysis.checks import interval_disagreements
-from tahsc.analysis.metrics import epoch_metrics, episode_metrics
+from tahsc.analysis.metrics import episode_metrics, epoch_metrics
 from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.stats import stats_table
 from tahsc.analysis.within import NO_WITHIN_EFFECT_SIZE
@@ -24,8 +24,23 @@ try:
 except ImportError:  # pragma: no cover
     from tests.test_analysis_synth import make_questionnaires, make_study
 
-REQUIRED = ["measure", "scope", "contrast", "test", "statistic", "df", "p", "p_adj",
-            "effect_size", "effect_size_name", "ci_low", "ci_high", "n_a", "n_b", "note"]
+REQUIRED = [
+    "measure",
+    "scope",
+    "contrast",
+    "test",
+    "statistic",
+    "df",
+    "p",
+    "p_adj",
+    "effect_size",
+    "effect_size_name",
+    "ci_low",
+    "ci_high",
+    "n_a",
+    "n_b",
+    "note",
+]
 PRIMARY = "post:own vs post:none"
 PAPER = "post:own vs pre:policy-zero"
 
@@ -40,8 +55,7 @@ def study():
 
 
 def _cell(epochs, subject, stage, condition, measure="time_per_epoch_s"):
-    sel = epochs[(epochs["subject"] == subject) & (epochs["stage"] == stage)
-                 & (epochs["condition"] == condition)]
+    sel = epochs[(epochs["subject"] == subject) & (epochs["stage"] == stage) & (epochs["condition"] == condition)]
     return sel[measure].dropna().to_numpy(float)
 
 
@@ -62,10 +76,10 @@ def test_columns_and_contrasts(study):
     *_, table = study
     assert set(REQUIRED) <= set(table.columns)
     assert {"primary", "paper", "secondary", "model"} <= set(table["role"])
-    assert _row(table, measure="time_per_epoch_s", scope="group", contrast=PRIMARY,
-                test="paired t")["role"] == "primary"
-    assert _row(table, measure="time_per_epoch_s", scope="group", contrast=PAPER,
-                test="paired t")["role"] == "paper"
+    assert (
+        _row(table, measure="time_per_epoch_s", scope="group", contrast=PRIMARY, test="paired t")["role"] == "primary"
+    )
+    assert _row(table, measure="time_per_epoch_s", scope="group", contrast=PAPER, test="paired t")["role"] == "paper"
     force = table[table["measure"] == "mean_force_n"]
     assert not force["contrast"].str.contains(":none").any()  # no force without assistance
     assert set(table["scope"]) == {"group", "S00", "S01", "S02", "S03", "S04", "S05"}
@@ -92,8 +106,7 @@ def _nct_interval(t, df, scale, level=0.95):
 def test_within_subject_student_t_on_log_time_with_the_ratio_and_no_standardized_effect(study):
     *_, epochs, table = study
     a, b = _cell(epochs, "S01", "post", "own"), _cell(epochs, "S01", "post", "none")
-    row = _row(table, measure="time_per_epoch_s", scope="S01", contrast=PRIMARY,
-               test="Student")
+    row = _row(table, measure="time_per_epoch_s", scope="S01", contrast=PRIMARY, test="Student")
     la, lb = np.log(a), np.log(b)
     ref = stats.ttest_ind(la, lb, equal_var=True)
     assert row["test"] == "Student t (log)" and row["family"].startswith("descriptive | ")
@@ -125,8 +138,7 @@ def test_no_standardized_effect_size_within_a_subject(study):
     mwu = within[within["test"].str.startswith("Mann-Whitney") & np.isfinite(within["p"])]
     assert len(mwu) and mwu["effect_size"].between(-1, 1).all()
     # standardized effects stay across subjects, with their noncentral-t CI
-    group_t = table[(table["level"] == "group") & table["test"].str.startswith("paired t")
-                    & np.isfinite(table["p"])]
+    group_t = table[(table["level"] == "group") & table["test"].str.startswith("paired t") & np.isfinite(table["p"])]
     assert len(group_t) and group_t["effect_size_name"].str.startswith("d_z").all()
     assert np.isfinite(group_t["effect_ci_low"]).all()
 
@@ -137,8 +149,7 @@ def test_every_interval_agrees_with_its_test(study):
     assert len(ran) >= 10 and (ran["level"] == "group").all()  # d_z: across subjects only
     excludes_zero = (ran["effect_ci_low"] > 0) | (ran["effect_ci_high"] < 0)
     np.testing.assert_array_equal(excludes_zero.to_numpy(), (ran["p"] < 0.05).to_numpy())
-    assert (np.sign(ran["effect_ci_low"] + ran["effect_ci_high"])
-            == np.sign(ran["statistic"])).all()
+    assert (np.sign(ran["effect_ci_low"] + ran["effect_ci_high"]) == np.sign(ran["statistic"])).all()
     with_ci = table[np.isfinite(table["p"]) & np.isfinite(table["ci_low"])]
     assert len(with_ci) > 50
     ratios = with_ci[with_ci["estimate_name"].str.startswith("ratio")]
@@ -159,8 +170,9 @@ def test_intervals_do_not_resample(study):
 def test_within_subject_exact_mann_whitney(study):
     *_, epochs, table = study
     a, b = _cell(epochs, "S02", "pre", "policy-zero"), _cell(epochs, "S02", "pre", "none")
-    row = _row(table, measure="time_per_epoch_s", scope="S02",
-               contrast="pre:policy-zero vs pre:none", test="Mann-Whitney")
+    row = _row(
+        table, measure="time_per_epoch_s", scope="S02", contrast="pre:policy-zero vs pre:none", test="Mann-Whitney"
+    )
     ref = stats.mannwhitneyu(a, b, method="exact")
     assert row["test"] == "Mann-Whitney U (exact)"
     assert row["statistic"] == ref.statistic and row["p"] == pytest.approx(ref.pvalue)
@@ -172,8 +184,7 @@ def test_group_paired_t_on_log_time_with_dz_ci_and_ratio(study):
     log_epochs = epochs.assign(log_t=np.log(epochs["time_per_epoch_s"]))
     a = _means(log_epochs, "post", "own", "log_t")
     b = _means(log_epochs, "post", "none", "log_t")
-    row = _row(table, measure="time_per_epoch_s", scope="group", contrast=PRIMARY,
-               test="paired t")
+    row = _row(table, measure="time_per_epoch_s", scope="group", contrast=PRIMARY, test="paired t")
     ref = stats.ttest_rel(a, b)
     ci = ref.confidence_interval(0.95)
     diff = a - b
@@ -188,30 +199,29 @@ def test_group_paired_t_on_log_time_with_dz_ci_and_ratio(study):
     assert row["mean_a"] == pytest.approx(np.exp(a.mean()))
     assert "ratio" in row["ci_name"]
     assert row["estimate"] < 1 and row["p"] < 0.05  # the own policy is faster (known effect)
-    assert re.fullmatch(r"t\(5\) = -\d+\.\d\d, p [<=] \.\d{3}, d_z = -\d+\.\d\d, "
-                        r"95% CI \[-\d+\.\d\d, -\d+\.\d\d\], ratio = 0\.\d{3}, "
-                        r"95% CI \[0\.\d{3}, 0\.\d{3}\]", row["apa"])
+    assert re.fullmatch(
+        r"t\(5\) = -\d+\.\d\d, p [<=] \.\d{3}, d_z = -\d+\.\d\d, "
+        r"95% CI \[-\d+\.\d\d, -\d+\.\d\d\], ratio = 0\.\d{3}, "
+        r"95% CI \[0\.\d{3}, 0\.\d{3}\]",
+        row["apa"],
+    )
 
 
 def test_speed_stays_in_its_unit(study):
     *_, epochs, table = study
     a = _means(epochs, "post", "own", "mean_speed_mm_s")
     b = _means(epochs, "post", "none", "mean_speed_mm_s")
-    row = _row(table, measure="mean_speed_mm_s", scope="group", contrast=PRIMARY,
-               test="paired t")
+    row = _row(table, measure="mean_speed_mm_s", scope="group", contrast=PRIMARY, test="paired t")
     assert row["test"] == "paired t"
     assert row["estimate"] == pytest.approx((a - b).mean())
     assert "(mm/s)" in row["ci_name"]
-    assert (f"difference = {(a - b).mean():.2f}, 95% CI [{row['ci_low']:.2f}, "
-            f"{row['ci_high']:.2f}]") in row["apa"]
+    assert (f"difference = {(a - b).mean():.2f}, 95% CI [{row['ci_low']:.2f}, {row['ci_high']:.2f}]") in row["apa"]
 
 
 def test_group_exact_wilcoxon_at_n6(study):
     *_, epochs, table = study
-    a, b = _means(epochs, "post", "own", "mean_speed_mm_s"), _means(epochs, "post", "none",
-                                                                     "mean_speed_mm_s")
-    row = _row(table, measure="mean_speed_mm_s", scope="group", contrast=PRIMARY,
-               test="Wilcoxon")
+    a, b = _means(epochs, "post", "own", "mean_speed_mm_s"), _means(epochs, "post", "none", "mean_speed_mm_s")
+    row = _row(table, measure="mean_speed_mm_s", scope="group", contrast=PRIMARY, test="Wilcoxon")
     ref = stats.wilcoxon(a - b, method="exact")
     assert row["test"] == "Wilcoxon signed-rank (exact)"
     assert row["statistic"] == ref.statistic and row["p"] == pytest.approx(ref.pvalue)
@@ -220,14 +230,17 @@ def test_group_exact_wilcoxon_at_n6(study):
 
 def test_rm_anova_on_log_cell_means(study):
     *_, epochs, table = study
-    cells = {("pre", "none"): "none", ("pre", "policy-zero"): "assisted",
-             ("post", "none"): "none", ("post", "own"): "assisted"}
+    cells = {
+        ("pre", "none"): "none",
+        ("pre", "policy-zero"): "assisted",
+        ("post", "none"): "none",
+        ("post", "own"): "assisted",
+    }
     data = epochs[[c in cells for c in zip(epochs["stage"], epochs["condition"])]].copy()
     data["assistance"] = [cells[c] for c in zip(data["stage"], data["condition"])]
     data["y"] = np.log(data["time_per_epoch_s"])
     means = data.groupby(["subject", "stage", "assistance"])["y"].mean()
-    anova = AnovaRM(means.reset_index(), "y", "subject",
-                    within=["stage", "assistance"]).fit().anova_table
+    anova = AnovaRM(means.reset_index(), "y", "subject", within=["stage", "assistance"]).fit().anova_table
     row = _row(table, measure="time_per_epoch_s", test="RM-ANOVA", contrast="stage x assistance")
     assert row["statistic"] == pytest.approx(anova.loc["stage:assistance", "F Value"])
     assert row["p"] == pytest.approx(anova.loc["stage:assistance", "Pr > F"])
@@ -246,14 +259,16 @@ def test_rm_anova_at_three_subjects_against_the_sums_of_squares():
     m = y.groupby(level=[0, 1, 2]).mean().unstack([1, 2])
     pre_none, pre_pz = m[("pre", "none")], m[("pre", "policy-zero")]
     post_none, post_own = m[("post", "none")], m[("post", "own")]
-    contrasts = {"stage (post vs pre)": (post_none + post_own) - (pre_none + pre_pz),
-                 "assistance (assisted vs none)": (pre_pz + post_own) - (pre_none + post_none),
-                 "stage x assistance": (post_own - post_none) - (pre_pz - pre_none)}
+    contrasts = {
+        "stage (post vs pre)": (post_none + post_own) - (pre_none + pre_pz),
+        "assistance (assisted vs none)": (pre_pz + post_own) - (pre_none + post_none),
+        "stage x assistance": (post_own - post_none) - (pre_pz - pre_none),
+    }
     for effect, c in contrasts.items():
         t = stats.ttest_1samp(c, 0.0)
         row = _row(table, test="RM-ANOVA", contrast=effect)
         assert (row["df"], row["df2"]) == (1, 2)
-        assert row["statistic"] == pytest.approx(t.statistic ** 2)
+        assert row["statistic"] == pytest.approx(t.statistic**2)
         assert row["p"] == pytest.approx(t.pvalue)
 
 
@@ -267,11 +282,11 @@ def test_mixed_model_on_log_episode_times(study):
     e["back"] = (e["direction"] == -1).astype(float)
     # make_study does not counterbalance: block position = policy-zero + post - own exactly,
     # so the block-order term is confounded and must be left out (and said so)
-    fit = smf.mixedlm("y ~ C(condition, Treatment('none')) + C(stage, Treatment('pre')) "
-                      "+ practice + back", e, groups=e["subject"]).fit(reml=True)
+    fit = smf.mixedlm(
+        "y ~ C(condition, Treatment('none')) + C(stage, Treatment('pre')) + practice + back", e, groups=e["subject"]
+    ).fit(reml=True)
     term = "C(condition, Treatment('none'))[T.own]"
-    row = _row(table, measure="time_per_epoch_s", test="MixedLM",
-               contrast="condition: own vs none")
+    row = _row(table, measure="time_per_epoch_s", test="MixedLM", contrast="condition: own vs none")
     assert row["n"] == len(e)
     assert row["estimate"] == pytest.approx(fit.params[term], rel=1e-4)
     assert row["p"] == pytest.approx(fit.pvalues[term], rel=1e-3, abs=1e-12)
@@ -280,8 +295,11 @@ def test_mixed_model_on_log_episode_times(study):
     assert "block order left out: confounded" in row["note"]
     assert ("; converged" in row["note"]) == bool(fit.converged)
     terms = set(table.loc[table["test"] == "MixedLM", "contrast"])
-    assert {"stage: post vs pre", "practice (per episode within the session)",
-            "direction: back (-1) vs out (+1)"} <= terms
+    assert {
+        "stage: post vs pre",
+        "practice (per episode within the session)",
+        "direction: back (-1) vs out (+1)",
+    } <= terms
 
 
 def test_mixed_model_that_cannot_be_fitted_is_a_note():

@@ -15,18 +15,58 @@ SUBJECTS = [f"S{i:02d}" for i in range(6)]
 EFFECT = {"none": 1.0, "policy-zero": 0.85, "own": 0.70}
 POST_LEARNING = 0.90
 
-EPISODE_COLUMNS = ["study", "subject", "session", "stage", "block", "condition", "epoch", "phase",
-                   "episode", "episode_id", "direction", "outcome", "timeout", "duration_s",
-                   "reward", "mean_speed", "mean_force", "policy_id", "x_mm_s", "started_at",
-                   "task_image"]
-SAMPLE_COLUMNS = ["episode_id", "step", "time_s", "haptic_x_mm", "haptic_y_mm", "haptic_z_mm",
-                  "haptic_vx_mm_s", "haptic_vy_mm_s", "haptic_vz_mm_s", "force_x_n", "force_y_n",
-                  "force_z_n", "manip_x_mm", "manip_y_mm", "manip_z_mm", "reward"]
+EPISODE_COLUMNS = [
+    "study",
+    "subject",
+    "session",
+    "stage",
+    "block",
+    "condition",
+    "epoch",
+    "phase",
+    "episode",
+    "episode_id",
+    "direction",
+    "outcome",
+    "timeout",
+    "duration_s",
+    "reward",
+    "mean_speed",
+    "mean_force",
+    "policy_id",
+    "x_mm_s",
+    "started_at",
+    "task_image",
+]
+SAMPLE_COLUMNS = [
+    "episode_id",
+    "step",
+    "time_s",
+    "haptic_x_mm",
+    "haptic_y_mm",
+    "haptic_z_mm",
+    "haptic_vx_mm_s",
+    "haptic_vy_mm_s",
+    "haptic_vz_mm_s",
+    "force_x_n",
+    "force_y_n",
+    "force_z_n",
+    "manip_x_mm",
+    "manip_y_mm",
+    "manip_z_mm",
+    "reward",
+]
 
 
-def make_study(n_subjects: int = 6, *, epochs_per_cell: int = 5, training_epochs: int = 10,
-               n_samples: int = 60, seed: int = 1, fail_every: int = 17
-               ) -> tuple[pd.DataFrame, pd.DataFrame]:
+def make_study(
+    n_subjects: int = 6,
+    *,
+    epochs_per_cell: int = 5,
+    training_epochs: int = 10,
+    n_samples: int = 60,
+    seed: int = 1,
+    fail_every: int = 17,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Episodes and samples of `n_subjects` subjects through pre / training / post.
 
     Every `fail_every`-th episode fails once and is repeated (0: no failures).
@@ -39,19 +79,19 @@ def make_study(n_subjects: int = 6, *, epochs_per_cell: int = 5, training_epochs
         base = 2.0 * np.exp(rng.normal(0, 0.1))
         plan = []
         for block, condition in enumerate(["none", "policy-zero"]):
-            plan += [("pre", block, condition, e, "test", EFFECT[condition])
-                     for e in range(1, epochs_per_cell + 1)]
+            plan += [("pre", block, condition, e, "test", EFFECT[condition]) for e in range(1, epochs_per_cell + 1)]
         for e in range(1, training_epochs + 1):
             plan.append(("training", 0, "own", e, "train", 1.0 - 0.02 * e))
             if e % 5 == 0:
                 plan.append(("training", 0, "own", e, "test", 0.95 - 0.02 * e))
         for block, condition in enumerate(["own", "none"]):
-            plan += [("post", block, condition, e, "test", EFFECT[condition] * POST_LEARNING)
-                     for e in range(1, epochs_per_cell + 1)]
+            plan += [
+                ("post", block, condition, e, "test", EFFECT[condition] * POST_LEARNING)
+                for e in range(1, epochs_per_cell + 1)
+            ]
         for stage, block, condition, epoch, phase, factor in plan:
             for episode in (0, 1):
-                attempts = [True, False] if fail_every and (episode_id + 1) % fail_every == 0 \
-                    else [False]
+                attempts = [True, False] if fail_every and (episode_id + 1) % fail_every == 0 else [False]
                 for failed in attempts:
                     episode_id += 1
                     duration = base * factor * float(np.exp(rng.normal(0, 0.04)))
@@ -70,25 +110,53 @@ def make_study(n_subjects: int = 6, *, epochs_per_cell: int = 5, training_epochs
                     outcome = "failed" if failed else "successful"
                     if not failed:
                         reward[-1] += 10
-                    episodes.append(dict(
-                        study="test", subject=subject, session=1, stage=stage, block=block,
-                        condition=condition, epoch=epoch, phase=phase, episode=episode,
-                        episode_id=episode_id, direction=1 if episode == 0 else -1,
-                        outcome=outcome, timeout=False, duration_s=duration,
-                        reward=float(reward.sum()), mean_speed=float(speed.mean()),
-                        mean_force=float(np.linalg.norm(force, axis=1).mean()),
-                        policy_id="" if condition == "none" else f"P-{condition}-{subject}",
-                        x_mm_s=150.0, started_at=f"2025-01-01T10:{episode_id // 60 % 60:02d}:"
-                                                 f"{episode_id % 60:02d}Z", task_image=""))
-                    samples.append(pd.DataFrame({
-                        "episode_id": episode_id, "step": np.arange(n_samples), "time_s": t,
-                        "haptic_x_mm": pos[:, 0], "haptic_y_mm": pos[:, 1],
-                        "haptic_z_mm": pos[:, 2],
-                        "haptic_vx_mm_s": vel[:, 0], "haptic_vy_mm_s": vel[:, 1],
-                        "haptic_vz_mm_s": vel[:, 2], "force_x_n": force[:, 0],
-                        "force_y_n": force[:, 1], "force_z_n": force[:, 2],
-                        "manip_x_mm": pos[:, 0] + 200, "manip_y_mm": pos[:, 1],
-                        "manip_z_mm": pos[:, 2] - 30, "reward": reward}))
+                    episodes.append(
+                        dict(
+                            study="test",
+                            subject=subject,
+                            session=1,
+                            stage=stage,
+                            block=block,
+                            condition=condition,
+                            epoch=epoch,
+                            phase=phase,
+                            episode=episode,
+                            episode_id=episode_id,
+                            direction=1 if episode == 0 else -1,
+                            outcome=outcome,
+                            timeout=False,
+                            duration_s=duration,
+                            reward=float(reward.sum()),
+                            mean_speed=float(speed.mean()),
+                            mean_force=float(np.linalg.norm(force, axis=1).mean()),
+                            policy_id="" if condition == "none" else f"P-{condition}-{subject}",
+                            x_mm_s=150.0,
+                            started_at=f"2025-01-01T10:{episode_id // 60 % 60:02d}:{episode_id % 60:02d}Z",
+                            task_image="",
+                        )
+                    )
+                    samples.append(
+                        pd.DataFrame(
+                            {
+                                "episode_id": episode_id,
+                                "step": np.arange(n_samples),
+                                "time_s": t,
+                                "haptic_x_mm": pos[:, 0],
+                                "haptic_y_mm": pos[:, 1],
+                                "haptic_z_mm": pos[:, 2],
+                                "haptic_vx_mm_s": vel[:, 0],
+                                "haptic_vy_mm_s": vel[:, 1],
+                                "haptic_vz_mm_s": vel[:, 2],
+                                "force_x_n": force[:, 0],
+                                "force_y_n": force[:, 1],
+                                "force_z_n": force[:, 2],
+                                "manip_x_mm": pos[:, 0] + 200,
+                                "manip_y_mm": pos[:, 1],
+                                "manip_z_mm": pos[:, 2] - 30,
+                                "reward": reward,
+                            }
+                        )
+                    )
     return pd.DataFrame(episodes, columns=EPISODE_COLUMNS), pd.concat(samples, ignore_index=True)
 
 
@@ -101,9 +169,12 @@ def make_questionnaires(n_subjects: int = 6, seed: int = 2) -> pd.DataFrame:
             for condition in conditions:
                 shift = {"none": 0, "policy-zero": -6, "own": -15}[condition]
                 scales = np.clip(50 + shift + rng.normal(0, 4, 6), 0, 100)
-                row = dict(subject=f"S{i:02d}", stage=stage, condition=condition,
-                           **dict(zip(["mental", "physical", "temporal", "performance", "effort",
-                                       "frustration"], scales)))
+                row = dict(
+                    subject=f"S{i:02d}",
+                    stage=stage,
+                    condition=condition,
+                    **dict(zip(["mental", "physical", "temporal", "performance", "effort", "frustration"], scales)),
+                )
                 row["raw_tlx"] = float(scales.mean())
                 rows.append(row)
     return pd.DataFrame(rows)

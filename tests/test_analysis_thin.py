@@ -50,19 +50,23 @@ def test_one_subject_only(small):
 def test_two_subjects_wilcoxon_note(small):
     episodes, _ = small
     table = stats_table(episodes[episodes["subject"] != "S02"], measures=["time_per_epoch_s"])
-    wil = table[(table["scope"] == "group") & (table["contrast"] == PRIMARY)
-                & table["test"].str.startswith("Wilcoxon")].iloc[0]
+    wil = table[
+        (table["scope"] == "group") & (table["contrast"] == PRIMARY) & table["test"].str.startswith("Wilcoxon")
+    ].iloc[0]
     assert wil["note"] == "not enough data: N=2 < 6 needed" and np.isnan(wil["p"])
     _consistent(table)
 
 
 def test_subject_with_one_epoch_and_a_missing_stage(small):
     episodes, _ = small
-    one_epoch = ((episodes["subject"] == "S01") & (episodes["stage"] == "post")
-                 & (episodes["condition"] == "own") & (episodes["epoch"] > 1))
+    one_epoch = (
+        (episodes["subject"] == "S01")
+        & (episodes["stage"] == "post")
+        & (episodes["condition"] == "own")
+        & (episodes["epoch"] > 1)
+    )
     no_post = (episodes["subject"] == "S02") & (episodes["stage"] == "post")
-    table = stats_table(episodes[~one_epoch & ~no_post], measures=["time_per_epoch_s",
-                                                                  "mean_speed_mm_s"])
+    table = stats_table(episodes[~one_epoch & ~no_post], measures=["time_per_epoch_s", "mean_speed_mm_s"])
     _consistent(table)
     s1 = table[(table["scope"] == "S01") & (table["contrast"] == PRIMARY)]
     student = s1[s1["test"].str.startswith("Student")].iloc[0]
@@ -110,8 +114,7 @@ def test_anova_runs_at_three_subjects_and_notes_below(small):
     assert set(zip(anova["df"], anova["df2"])) == {(1.0, 2.0)}
     two = stats_table(episodes[episodes["subject"] != "S02"], measures=["time_per_epoch_s"])
     row = two[two["test"] == "RM-ANOVA"]
-    assert row["note"].tolist() == ["not enough data: N=2 subjects with all four cells "
-                                    "< 3 needed"]
+    assert row["note"].tolist() == ["not enough data: N=2 subjects with all four cells < 3 needed"]
     _consistent(two)
 
 
@@ -119,15 +122,13 @@ def test_report_on_thin_data(small, tmp_path):
     episodes, samples = small
     one = episodes[episodes["subject"] == "S00"]
     one = one[~((one["stage"] == "post") & (one["condition"] == "own") & (one["epoch"] > 1))]
-    paths = build_report(one, samples[samples["episode_id"].isin(one["episode_id"])], tmp_path,
-                         dpi=50)
+    paths = build_report(one, samples[samples["episode_id"].isin(one["episode_id"])], tmp_path, dpi=50)
     html = paths["html"].read_text()
     assert "not enough data: N=1 &lt; 3 needed" in html
     assert "One subject only" in html
     assert paths["pdf"].read_bytes().startswith(b"%PDF")
     # no samples, no training stage: still a report
-    paths = build_report(episodes[episodes["stage"] != "training"], None, tmp_path / "nos",
-                         dpi=50)
+    paths = build_report(episodes[episodes["stage"] != "training"], None, tmp_path / "nos", dpi=50)
     assert paths["html"].exists() and "figure_trajectory" not in paths
 
 

@@ -17,8 +17,9 @@ from tahsc.controller.vgg16 import (
     winograd_weights,
 )
 
-needs_precomputed = pytest.mark.skipif(not nnpack_precomputed_works(),
-                                       reason="NNPACK's inference entry point is not reachable here")
+needs_precomputed = pytest.mark.skipif(
+    not nnpack_precomputed_works(), reason="NNPACK's inference entry point is not reachable here"
+)
 
 
 @pytest.mark.parametrize("c_in,c_out,h,w", [(8, 16, 20, 20), (16, 8, 10, 10), (5, 7, 7, 9), (3, 4, 1, 6)])
