@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
 
 from protocol_kit import PG_ADMIN_URL
 
@@ -63,9 +65,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture
 def pg_url() -> Iterator[str]:
     """The URL of a fresh scratch database on the TAHSC_TEST_PG_URL server, dropped after."""
-    from sqlalchemy import create_engine, text  # only where a PostgreSQL test runs
-    from sqlalchemy.engine import make_url
-
     if not PG_ADMIN_URL:
         pytest.skip("set TAHSC_TEST_PG_URL (make test-postgres starts a local server)")
     name = f"tahsc_test_{uuid.uuid4().hex[:12]}"
