@@ -2,7 +2,7 @@
 conversion of an (n_steps, 14) array or a DataFrame into rows for one executemany insert.
 
 Samples are stored as one row per step (not a blob) so `samples_table` and any SQL client see tidy
-rows; a Core executemany of ~300 rows commits well inside the 20 ms budget (`subjects.bench`).
+rows; a Core executemany of ~300 rows commits well inside the 20 ms budget (`bench.store`, `make bench`).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import pytest
 from app_kit import app, no_exception, texts
 from protocol_kit import rig_micro_protocol
 
-from tahsc.protocol.participant import RigParticipant
+from tahsc.rig.assembly import RigParticipant
 from tahsc.rig.dobot.commands import CommandId
 from tahsc.protocol.study import create_simulated_study, plan_file
 from tahsc.study.cli import main
