@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any, TypeGuard
 
 import pandas as pd
 
@@ -11,14 +13,15 @@ BOUNDED_EFFECTS = ("r_rb", "partial eta^2")
 """Effect sizes that cannot exceed 1 in magnitude: printed without the leading zero (APA)."""
 
 
-def _finite(x: object) -> bool:
+def _finite(x: Any) -> TypeGuard[float]:
+    """True for a finite number (or numeric text); a table cell may hold None, NaN or text."""
     try:
         return x is not None and math.isfinite(float(x))
     except (TypeError, ValueError):
         return False
 
 
-def fmt_number(x: float, decimals: int = 2, *, leading_zero: bool = True) -> str:
+def fmt_number(x: float | None, decimals: int = 2, *, leading_zero: bool = True) -> str:
     """``-0.5 -> "-0.50"``; without the leading zero ``-.50``. NaN -> ``"n/a"``."""
     if not _finite(x):
         return "n/a"
@@ -30,7 +33,7 @@ def fmt_number(x: float, decimals: int = 2, *, leading_zero: bool = True) -> str
     return text
 
 
-def fmt_p(p: float, name: str = "p") -> str:
+def fmt_p(p: float | None, name: str = "p") -> str:
     """``.0321 -> "p = .032"``, ``.0004 -> "p < .001"``, ``.9999 -> "p > .999"``."""
     if not _finite(p):
         return f"{name} = n/a"
@@ -42,7 +45,7 @@ def fmt_p(p: float, name: str = "p") -> str:
     return f"{name} = {fmt_number(p, 3, leading_zero=False)}"
 
 
-def fmt_df(df: float) -> str:
+def fmt_df(df: float | None) -> str:
     """Integer dfs as integers, Welch's fractional df with two decimals."""
     if not _finite(df):
         return "n/a"
@@ -50,7 +53,7 @@ def fmt_df(df: float) -> str:
     return str(int(round(df))) if abs(df - round(df)) < 1e-9 else f"{df:.2f}"
 
 
-def fmt_ci(low: float, high: float, decimals: int = 2, level: float = 0.95) -> str:
+def fmt_ci(low: float | None, high: float | None, decimals: int = 2, level: float = 0.95) -> str:
     return f"{round(level * 100):d}% CI [{fmt_number(low, decimals)}, {fmt_number(high, decimals)}]"
 
 
@@ -67,7 +70,7 @@ def _effect_symbol(name: str) -> str:
     return name
 
 
-def apa(row: pd.Series | dict, *, decimals: int = 2, ci_level: float = 0.95) -> str:
+def apa(row: pd.Series | Mapping[str, Any], *, decimals: int = 2, ci_level: float = 0.95) -> str:
     """The APA string of one stats-table row; the note when the test was not run.
 
     >>> apa({"test": "paired t", "statistic": 3.2104, "df": 4, "p": .0324, "effect_size": 1.434,

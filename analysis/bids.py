@@ -24,6 +24,7 @@ import re
 from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -127,7 +128,7 @@ def bids_label(value: object) -> str:
     return label
 
 
-def _write_json(path: Path, content: Mapping) -> Path:
+def _write_json(path: Path, content: Mapping[str, Any]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(content, indent=2, default=_json_default) + "\n", encoding="utf-8")
     return path
@@ -322,7 +323,7 @@ def _write_run(
     folder: Path,
     stem: str,
     samples: pd.DataFrame,
-    spec: Mapping,
+    spec: Mapping[str, Any],
     episode: pd.Series,
     sampling_rate_hz: float,
     task: str,

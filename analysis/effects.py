@@ -32,7 +32,8 @@ def hedges_g(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray | float
     with np.errstate(divide="ignore", invalid="ignore"):
         d = (np.mean(a, axis=axis) - np.mean(b, axis=axis)) / pooled
     correction = 1.0 - 3.0 / (4.0 * (n_a + n_b) - 9.0)
-    return d * correction
+    g: np.ndarray | float = d * correction
+    return g
 
 
 def hedges_g_ci(

@@ -21,9 +21,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from matplotlib import ticker
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from matplotlib.typing import LineStyleType
 from scipy import stats
 
 from tahsc.analysis.design import CONDITION_LABELS, FORCE, SPEED, STAGE_LABELS, TIME, Measure, cell_label, cell_name
@@ -33,7 +35,7 @@ from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS, Samples
 POSITION_COLUMNS: list[str] = list(SAMPLE_VALUE_COLUMNS[Samples.HAPTIC_POS])
 FORCE_COLUMNS: list[str] = list(SAMPLE_VALUE_COLUMNS[Samples.FORCE])
 
-STAGE_LINESTYLES: dict[str, str] = {"pre": "--", "training": ":", "post": "-"}
+STAGE_LINESTYLES: dict[str, LineStyleType] = {"pre": "--", "training": ":", "post": "-"}
 """The paper's convention (box edges of the distribution figure)."""
 STAGE_FILL: dict[str, str] = {"pre": "none", "training": "full", "post": "full"}
 """Marker fill per stage in the per-subject figure: open = pre-training."""
@@ -64,7 +66,7 @@ RC = {
 }
 
 
-def _style(ax) -> None:
+def _style(ax: Axes) -> None:
     ax.spines["top"].set_visible(False)
     ax.spines["right"].set_visible(False)
     ax.grid(True, color="#DDDDDD", linewidth=0.6)
@@ -72,7 +74,7 @@ def _style(ax) -> None:
     ax.tick_params(labelsize=RC["xtick.labelsize"])
 
 
-def log_axis(ax, axis: str = "y") -> None:
+def log_axis(ax: Axes, axis: str = "y") -> None:
     """A log scale with plain-number ticks (2, 3, 5 s, not 2 x 10^0)."""
     (ax.set_yscale if axis == "y" else ax.set_xscale)("log")
     target = ax.yaxis if axis == "y" else ax.xaxis

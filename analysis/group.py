@@ -9,11 +9,13 @@ allows it to reach p < alpha.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pandas as pd
 from scipy import stats
 
-from tahsc.analysis.design import Contrast, Measure
+from tahsc.analysis.design import Cell, Contrast, Measure
 from tahsc.analysis.effects import cohens_dz, rank_biserial_paired, row_rng
 from tahsc.analysis.intervals import paired_dz_ci
 from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
@@ -39,7 +41,7 @@ def cell_means(table: pd.DataFrame, measure: str, *, log: bool = False) -> pd.Da
 def paired_values(means: pd.DataFrame, contrast: Contrast) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Subjects with both cells of `contrast`, and their values in cell a and cell b."""
 
-    def pick(cell):
+    def pick(cell: Cell) -> pd.Series:
         sel = means[(means["stage"] == cell[0]) & (means["condition"] == cell[1])]
         return sel.set_index("subject")["value"]
 
@@ -55,7 +57,7 @@ def paired_test_name(measure: Measure) -> str:
 
 def paired_t_row(
     a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast, rules: StatsRules
-) -> dict[str, object]:
+) -> dict[str, Any]:
     """Paired t over subjects, d_z with its noncentral-t CI, and the CI of the difference.
 
     a, b: the subjects' cell values (`cell_means`; log values when `measure.log`). For a log
@@ -135,7 +137,7 @@ def paired_t_row(
 
 def wilcoxon_row(
     a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast, rules: StatsRules
-) -> dict[str, object]:
+) -> dict[str, Any]:
     """Exact Wilcoxon signed-rank (zeros dropped). When |differences| tie: the exact permutation
     p if all 2**N sign patterns fit in `rules.n_permutations`, else the tie-corrected normal
     approximation."""
@@ -208,12 +210,12 @@ def wilcoxon_row(
 
 def group_tests(
     means_by_measure: dict[str, pd.DataFrame], measures: list[Measure], contrasts: list[Contrast], rules: StatsRules
-) -> list[dict[str, object]]:
+) -> list[dict[str, Any]]:
     """Rows of the stats table for every measure x contrast x paired test, across subjects.
 
     means_by_measure: `cell_means` per measure name (log values for log-scale measures).
     """
-    rows: list[dict[str, object]] = []
+    rows: list[dict[str, Any]] = []
     for measure in measures:
         means = means_by_measure.get(measure.name)
         if means is None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import tomllib
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -35,7 +36,7 @@ def _toml_value(value: object) -> str:
     return json.dumps(str(value))
 
 
-def _toml_lines(table: Mapping, prefix: str = "") -> list[str]:
+def _toml_lines(table: Mapping[str, Any], prefix: str = "") -> list[str]:
     lines = [f"{k} = {_toml_value(v)}" for k, v in table.items() if not isinstance(v, Mapping)]
     for key, value in table.items():
         if isinstance(value, Mapping):
@@ -44,7 +45,7 @@ def _toml_lines(table: Mapping, prefix: str = "") -> list[str]:
     return lines
 
 
-def protocol_toml(protocol: str | Mapping | None) -> str | None:
+def protocol_toml(protocol: str | Mapping[str, Any] | None) -> str | None:
     """The protocol as TOML for a code block: the text itself when it is TOML (a protocol file),
     a dict written as TOML; None for free text (shown as paragraphs) or no protocol."""
     if protocol is None:
@@ -73,7 +74,7 @@ def _flatten(value: object, prefix: str = "") -> list[str]:
     return [f"{prefix}: {value}"]
 
 
-def describe_protocol(protocol: str | Mapping | None) -> list[str]:
+def describe_protocol(protocol: str | Mapping[str, Any] | None) -> list[str]:
     """Paragraphs describing the protocol: the text as given (split on blank lines), or one line
     per (nested) key of a dict, e.g. ``{"pre": {"epochs_per_condition": 5}}`` ->
     ``"pre: epochs per condition: 5"``."""

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -81,8 +82,14 @@ def _on_scale(data: pd.DataFrame, measure: Measure) -> tuple[pd.DataFrame, str]:
 
 
 def _anova(
-    means: pd.DataFrame, within: list[str], measure: Measure, n: int, labels: dict, base: dict, scale_note: str
-) -> list[dict]:
+    means: pd.DataFrame,
+    within: list[str],
+    measure: Measure,
+    n: int,
+    labels: dict[str, Any],
+    base: dict[str, Any],
+    scale_note: str,
+) -> list[dict[str, Any]]:
     from statsmodels.stats.anova import AnovaRM
 
     with warnings.catch_warnings(), np.errstate(all="ignore"):
@@ -142,7 +149,7 @@ def _anova_or_note(
     contrast: str,
     effects: dict[str, str],
     cells: str,
-) -> list[dict]:
+) -> list[dict[str, Any]]:
     """One design's AnovaRM rows on the complete subjects' cell means, or its one "not enough
     data" row (too few complete subjects, or all cell means equal)."""
     data, dropped = _on_scale(data, measure)
@@ -180,14 +187,14 @@ def _anova_or_note(
     return _anova(means, factors, measure, n, effects, base, note)
 
 
-def rm_anova_rows(table: pd.DataFrame, measure: Measure, rules: StatsRules) -> list[dict]:
+def rm_anova_rows(table: pd.DataFrame, measure: Measure, rules: StatsRules) -> list[dict[str, Any]]:
     """AnovaRM on the subjects' cell means of `measure` (of its log values for log-scale
     measures); subjects without all cells are left out. One row per effect, or one "not enough
     data" row per design. The 2 x 2 design needs the four cells; the post-test one-way design
     runs when the post-test holds three or more conditions."""
     if measure.name not in table or measure.assisted_only:
         return []
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
     scale = "on log values" if measure.log else ""
     data = _design_rows(table, measure.name)
     if not data.empty:
@@ -276,7 +283,7 @@ def _formula(data: pd.DataFrame) -> tuple[str, str]:
 
     def full_rank(ts: list[str]) -> bool:
         x = np.asarray(smf.ols("y ~ " + (" + ".join(ts) if ts else "1"), data).exog)
-        return np.linalg.matrix_rank(x) == x.shape[1]
+        return bool(np.linalg.matrix_rank(x) == x.shape[1])
 
     for column in DROPPABLE:
         if full_rank(terms):
@@ -288,7 +295,7 @@ def _formula(data: pd.DataFrame) -> tuple[str, str]:
     return "y ~ " + (" + ".join(terms) if terms else "1"), note
 
 
-def fit_mixed_model(data: pd.DataFrame, *, slope: bool) -> tuple[object, str]:
+def fit_mixed_model(data: pd.DataFrame, *, slope: bool) -> tuple[Any, str]:
     """Fit MixedLM by REML; returns the fit and its convergence state in words. A failed or
     non-converged random-slope fit is refitted with the random intercept only."""
     import statsmodels.formula.api as smf
@@ -329,7 +336,7 @@ def fit_mixed_model(data: pd.DataFrame, *, slope: bool) -> tuple[object, str]:
 
 def mixed_model_rows(
     epochs: pd.DataFrame, measure: Measure, rules: StatsRules, *, episodes: pd.DataFrame | None = None
-) -> list[dict]:
+) -> list[dict[str, Any]]:
     """MixedLM on the log time of the test-stage episodes (only for time per epoch): one row per
     fixed effect (b on the log scale; exp(b) = ratio of times); the note gives the random
     structure, the convergence state and the subjects' intercept SD. `epochs` is unused (the
@@ -340,7 +347,7 @@ def mixed_model_rows(
     n = int(data["subject"].nunique()) if len(data) else 0
     base = dict(n=len(data), n_a=n, n_b=len(data))
 
-    def none_row(note: str) -> list[dict]:
+    def none_row(note: str) -> list[dict[str, Any]]:
         return [
             new_row(
                 measure, "group", None, "MixedLM", "MixedLM", **base, contrast=MIXED_LABEL, note=f"{NOT_ENOUGH}{note}"

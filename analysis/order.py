@@ -15,6 +15,8 @@ being the mean of its log epoch times):
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pandas as pd
 from scipy import stats
@@ -56,9 +58,9 @@ def _block_values(tests: pd.DataFrame, stage: str) -> pd.DataFrame:
     )
 
 
-def order_rows(tests: pd.DataFrame, rules: StatsRules) -> list[dict]:
+def order_rows(tests: pd.DataFrame, rules: StatsRules) -> list[dict[str, Any]]:
     """The period-effect and carryover rows of each test stage (see the module docstring)."""
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
     if tests is None or len(tests) == 0 or "block" not in tests or TIME.name not in tests:
         return rows
     for stage in TEST_STAGES:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import textwrap
 from pathlib import Path
+from typing import Any
 
 from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
@@ -13,7 +14,7 @@ from matplotlib.image import imread
 
 A4 = (8.27, 11.69)
 MARGIN_IN = 0.75
-STYLES: dict[str, dict] = {
+STYLES: dict[str, dict[str, Any]] = {
     # kind: font size (pt), weight, family, wrap width (characters), space before (lines)
     "title": dict(size=16, weight="bold", family="sans-serif", width=60, before=0.0),
     "h1": dict(size=12.5, weight="bold", family="sans-serif", width=80, before=0.9),
@@ -35,7 +36,7 @@ def _text_pages(pdf: PdfPages, blocks: list[tuple[str, str]]) -> None:
     usable_in = A4[1] - 2 * MARGIN_IN
     fig, y = None, 0.0
 
-    def new_page():
+    def new_page() -> None:
         nonlocal fig, y
         if fig is not None:
             pdf.savefig(fig)
@@ -56,6 +57,7 @@ def _text_pages(pdf: PdfPages, blocks: list[tuple[str, str]]) -> None:
                 continue
             chunk, lines = lines[:room], lines[room:]
             # one text object per block and page: drawing text is what costs in a PDF
+            assert fig is not None  # new_page() made it
             fig.text(
                 MARGIN_IN / A4[0],
                 1 - (MARGIN_IN + y) / A4[1],

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -26,10 +27,12 @@ from statsmodels.stats.proportion import proportion_confint
 from tahsc.analysis.design import TEST_STAGES, Contrast
 from tahsc.analysis.group import paired_t_row
 from tahsc.analysis.metrics import epoch_metrics
-from tahsc.analysis.primary import PRIMARY_MEASURE, primary_test, primary_values, resolve_primary
+from tahsc.analysis.primary import PRIMARY_MEASURE, cells_of, primary_test, primary_values, resolve_primary
 from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.sensitivity import detectable_dz
-from tahsc.analysis.stats import cells_of
+
+if TYPE_CHECKING:  # matplotlib itself is imported where a figure is drawn (start-up time)
+    from matplotlib.figure import Figure
 
 POWER_COLUMNS: list[str] = [
     "n",
@@ -77,7 +80,8 @@ def minimum_n(test: str, rules: StatsRules | None = None) -> int:
 def pool_subjects(episodes: pd.DataFrame, contrast: Contrast) -> list[str]:
     """The subjects of the pool with a value in both cells of `contrast` (sorted): those a
     drawn study can use (`subject_values`). Subject 0 (who only trains policy-zero) has none."""
-    return subject_values(episodes, contrast)["subject"].astype(str).tolist()
+    subjects: list[str] = subject_values(episodes, contrast)["subject"].astype(str).tolist()
+    return subjects
 
 
 def primary_contrast(episodes: pd.DataFrame, primary: str | None = None) -> Contrast:
@@ -176,8 +180,8 @@ def resample_tests(
     a_all, b_all = values["value_a"].to_numpy(float), values["value_b"].to_numpy(float)
     codes = episodes["subject"].astype(str).to_numpy()
     total, done = len(n_values) * simulations, 0
-    tested: dict[tuple[int, ...], dict] = {}
-    out: list[dict[str, object]] = []
+    tested: dict[tuple[int, ...], dict[str, Any]] = {}
+    out: list[dict[str, Any]] = []
     for n in n_values:
         checked = 0
         for k, draw in enumerate(draw_studies(subjects, int(n), simulations, seed)):
@@ -211,7 +215,7 @@ def resample_tests(
     return pd.DataFrame(out, columns=DRAW_COLUMNS)
 
 
-def _verify(fast: dict, full: dict, subjects: list[str]) -> None:
+def _verify(fast: dict[str, Any], full: dict[str, Any], subjects: list[str]) -> None:
     """Stop when a drawn study's row differs from `primary_test`'s on its episodes."""
     for key in ("contrast", "test", "p", "estimate", "effect_size"):
         x, y = fast[key], full[key]
@@ -321,7 +325,7 @@ def analytic_power(d_z: float, n_values: Sequence[int], *, alpha: float = 0.05) 
     return pd.DataFrame(rows, columns=["n", "alpha", "d_z", "power"])
 
 
-def power_figure(table: pd.DataFrame, *, target: float = TARGET_POWER):
+def power_figure(table: pd.DataFrame, *, target: float = TARGET_POWER) -> Figure:
     """Power against N with its Clopper-Pearson interval, one line per spread; the target power
     and alpha marked. Returns a matplotlib Figure (no pyplot)."""
     from matplotlib.figure import Figure  # deferred: matplotlib costs start-up time
@@ -363,7 +367,7 @@ def power_figure(table: pd.DataFrame, *, target: float = TARGET_POWER):
     return fig
 
 
-def save_figure(fig, path: str | Path) -> Path:
+def save_figure(fig: Figure, path: str | Path) -> Path:
     """Save a Figure as PNG with the Agg canvas."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # deferred, as above
 

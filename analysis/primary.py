@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -78,7 +79,7 @@ def resolve_primary(cells: set[tuple[str, str]], declared: str | None = None) ->
     return dataclasses.replace(chosen, role="primary")
 
 
-def primary_from_protocol(protocol: str | Mapping | None) -> str | None:
+def primary_from_protocol(protocol: str | Mapping[str, Any] | None) -> str | None:
     """The ``[analysis] primary`` of a protocol given as TOML text or as a dict; None when the
     protocol does not name one (or is not TOML: free-text protocol descriptions name none)."""
     if protocol is None:
@@ -107,7 +108,7 @@ def with_roles(contrasts: Iterable[Contrast], primary: Contrast) -> list[Contras
     return out
 
 
-def is_primary_row(row: Mapping, primary: Contrast) -> bool:
+def is_primary_row(row: Mapping[str, Any], primary: Contrast) -> bool:
     """Whether a stats row is the primary test: the group paired t of the primary contrast on
     the primary measure."""
     return (
@@ -144,13 +145,15 @@ def primary_values(epochs: pd.DataFrame, primary: Contrast) -> tuple[list[str], 
     return paired_values(means, primary)
 
 
-def primary_row(tests: pd.DataFrame, primary: Contrast, rules: StatsRules) -> dict[str, object]:
+def primary_row(tests: pd.DataFrame, primary: Contrast, rules: StatsRules) -> dict[str, Any]:
     """The primary test's row from the test-stage epochs (before Holm and APA text)."""
     _, a, b = primary_values(tests, primary)
     return paired_t_row(a, b, PRIMARY_MEASURE, primary, rules)
 
 
-def primary_test(episodes: pd.DataFrame, *, primary: str | None = None, rules: StatsRules | None = None) -> dict:
+def primary_test(
+    episodes: pd.DataFrame, *, primary: str | None = None, rules: StatsRules | None = None
+) -> dict[str, Any]:
     """The group-level planned test of the primary contrast, as stats.csv holds it.
 
     episodes: the tidy episodes table (docs/data-tables.md).

@@ -18,9 +18,11 @@ from collections.abc import Mapping
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 
 from tahsc.analysis.apa import fmt_number, fmt_p
 from tahsc.analysis.design import (
@@ -56,10 +58,10 @@ from tahsc.analysis.methods import (
 from tahsc.analysis.metrics import episode_metrics, epoch_metrics, subject_summary
 from tahsc.analysis.order import condition_orders
 from tahsc.analysis.pdf import write_pdf
-from tahsc.analysis.primary import primary_from_protocol, resolve_primary
+from tahsc.analysis.primary import cells_of, primary_from_protocol, resolve_primary
 from tahsc.analysis.rules import NOT_ENOUGH, StatsRules
 from tahsc.analysis.sensitivity import sensitivity_statement
-from tahsc.analysis.stats import cells_of, design_contrasts, stats_table
+from tahsc.analysis.stats import design_contrasts, stats_table
 
 PACKAGES = ("numpy", "pandas", "scipy", "statsmodels", "matplotlib", "tahsc")
 
@@ -147,8 +149,8 @@ def _figures(
     trajectory_episode: int | None,
     table: pd.DataFrame,
     measures: tuple[Measure, ...] = (TIME, SPEED, FORCE),
-) -> list[tuple[str, str, object]]:
-    figs: list[tuple[str, str, object]] = [
+) -> list[tuple[str, str, Figure]]:
+    figs: list[tuple[str, str, Figure]] = [
         (
             "group_cells",
             "Group results per test cell: mean over subjects with its 95% CI "
@@ -303,7 +305,7 @@ def _p(text: str, cls: str = "") -> str:
 def _table(df: pd.DataFrame) -> str:
     if df is None or df.empty:
         return _p("(no rows)", "meta")
-    return df.to_html(index=False, escape=True, na_rep="", border=0)
+    return str(df.to_html(index=False, escape=True, na_rep="", border=0))
 
 
 def _img(png: bytes, caption: str, name: str) -> str:
@@ -378,7 +380,7 @@ def build_report(
     samples: pd.DataFrame | None,
     out_dir: str | Path,
     *,
-    protocol_text: str | Mapping | None = None,
+    protocol_text: str | Mapping[str, Any] | None = None,
     questionnaires: pd.DataFrame | None = None,
     policies: pd.DataFrame | None = None,
     software_versions: Mapping[str, str] | None = None,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -83,10 +83,12 @@ note: empty, or why the row is as it is (``not enough data: N=2 < 6 needed``, ti
 apa: the result in APA style (the note when not run).
 """
 
+T = TypeVar("T")
+
 
 def new_row(
     measure: Measure, scope: str, planned: Contrast | None, test: str, kind: str, **values: object
-) -> dict[str, object]:
+) -> dict[str, Any]:
     """A row with every column present; `values` override the NaN/empty defaults.
 
     planned: the planned contrast the row tests, or None for a model term (then pass
@@ -94,7 +96,7 @@ def new_row(
     kind: the kind of test, which with measure and scope makes the Holm family.
     """
     nan = math.nan
-    row: dict[str, object] = {
+    row: dict[str, Any] = {
         "measure": measure.name,
         "measure_label": measure.label,
         "unit": measure.unit,
@@ -133,7 +135,7 @@ def new_row(
     return row
 
 
-def call_noting_warnings(fn: Callable, *args: object, **kwargs: object) -> tuple[object, str]:
+def call_noting_warnings(fn: Callable[..., T], *args: object, **kwargs: object) -> tuple[T, str]:
     """``fn(*args, **kwargs)`` with its warnings caught: returns the result and a note made of the
     first warning (e.g. scipy's precision-loss warning when values are nearly identical), so the
     table says it instead of the console."""

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from math import comb
 
 import numpy as np
+import numpy.typing as npt
 
 NOT_ENOUGH = "not enough data: "
 """Prefix of every note of a test that was not run."""
@@ -66,11 +67,11 @@ def format_p_floor(p: float) -> str:
     return f"{p:.3f}".lstrip("0") if p < 1 else "1"
 
 
-def nearly_constant(values, *, scale: float | None = None, rtol: float = 1e-10) -> bool:
+def nearly_constant(values: npt.ArrayLike, *, scale: float | None = None, rtol: float = 1e-10) -> bool:
     """True when `values` do not vary beyond rounding (their range is at most `rtol` times
     `scale`, by default their largest magnitude): tests on such data return rounding noise."""
-    values = np.asarray(values, dtype=float)
-    if values.size == 0:
+    array = np.asarray(values, dtype=float)
+    if array.size == 0:
         return True
-    reference = float(np.max(np.abs(values))) if scale is None else float(scale)
-    return float(np.ptp(values)) <= rtol * max(reference, 1e-300)
+    reference = float(np.max(np.abs(array))) if scale is None else float(scale)
+    return float(np.ptp(array)) <= rtol * max(reference, 1e-300)

@@ -9,6 +9,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 from scipy import stats
 
 
@@ -35,7 +36,7 @@ def curve_summary(curves: pd.DataFrame) -> pd.DataFrame:
 
 def plot_learning_curves(
     curves: pd.DataFrame, unassisted_time_s: float | None = None, unassisted_reward: float | None = None
-):
+) -> Figure:
     """Two panels, reward and time per epoch; training (line) and testing (markers), 95% CI bands."""
     s = curve_summary(curves)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)

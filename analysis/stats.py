@@ -15,6 +15,7 @@ other family (tier | measure | scope | kind of test).
 from __future__ import annotations
 
 import gc
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -131,7 +132,7 @@ def stats_table(
     if questionnaires is None or len(questionnaires) == 0:
         chosen = [m for m in chosen if m.source != "questionnaires"]
 
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
     tests = epochs[epochs["stage"].isin(TEST_STAGES)] if len(epochs) else epochs
     primary_contrast = resolve_primary(cells_of(tests), primary)
     if len(epochs):
@@ -147,7 +148,7 @@ def stats_table(
         if any(m.name == "time_per_epoch_s" for m in epoch_measures):
             rows += order_rows(tests, rules)
     q_measures = [m for m in chosen if m.source == "questionnaires"]
-    if q_measures:
+    if q_measures and questionnaires is not None:  # q_measures is empty without questionnaires
         q = questionnaires.copy()
         q["subject"] = q["subject"].astype(str)
         q = q[q["stage"].isin(TEST_STAGES)]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -63,9 +64,9 @@ def synthetic_study(design: SyntheticDesign = SyntheticDesign()) -> tuple[pd.Dat
     """``(episodes, samples, questionnaires)`` in the schema of docs/data-tables.md."""
     rng = np.random.default_rng(design.seed)
     effect = dict(design.effect)
-    episodes: list[dict] = []
+    episodes: list[dict[str, Any]] = []
     chunks: list[dict[str, np.ndarray]] = []
-    questionnaires: list[dict] = []
+    questionnaires: list[dict[str, Any]] = []
     episode_id = 0
     clock = datetime(2025, 1, 6, 9, 0, tzinfo=UTC)
 

@@ -24,6 +24,7 @@ noncentral-t CI is reported across subjects (`analysis.group`).
 from __future__ import annotations
 
 from math import comb
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -46,7 +47,8 @@ def cell_epoch_values(epochs: pd.DataFrame, subject: str, cell: Cell, measure: s
     sel = epochs[(epochs["subject"] == subject) & (epochs["stage"] == stage) & (epochs["condition"] == condition)]
     if measure not in sel:
         return np.array([], dtype=float)
-    return sel[measure].dropna().to_numpy(dtype=float)
+    values: np.ndarray = sel[measure].dropna().to_numpy(dtype=float)
+    return values
 
 
 def student_test_name(measure: Measure) -> str:
@@ -56,7 +58,7 @@ def student_test_name(measure: Measure) -> str:
 
 def student_row(
     a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast, rules: StatsRules
-) -> dict[str, object]:
+) -> dict[str, Any]:
     """Student's t of a vs b (log values when `measure.log`) with the estimate and its CI.
 
     For a log measure mean_a / mean_b are geometric means and the estimate is their ratio a / b
@@ -69,7 +71,7 @@ def student_row(
     no_effect = dict(effect_size_name=NO_WITHIN_EFFECT_SIZE)
     positive = measure.log and len(a) and len(b) and np.all(a > 0) and np.all(b > 0)
     if positive:
-        common = dict(
+        common: dict[str, Any] = dict(
             n=len(a) + len(b),
             n_a=len(a),
             n_b=len(b),
@@ -144,10 +146,10 @@ def student_row(
 
 def mannwhitney_row(
     a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast, rules: StatsRules
-) -> dict[str, object]:
+) -> dict[str, Any]:
     """Mann-Whitney U of a vs b: exact without ties; with ties the exact permutation p when all
     arrangements fit in `rules.n_permutations`, else the tie-corrected normal approximation."""
-    common = dict(
+    common: dict[str, Any] = dict(
         n=len(a) + len(b),
         n_a=len(a),
         n_b=len(b),
@@ -209,14 +211,14 @@ def mannwhitney_row(
 
 def within_subject_tests(
     epochs: pd.DataFrame, measures: list[Measure], contrasts: list[Contrast], rules: StatsRules
-) -> list[dict[str, object]]:
+) -> list[dict[str, Any]]:
     """Rows of the stats table for every subject x measure x contrast x test.
 
     epochs: `analysis.metrics.epoch_metrics` output.
     measures: measures to test (those with ``within=False`` are skipped).
     contrasts: contrasts of the design (see `analysis.stats.design_contrasts`).
     """
-    rows: list[dict[str, object]] = []
+    rows: list[dict[str, Any]] = []
     subjects = sorted(epochs["subject"].unique()) if len(epochs) else []
     cells = {key: group for key, group in epochs.groupby(["subject", "stage", "condition"])}
     empty = np.array([], dtype=float)

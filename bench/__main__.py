@@ -102,7 +102,7 @@ def bench_updates(rounds: int = 6, block: int = 100) -> dict:
     ours_step(20)
     if sb3:
         sb3[0](20)
-    rates = {"ours": [], "sb3": []}
+    rates: dict[str, list[float]] = {"ours": [], "sb3": []}
     for _ in range(rounds):
         for name, step in (("ours", ours_step), ("sb3", sb3[0] if sb3 else None)):
             if step is None:
@@ -371,10 +371,10 @@ def main(argv: list[str] | None = None) -> int:
         RESULTS["power"] = {"wall_s": wall, "exit": code, "command": " ".join(args[1:])}
         print(f"wall time {wall:.0f} s (target < 20 min = 1200 s)")
 
-    out = Path("runs/bench.json")
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(RESULTS, indent=2, default=float))
-    print(f"\nwrote {out}")
+    results = Path("runs/bench.json")
+    results.parent.mkdir(exist_ok=True)
+    results.write_text(json.dumps(RESULTS, indent=2, default=float))
+    print(f"\nwrote {results}")
     return 0
 
 

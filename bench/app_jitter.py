@@ -14,6 +14,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +100,7 @@ def page_jitter(refreshes: tuple[str, ...] = ("none", "1.0", "0.25")) -> list[di
     import json
     import subprocess
 
-    out = []
+    out: list[dict[str, Any]] = []
     for refresh in refreshes:
         p = subprocess.run(
             [sys.executable, "-m", "bench.app_jitter", "--one", refresh],

@@ -54,18 +54,19 @@ def bench_loop_jitter(
         demos = default_demos()
         user = RealTimeUser(SimulatedUser(SimConfig(dt_s=period_s)))
         d = demos.of_direction(1)[0]
-        master = WatchdogMaster(user)
-        clock = UserPacedClock(RealTimeClock(period_s, spin_s=spin_s), user)
+        # type: ignore: RealTimeUser.limits is a read-only property, MasterSide declares a settable attribute
+        watchdog = WatchdogMaster(user)  # type: ignore[arg-type]
+        paced = UserPacedClock(RealTimeClock(period_s, spin_s=spin_s), user)
         try:
             user.begin(d.haptic_mm, d.haptic_mm[0], np.random.default_rng(0))
-            clock.reset()
+            paced.reset()
             for _ in range(n):
-                master.read()
-                master.command_force(zero)
-                clock.tick()
-            stats = clock.jitter_stats()
+                watchdog.read()
+                watchdog.command_force(zero)
+                paced.tick()
+            stats = paced.jitter_stats()
         finally:
-            master.close()
+            watchdog.close()
     out = {**stats, "arm": arm, "seconds": seconds, "spin_ms": spin_s * 1e3}
     if verbose:
         what = "emulated rig (simulated user + emulated Dobot)" if arm else "clock + simulated user only"

@@ -158,8 +158,10 @@ class VGG16Base(nn.Module):
         self._avx512 = cpu_capability().startswith("AVX512")
         # (layer index, kernel) -> the weights in that kernel's layout, made on first use
         self._derived: dict[tuple[int, str], torch.Tensor] = {}
+        # (layer index, height, width) -> the precomputed NNPACK kernel, made on first use
+        self._nnpack_plans: dict[tuple[int, int, int], NNPACKConv3x3] = {}
         # oneDNN's direct convolutions are ~15% faster with channels-last weights and input.
-        self.features.to(memory_format=torch.channels_last)
+        self.features.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes it; torch's overloads omit it
 
     def layer_plan(self, size_px: int = 160) -> list[str]:
         """The kernel each of the 13 convolutions uses at inference for `size_px` square input:
@@ -199,7 +201,7 @@ class VGG16Base(nn.Module):
     def reset_random(self, seed: int) -> None:
         """Seeded random weights as torchvision initialises VGG (Kaiming normal, fan out, zero bias)."""
         g = torch.Generator().manual_seed(int(seed))
-        self._derived = {}
+        self._derived, self._nnpack_plans = {}, {}
         with torch.no_grad():
             for m in self.features:
                 if isinstance(m, nn.Conv2d):
@@ -207,7 +209,8 @@ class VGG16Base(nn.Module):
                     w = torch.empty(m.weight.shape)
                     nn.init.kaiming_normal_(w, mode="fan_out", nonlinearity="relu", generator=g)
                     m.weight.copy_(w)
-                    nn.init.zeros_(m.bias)
+                    if m.bias is not None:  # VGG's convolutions all have one
+                        nn.init.zeros_(m.bias)
 
     def train(self, mode: bool = True) -> VGG16Base:
         # Frozen model: there is no training mode to switch to (VGG16 has no dropout or batch norm
@@ -235,10 +238,11 @@ class VGG16Base(nn.Module):
             if kernel == "winograd" and x.shape[0] != 1:
                 kernel = "mkldnn"  # the Winograd path takes one image (the first frame) at a time
             if kernel == "nnpack" and self._nnpack_precomputed:
-                key = (i, "nnpack", x.shape[-2], x.shape[-1])
-                if key not in self._derived:
-                    self._derived[key] = NNPACKConv3x3(m.weight, m.bias, x.shape[-2], x.shape[-1])
-                x = self._derived[key](x)
+                key = (i, x.shape[-2], x.shape[-1])
+                if key not in self._nnpack_plans:
+                    assert m.bias is not None  # VGG's convolutions all have one
+                    self._nnpack_plans[key] = NNPACKConv3x3(m.weight, m.bias, x.shape[-2], x.shape[-1])
+                x = self._nnpack_plans[key](x)
                 relu_done = True
             elif kernel == "nnpack":
                 if (i, "nchw") not in self._derived:
@@ -264,11 +268,11 @@ class VGG16Base(nn.Module):
         """Load weights for caffe-mode input in torchvision's key layout (checked first)."""
         sd = validate_state_dict(state_dict)
         self.features.load_state_dict({k: v.to(torch.float32) for k, v in sd.items()}, strict=True)
-        self._derived = {}
+        self._derived, self._nnpack_plans = {}, {}
         self.requires_grad_(False)
 
     def load_state_dict(self, *args, **kwargs):  # type: ignore[override]
-        self._derived = {}  # the transformed weights are derived from the loaded ones
+        self._derived, self._nnpack_plans = {}, {}  # the transformed weights are derived from the loaded ones
         return super().load_state_dict(*args, **kwargs)
 
 

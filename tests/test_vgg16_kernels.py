@@ -112,7 +112,7 @@ def test_auto_falls_back_by_itself_with_the_same_features(missing):
         ref = VGG16Base("mkldnn", seed=3)(x)
         got = base(x)
     assert float((got - ref).abs().max()) < 1e-4 * float(ref.abs().max())
-    assert not any(k[1] == "nnpack" for k in base._derived)  # the ctypes path was not used
+    assert not base._nnpack_plans  # the ctypes path was not used
 
 
 def test_a_batch_of_frames_gives_each_frames_features():
@@ -199,8 +199,8 @@ def test_precomputed_nnpack_gives_torchs_nnpack_results():
     slow._nnpack_precomputed = False
     with torch.inference_mode():
         got, want = fast(x), slow(x)
-    assert any(isinstance(v, NNPACKConv3x3) for v in fast._derived.values())
-    assert not any(isinstance(v, NNPACKConv3x3) for v in slow._derived.values())
+    assert fast._nnpack_plans and all(isinstance(v, NNPACKConv3x3) for v in fast._nnpack_plans.values())
+    assert not slow._nnpack_plans
     rel = float((got - want).norm() / want.norm())
     assert rel < 1e-6, f"relative difference {rel:.1e}"
 
