@@ -194,7 +194,24 @@ def make_rig_participant(protocol: Protocol, study_seed: int, code: str,
         synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
 
 
-def create_simulated_study(
+@dataclass(frozen=True)
+class StudyRequest:
+    """A new simulated study, checked: what `create_simulated_study` writes once it is open."""
+
+    data_dir: Path
+    protocol_path: Path
+    protocol: Protocol
+    text: str
+    """The protocol text the study stores (with `spread` written in when one was given)."""
+    name: str
+    seed: int
+    rig: RigKind
+    codes: list[str]
+    population_from: Path | None
+    around: tuple[SubjectTraits, ...]
+
+
+def check_simulated_study(
     data_dir: str | Path,
     protocol_path: str | Path,
     n_subjects: int,
@@ -204,28 +221,19 @@ def create_simulated_study(
     rig: str = RigKind.SIMULATOR,
     spread: float | None = None,
     population_from: str | Path | None = None,
-    store: Store | None = None,
-) -> dict[str, Any]:
-    """Register a simulated study in `data_dir`: the protocol (validated first: a bad file writes
-    nothing), its seed, Subject 0 and `n_subjects` more, and the rig they run on (`sim`, or
-    `emulated`: the emulated real-time rig). `spread` (None: the protocol's `[simulation]
-    spread`) is written into the protocol the study stores; `population_from`: a directory of
-    fitted subjects (`tahsc subject fit`) the population is drawn around, recorded in the plan.
-    `store`: the store of `data_dir` the caller has open (`subjects.open_store`, e.g. with the
-    rows on PostgreSQL); otherwise the SQLite store in `data_dir` is opened.
-    Returns the plan (also saved as `simulated-study-<name>.json` next to the database): the
-    subject codes, the spread, and per subject their counterbalancing rows and policy-zero
-    candidate."""
+) -> StudyRequest:
+    """Everything `create_simulated_study` checks before it writes, without writing: a bad
+    protocol file, subject count, seed, rig or fitted population is refused here, so a caller
+    can check before it opens (and so creates) a store."""
     if isinstance(n_subjects, bool) or not isinstance(n_subjects, int) or n_subjects < 0:
         raise ValueError(f"the number of subjects must be an integer >= 0, got {n_subjects!r}")
     kind = RigKind.parse(rig) if isinstance(rig, str) else rig
     if kind not in STUDY_RIGS:
         raise ValueError(f"a simulated study runs on one of {', '.join(STUDY_RIGS)}, not {rig!r}")
-    rig = kind
-    if rig != RigKind.SIMULATOR:
-        problems = RigConfig(kind=rig).problems()
+    if kind != RigKind.SIMULATOR:
+        problems = RigConfig(kind=kind).problems()
         if problems:
-            raise RuntimeError(f"the {rig} rig cannot run here: {'; '.join(problems)}")
+            raise RuntimeError(f"the {kind} rig cannot run here: {'; '.join(problems)}")
     text_path = Path(protocol_path)
     protocol = load_protocol(text_path)
     text = text_path.read_text(encoding="utf-8")
@@ -239,22 +247,52 @@ def create_simulated_study(
     if plan_file(data_dir, name).exists():
         raise ValueError(f"{data_dir} already holds the simulated study {name!r}; continue it "
                          f"with `tahsc study resume --data {data_dir}` or pick another --data")
-    around = () if population_from is None else load_population_from(population_from)
-    codes = subject_codes(protocol, n_subjects)
+    around = () if population_from is None else tuple(load_population_from(population_from))
+    return StudyRequest(Path(data_dir), text_path, protocol, text, name, seed, kind,
+                        subject_codes(protocol, n_subjects),
+                        None if population_from is None else Path(population_from), around)
+
+
+def create_simulated_study(
+    data_dir: str | Path,
+    protocol_path: str | Path,
+    n_subjects: int,
+    *,
+    seed: int | None = None,
+    study: str | None = None,
+    rig: str = RigKind.SIMULATOR,
+    spread: float | None = None,
+    population_from: str | Path | None = None,
+    store: Store | None = None,
+) -> dict[str, Any]:
+    """Register a simulated study in `data_dir`: the protocol (validated first, by
+    `check_simulated_study`: a bad file writes nothing), its seed, Subject 0 and `n_subjects`
+    more, and the rig they run on (`sim`, or `emulated`: the emulated real-time rig). `spread`
+    (None: the protocol's `[simulation] spread`) is written into the protocol the study stores;
+    `population_from`: a directory of fitted subjects (`tahsc subject fit`) the population is
+    drawn around, recorded in the plan. `store`: the store of `data_dir` the caller has open
+    (`subjects.open_store`, e.g. with the rows on PostgreSQL); otherwise the SQLite store in
+    `data_dir` is opened.
+    Returns the plan (also saved as `simulated-study-<name>.json` next to the database): the
+    subject codes, the spread, and per subject their counterbalancing rows and policy-zero
+    candidate."""
+    r = check_simulated_study(data_dir, protocol_path, n_subjects, seed=seed, study=study, rig=rig,
+                              spread=spread, population_from=population_from)
     with _store_of(data_dir, store) as store:
-        store.add_study(name, text, seed, exist_ok=True)
-        plan = {"format": PLAN_FORMAT, "study": name, "seed": seed, "subjects": codes,
-                "protocol_file": str(text_path), "created_at": datetime.now(UTC).isoformat()}
-        if rig != RigKind.SIMULATOR:  # a plan without "rig" runs on the simulator
-            plan["rig"] = rig.value
-        plan["spread"] = protocol_spread(protocol)
-        if around:
-            plan["population_from"] = str(population_from)
-            plan["around"] = [t.to_dict() for t in around]
-        plan["policy_zero_seeds"] = protocol.policy_zero.seeds
-        plan["assignments"] = subject_assignments(protocol, seed, codes)
-        atomic_write(plan_file(data_dir, name), json.dumps(plan, indent=2).encode())
-        _add_missing_subjects(store, name, codes)
+        store.add_study(r.name, r.text, r.seed, exist_ok=True)
+        plan: dict[str, Any] = {"format": PLAN_FORMAT, "study": r.name, "seed": r.seed,
+                                "subjects": r.codes, "protocol_file": str(r.protocol_path),
+                                "created_at": datetime.now(UTC).isoformat()}
+        if r.rig != RigKind.SIMULATOR:  # a plan without "rig" runs on the simulator
+            plan["rig"] = r.rig.value
+        plan["spread"] = protocol_spread(r.protocol)
+        if r.around:
+            plan["population_from"] = str(r.population_from)
+            plan["around"] = [t.to_dict() for t in r.around]
+        plan["policy_zero_seeds"] = r.protocol.policy_zero.seeds
+        plan["assignments"] = subject_assignments(r.protocol, r.seed, r.codes)
+        atomic_write(plan_file(data_dir, r.name), json.dumps(plan, indent=2).encode())
+        _add_missing_subjects(store, r.name, r.codes)
     return plan
 
 

@@ -32,7 +32,8 @@ from tahsc.protocol.engine_state import EngineState
 from tahsc.protocol.plan import (ROLE_POLICY_ZERO, TEST_STAGES, Slot, block_progress, plan_for,
                                  plan_slots, role_of)
 from tahsc.protocol.schema import Protocol, parse_protocol
-from tahsc.protocol.study import (Progress, StudySummary, create_simulated_study, plan_file,
+from tahsc.protocol.study import (Progress, StudySummary, check_simulated_study,
+                                  create_simulated_study, plan_file,
                                   run_simulated_study, simulated_studies)
 from tahsc.subjects import Store, WithdrawalRefusedError
 from tahsc.subjects.backup import BlockBackups
@@ -82,6 +83,22 @@ def study_protocol(store: Store, study: str) -> tuple[Protocol, int]:
 
 
 # ---- a simulated study: create, run, resume -----------------------------------------------------
+def check_new_study(data_dir: str | Path, protocol_file: str | Path, n_subjects: int = 0, *,
+                    seed: int | None = None, study: str | None = None,
+                    rig: str | RigKind = RigKind.SIMULATOR, spread: float | None = None,
+                    population_from: str | Path | None = None) -> None:
+    """Refuse a new study's bad request (protocol file, subjects, seed, rig, spread, fitted
+    population) before anything is written: a face calls it before it opens the store, which
+    creates the data directory (`protocol.study.check_simulated_study`)."""
+    if spread is not None and not spread >= 0:
+        raise ValueError(f"--spread must be a number >= 0, got {spread}")
+    if population_from is not None and not Path(population_from).is_dir():
+        raise FileNotFoundError(f"--population-from {population_from}: no such directory "
+                                "(it should hold the subjects `tahsc subject fit` wrote)")
+    check_simulated_study(data_dir, protocol_file, n_subjects, seed=seed, study=study,
+                          rig=RigKind.parse(rig), spread=spread, population_from=population_from)
+
+
 def create_study(store: Store, protocol_file: str | Path, n_subjects: int = 0, *,
                  seed: int | None = None, study: str | None = None,
                  rig: str | RigKind = RigKind.SIMULATOR, spread: float | None = None,
@@ -89,11 +106,8 @@ def create_study(store: Store, protocol_file: str | Path, n_subjects: int = 0, *
     """Register a study from a protocol file in `store` with Subject 0 and `n_subjects`
     simulated subjects (the app creates one with 0: its people are registered by hand); returns
     the plan (`protocol.study.create_simulated_study`, saved next to the store's files)."""
-    if spread is not None and not spread >= 0:
-        raise ValueError(f"--spread must be a number >= 0, got {spread}")
-    if population_from is not None and not Path(population_from).is_dir():
-        raise FileNotFoundError(f"--population-from {population_from}: no such directory "
-                                "(it should hold the subjects `tahsc subject fit` wrote)")
+    check_new_study(store.data_dir, protocol_file, n_subjects, seed=seed, study=study, rig=rig,
+                    spread=spread, population_from=population_from)
     return create_simulated_study(store.data_dir, protocol_file, n_subjects, seed=seed,
                                   study=study, rig=RigKind.parse(rig), spread=spread,
                                   population_from=population_from, store=store)

@@ -199,6 +199,9 @@ def _cmd_study_run(args: argparse.Namespace) -> int:
     _one_thread()
     from tahsc.study import services  # deferred: the engine imports torch
 
+    # checked before the store is opened, which creates the data directory: bad input writes nothing
+    services.check_new_study(args.data, protocol_path(args.protocol), args.subjects,
+                             seed=args.seed, study=args.study, rig=rig, **_population_kwargs(args))
     with services.open_study_store(args.data, args.db) as store:
         plan = services.create_study(store, protocol_path(args.protocol), args.subjects,
                                      seed=args.seed, study=args.study, rig=rig,
