@@ -13,7 +13,7 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Hashable
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -90,7 +90,7 @@ class TaskDetector:
 
     def __init__(
         self,
-        weights_path: str | os.PathLike | None = None,
+        weights_path: str | os.PathLike[str] | None = None,
         mode: DetectorMode = "first",
         *,
         cache_size: int = 16,
@@ -155,7 +155,8 @@ class TaskDetector:
         with torch.inference_mode():
             out = self.base(x)
         self.forward_passes += 1
-        return out[0].numpy().astype(np.float32, copy=True)
+        features: np.ndarray = out[0].numpy().astype(np.float32, copy=True)
+        return features
 
     def episode_features(
         self,
@@ -191,7 +192,7 @@ class TaskDetector:
         self._cache.clear()
 
 
-def detector_seed_for_policy(meta: dict, where: str) -> int:
+def detector_seed_for_policy(meta: dict[str, Any], where: str) -> int:
     """The `seed` to rebuild, with `TaskDetector(seed=...)`, the detector a camera policy was trained
     on, from the policy's metadata (a study's `task_detector` identity or a `tahsc sim train`
     policy's `architecture.detector`): random VGG16 weights of that seed, refused while

@@ -24,8 +24,9 @@ import functools
 import hashlib
 import os
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn as nn
@@ -220,7 +221,8 @@ class VGG16Base(nn.Module):
     def feature_maps(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) -> (N, 512, H/32, W/32): the last max-pool's output, (N, 512, 5, 5) at 160."""
         if torch.is_grad_enabled() or self.conv_backend == "mkldnn":
-            return self.features(x.contiguous(memory_format=torch.channels_last))
+            maps: torch.Tensor = self.features(x.contiguous(memory_format=torch.channels_last))
+            return maps
         # Layouts: NNPACK takes and gives NCHW, the Winograd path gives channels-last, oneDNN and
         # the max-pool keep the layout they get: a layout is converted only where a kernel needs
         # it (converting 64x160x160 costs 8-16 ms, more than some layers).
@@ -271,7 +273,7 @@ class VGG16Base(nn.Module):
         self._derived, self._nnpack_plans = {}, {}
         self.requires_grad_(False)
 
-    def load_state_dict(self, *args, **kwargs):  # type: ignore[override]
+    def load_state_dict(self, *args: Any, **kwargs: Any) -> Any:
         self._derived, self._nnpack_plans = {}, {}  # the transformed weights are derived from the loaded ones
         return super().load_state_dict(*args, **kwargs)
 
@@ -372,7 +374,7 @@ _NNP_RELU = 1  # nnp_activation_relu
 
 
 @functools.lru_cache(maxsize=1)
-def _nnp_convolution_inference():
+def _nnp_convolution_inference() -> Callable[..., int] | None:
     """NNPACK's `nnp_convolution_inference`, from the copy linked into torch's CPU library (it is
     exported there), or None where that library or symbol is not found."""
     lib_dir = Path(torch.__file__).parent / "lib"
@@ -445,8 +447,17 @@ class NNPACKConv3x3:
         self._call(_NNP_REUSE, None, self.kernel, self.bias, None, None, size)
         self.workspace_bytes = int(size.value)
 
-    def _call(self, strategy, x, kernel, bias, out, workspace, workspace_size) -> None:
-        def ptr(t):
+    def _call(
+        self,
+        strategy: int,
+        x: torch.Tensor | None,
+        kernel: torch.Tensor,
+        bias: torch.Tensor | None,
+        out: torch.Tensor | None,
+        workspace: torch.Tensor | None,
+        workspace_size: ctypes.c_size_t,
+    ) -> None:
+        def ptr(t: torch.Tensor | None) -> ctypes.c_void_p | None:
             return None if t is None else ctypes.c_void_p(t.data_ptr())
 
         status = self._fn(
@@ -608,7 +619,7 @@ def fold_torchvision_normalization(state_dict: dict[str, torch.Tensor]) -> dict[
 
 
 def save_vgg16_weights(
-    state_dict: dict[str, torch.Tensor], path: str | os.PathLike, input_convention: InputConvention
+    state_dict: dict[str, torch.Tensor], path: str | os.PathLike[str], input_convention: InputConvention
 ) -> Path:
     """Write a VGG16 features state dict with the input convention it was trained for, loadable with
     `torch.load(path, weights_only=True)` (no pickle of code)."""
@@ -631,7 +642,7 @@ def save_vgg16_weights(
 
 
 def load_vgg16_weights(
-    path: str | os.PathLike, input_convention: InputConvention | None = None
+    path: str | os.PathLike[str], input_convention: InputConvention | None = None
 ) -> dict[str, torch.Tensor]:
     """Read a weights file and return a validated state dict for **caffe-mode** input.
 
@@ -665,7 +676,7 @@ def load_vgg16_weights(
     raise VGG16WeightsError(f"{str(path)!r}: unknown input convention {convention!r}")
 
 
-def convert_keras_h5(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+def convert_keras_h5(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
     """Keras' `vgg16_weights_tf_dim_ordering_tf_kernels_notop.h5` (or a whole-model save holding
     the same layers) -> a state dict in torchvision's key layout, for caffe-mode input. Needs h5py.
 
@@ -703,7 +714,7 @@ def convert_keras_h5(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     return validate_state_dict(out)
 
 
-def file_sha256(path: str | os.PathLike) -> str:
+def file_sha256(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
