@@ -17,21 +17,23 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 torch.set_num_threads(1)
 SKIP = set(filter(None, os.environ.get("BENCH_SKIP", "").split(",")))
-RESULTS: dict = {}
+RESULTS: dict[str, Any] = {}
 
 
-def section(name: str):
+def section(name: str) -> None:
     print(f"\n== {name}", flush=True)
 
 
-def make_ours():
+def make_ours() -> tuple[Callable[[int], None], Callable[[], object]]:
     from tahsc.controller.ddpg import DDPG
 
     ag = DDPG(7)
@@ -45,7 +47,7 @@ def make_ours():
         np.zeros(m),
     )
 
-    def step(n):
+    def step(n: int) -> None:
         for _ in range(n):
             ag.update()
 
@@ -53,7 +55,7 @@ def make_ours():
     return step, (lambda: ag.act(obs))
 
 
-def make_sb3():
+def make_sb3() -> tuple[Callable[[int], object], Callable[[], object]] | None:
     try:
         import gymnasium as gym
         from gymnasium import spaces
@@ -65,10 +67,12 @@ def make_sb3():
         observation_space = spaces.Box(-1, 1, (7,), np.float32)
         action_space = spaces.Box(-1, 1, (3,), np.float32)
 
-        def reset(self, seed=None, options=None):
+        def reset(
+            self, seed: int | None = None, options: dict[str, Any] | None = None
+        ) -> tuple[np.ndarray, dict[str, Any]]:
             return np.zeros(7, np.float32), {}
 
-        def step(self, a):
+        def step(self, a: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
             return np.random.randn(7).astype(np.float32), 0.0, False, False, {}
 
     model = SB3DDPG(
@@ -85,16 +89,16 @@ def make_sb3():
     return (lambda n: model.train(gradient_steps=n, batch_size=64)), (lambda: model.predict(obs, deterministic=True))
 
 
-def latency_us(fn, n=5000) -> tuple[float, float]:
-    lat = []
+def latency_us(fn: Callable[[], object], n: int = 5000) -> tuple[float, float]:
+    lat: list[int] = []
     for _ in range(n):
         t0 = time.perf_counter_ns()
         fn()
         lat.append(time.perf_counter_ns() - t0)
-    return np.percentile(lat, 50) / 1e3, np.percentile(lat, 99) / 1e3
+    return float(np.percentile(lat, 50)) / 1e3, float(np.percentile(lat, 99)) / 1e3
 
 
-def bench_updates(rounds: int = 6, block: int = 100) -> dict:
+def bench_updates(rounds: int = 6, block: int = 100) -> dict[str, Any]:
     """Both implementations' updates in interleaved blocks, so machine load hits both alike;
     the median block rate of each."""
     ours_step, ours_act = make_ours()
@@ -118,7 +122,7 @@ def bench_updates(rounds: int = 6, block: int = 100) -> dict:
     return out
 
 
-def reproduction(check: bool = False, **options) -> tuple[float, dict]:
+def reproduction(check: bool = False, **options: Any) -> tuple[float, dict[str, Any]]:
     """`tahsc sim train` with these options into a scratch directory: wall time (s), figures.
     check: also `tahsc sim check` each seed's policy on fresh scenes (figures["fresh_scenes"], by
     seed; not in the wall time)."""

@@ -21,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _episode_stats(data: Path) -> dict:
+def _episode_stats(data: Path) -> dict[str, Any]:
     from tahsc.subjects import Store
     from tahsc.subjects.tables import episodes_table
 
@@ -42,7 +42,7 @@ def _episode_stats(data: Path) -> dict:
     }
 
 
-def run_with_page(refresh_s: float | None, blocks: int = 2, timeout_s: float = 240.0) -> dict:
+def run_with_page(refresh_s: float | None, blocks: int = 2, timeout_s: float = 240.0) -> dict[str, Any]:
     """Subject 0's first `blocks` blocks on the emulated rig from the Session page, re-running the
     page every `refresh_s` s (None: about every 10 s, only to see the block end). Uses the tests'
     protocol and app helpers (tests/protocol_kit.py, tests/app_kit.py)."""
@@ -94,7 +94,7 @@ def run_with_page(refresh_s: float | None, blocks: int = 2, timeout_s: float = 2
     return out
 
 
-def page_jitter(refreshes: tuple[str, ...] = ("none", "1.0", "0.25")) -> list[dict]:
+def page_jitter(refreshes: tuple[str, ...] = ("none", "1.0", "0.25")) -> list[dict[str, Any]]:
     """`run_with_page` for each refresh interval ("none", or seconds), each in its own process
     (the app's runner and its open rig live as long as the process)."""
     import json

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,7 @@ def bench_loop_jitter(
     spin_s: float = 0.001,
     k_m: float = 10.0,
     verbose: bool = False,
-) -> dict:
+) -> dict[str, Any]:
     """Loop jitter of the real-time loop at 1/period_s (100 Hz), training not running.
 
     arm=True: the emulated rig with the simulated user following a demo of direction +1 and the

@@ -26,8 +26,12 @@ import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # torch itself is imported where a path runs (start-up time)
+    import torch
 
 PATHS = ("torch", "auto", "auto-fallback", "onnxruntime", "opencv")
 """torch: VGG16Base(conv_backend="mkldnn"), the reference; auto: today's plan (docs/camera.md);
@@ -37,7 +41,7 @@ build that stops exporting it): NNPACK through torch at 40x40 and up, the Winogr
 ONNX_INPUT, ONNX_OUTPUT, ONNX_OPSET = "input", "features", 17
 
 
-def onnx_model_bytes(state_dict: dict, size_px: int = 160) -> bytes:
+def onnx_model_bytes(state_dict: dict[str, Any], size_px: int = 160) -> bytes:
     """The VGG16 base as a serialised ONNX model, written with onnx's helpers from the state dict
     (no exporter: torch 2.13's default `torch.onnx.export(dynamo=True)` needs onnxscript, and the
     TorchScript one, `dynamo=False`, works but is deprecated): (1, 3, size_px, size_px) caffe-mode
@@ -83,7 +87,8 @@ def onnx_model_bytes(state_dict: dict, size_px: int = 160) -> bytes:
     )
     model.ir_version = 8
     onnx.checker.check_model(model)
-    return model.SerializeToString()
+    serialized: bytes = model.SerializeToString()
+    return serialized
 
 
 def cache_dir() -> Path:
@@ -95,7 +100,9 @@ def cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "tahsc"
 
 
-def onnx_model_file(key: str, state_dict: Callable[[], dict], root: Path | None = None, size_px: int = 160) -> Path:
+def onnx_model_file(
+    key: str, state_dict: Callable[[], dict[str, torch.Tensor]], root: Path | None = None, size_px: int = 160
+) -> Path:
     """The ONNX model of the weights named `key` (e.g. "seed0", or a weights file's sha256),
     kept as `<root>/vgg16-<key>-<size_px>-opset17.onnx` (58 MB, never in the repository) with its
     sha256 in a `.sha256` file beside it, both written with `tahsc.files.atomic_write`. A file whose
@@ -127,7 +134,8 @@ def _torch_path(conv_backend: str, seed: int, precomputed: bool = True) -> Calla
 
     def run(x: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
-            return base(torch.from_numpy(x))[0].numpy()
+            features: np.ndarray = base(torch.from_numpy(x))[0].numpy()
+            return features
 
     return run
 
@@ -147,7 +155,7 @@ def build_path(name: str, seed: int = 0) -> Callable[[np.ndarray], np.ndarray]:
     if name not in ("onnxruntime", "opencv"):
         raise ValueError(f"unknown path {name!r}; one of {', '.join(PATHS)}")
 
-    def weights() -> dict:
+    def weights() -> dict[str, Any]:
         from tahsc.controller.vgg16 import VGG16Base
 
         return {k: v.contiguous() for k, v in VGG16Base(seed=seed).features.state_dict().items()}
@@ -192,7 +200,7 @@ def _stats(ms: list[float]) -> dict[str, float]:
     }
 
 
-def steady(paths: tuple[str, ...], rounds: int = 20, seed: int = 0, warmup: int = 2) -> dict:
+def steady(paths: tuple[str, ...], rounds: int = 20, seed: int = 0, warmup: int = 2) -> dict[str, Any]:
     """Steady-state time per frame (wall and the thread's CPU ms), paths interleaved, and each
     path's largest difference from the reference over all the frames."""
     built = {p: build_path(p, seed) for p in paths}
@@ -242,7 +250,7 @@ def cold_once(path: str, seed: int = 0) -> dict[str, float]:
     }
 
 
-def cold(paths: tuple[str, ...], reps: int = 5, seed: int = 0) -> dict:
+def cold(paths: tuple[str, ...], reps: int = 5, seed: int = 0) -> dict[str, Any]:
     """Cold first frame: a fresh `python -m bench.vgg16_runtimes --cold-one PATH` per
     (repetition, path), the paths in turn."""
     out: dict[str, list[dict[str, float]]] = {p: [] for p in paths}
@@ -305,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def summary(result: dict) -> str:
+def summary(result: dict[str, Any]) -> str:
     """The figures as a few lines: per path, steady wall / CPU p50 (ms), cold, difference."""
     lines = [
         f"load average {result['load_before']} -> {result['load_after']}; "

@@ -11,6 +11,7 @@ import argparse
 import json
 import time
 import warnings
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ def bench_feature_extraction(
     frame_size: tuple[int, int] = (640, 480),
     seed: int = 0,
     verbose: bool = True,
-) -> dict:
+) -> dict[str, Any]:
     """Time the first-frame feature extraction (resize + preprocess + VGG16 + pooling) on one
     thread, frames of `frame_size` (width, height). Returns wall-clock ms per frame (p50_ms, p99_ms,
     mean_ms, min_ms) and the thread's CPU ms (cpu_p50_ms, cpu_p99_ms): on a shared machine the wall
@@ -69,7 +70,7 @@ def bench_feature_extraction(
     return result
 
 
-def bench_backends(n_frames: int = 30) -> dict:
+def bench_backends(n_frames: int = 30) -> dict[str, Any]:
     """`bench_feature_extraction` with the default backend, then with every backend this machine
     runs (and "auto" again), with the per-layer plan of "auto"."""
     with warnings.catch_warnings():
@@ -82,7 +83,7 @@ def bench_backends(n_frames: int = 30) -> dict:
             others[backend] = round(
                 bench_feature_extraction(
                     n_frames,
-                    conv_backend=backend,  # type: ignore[arg-type]
+                    conv_backend=backend,
                     verbose=False,
                 )["p50_ms"],
                 1,
