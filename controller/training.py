@@ -119,7 +119,3 @@ def calibrate_x(rig: Rig, config: TrainConfig, seed: int = 0, task: TaskFn | Non
     if top <= 0.0:
         raise RuntimeError("calibration of x saw no motion: check the rig")
     return top
-
-
-# re-export until tests/test_camera_task_rig.py imports it from controller.camera_task (lead removes)
-from tahsc.controller.camera_task import CameraTask  # noqa: E402, F401

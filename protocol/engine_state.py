@@ -251,10 +251,6 @@ class EngineState:
         """A copy with `changes` (dataclasses.replace)."""
         return replace(self, **changes)
 
-    # re-export until study/runner.py reads `engine.state.plan` (lead removes)
-    def __getitem__(self, key: str) -> Any:
-        return self.to_dict()[key]
-
 
 __all__ = [
     "CameraRecord",

@@ -15,14 +15,13 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from tahsc.rig.assembly import RigConfig, RigParticipant  # noqa: F401  re-export until protocol/study.py and study/runner.py move to tahsc.rig.assembly (lead removes)
 from tahsc.rig.demos import DemoSet
 from tahsc.rig.interface import RecordingStopped, Rig, rig_rng_state, set_rig_rng_state
 from tahsc.rig.simulated_subject import PracticedSimRig, SimulatedSubject
 from tahsc.rig.synthetic_camera import SyntheticCamera
 from tahsc.vocabulary import RigKind
 
-__all__ = ["Participant", "RecordingStopped", "RigConfig", "RigParticipant", "SimulatedParticipant"]
+__all__ = ["Participant", "RecordingStopped", "SimulatedParticipant"]
 
 
 @runtime_checkable

@@ -428,8 +428,8 @@ class SubjectRun:
         slot = engine.position
         if slot is None:
             return None
-        block = engine.state["plan"][slot.stage_index]["blocks"][slot.block]
-        n_blocks = len(engine.state["plan"][slot.stage_index]["blocks"])
+        blocks = engine.state.plan[slot.stage_index]["blocks"]
+        block, n_blocks = blocks[slot.block], len(blocks)
         return {"stage": slot.stage, "stage_index": slot.stage_index, "block": slot.block,
                 "n_blocks": n_blocks, "condition": slot.condition, "epochs": block["epochs"],
                 "train": bool(block["train"])}

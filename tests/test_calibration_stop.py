@@ -11,7 +11,8 @@ from protocol_kit import rig_micro_protocol
 
 from tahsc.controller.training import CalibrationStopped, TrainConfig, calibrate_x
 from tahsc.protocol.engine import SubjectEngine
-from tahsc.protocol.participant import RecordingStopped, RigConfig
+from tahsc.rig.assembly import RigConfig
+from tahsc.rig.interface import RecordingStopped
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import make_rig_participant
 from tahsc.rig.demos import default_demos

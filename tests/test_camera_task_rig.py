@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from tahsc.controller.episode import EpisodeConfig, run_episode
-from tahsc.controller.training import CameraTask
+from tahsc.controller.camera_task import CameraTask
 from tahsc.rig.emulated import EmulatedRig
 from tahsc.rig.synthetic_camera import SyntheticCamera
 

@@ -89,7 +89,6 @@ def test_changes_make_new_states() -> None:
     t = s.with_changes(cursor=s.cursor + 1, pending_commit=None)
     assert (s.cursor, s.pending_commit) == (2, 3) and (t.cursor, t.pending_commit) == (3, None)
     assert t.to_dict()["pending"] is None and t == replace(s, cursor=3, pending_commit=None)
-    assert s["plan"] == s.plan  # what study/runner.py reads until it uses the attribute
 
 
 def _study(tmp: Path, name: str) -> Path:
