@@ -33,6 +33,8 @@ import numpy as np
 if TYPE_CHECKING:  # torch itself is imported where a path runs (start-up time)
     import torch
 
+    from tahsc.controller.vgg16 import ConvBackend
+
 PATHS = ("torch", "auto", "auto-fallback", "onnxruntime", "opencv")
 """torch: VGG16Base(conv_backend="mkldnn"), the reference; auto: today's plan (docs/camera.md);
 auto-fallback: "auto" as it runs where NNPACK's inference entry point is not reachable (a torch
@@ -123,12 +125,12 @@ def onnx_model_file(
     return path
 
 
-def _torch_path(conv_backend: str, seed: int, precomputed: bool = True) -> Callable[[np.ndarray], np.ndarray]:
+def _torch_path(conv_backend: ConvBackend, seed: int, precomputed: bool = True) -> Callable[[np.ndarray], np.ndarray]:
     import torch
 
     from tahsc.controller.vgg16 import VGG16Base
 
-    base = VGG16Base(conv_backend=conv_backend, seed=seed)  # type: ignore[arg-type]
+    base = VGG16Base(conv_backend=conv_backend, seed=seed)
     if not precomputed:
         base._nnpack_precomputed = False  # as where nnp_convolution_inference is not reachable
 

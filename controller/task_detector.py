@@ -13,7 +13,7 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Hashable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import cv2
 import numpy as np
@@ -114,7 +114,7 @@ class TaskDetector:
                     f"{BACKEND_ENV_VAR}={env_backend!r}: must be auto, nnpack, mkldnn or "
                     "winograd (`python -m bench.vision` shows which is fastest here), or unset"
                 )
-            conv_backend = env_backend  # type: ignore[assignment]
+            conv_backend = cast(ConvBackend, env_backend)  # one of them: checked above
         self.base = VGG16Base(conv_backend=conv_backend, seed=seed)
         if weights_path is None:
             env = os.environ.get(WEIGHTS_ENV_VAR, "").strip()
