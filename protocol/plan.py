@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from tahsc.controller.algorithm1 import DIRECTIONS, schedule
 from tahsc.protocol.schema import Protocol
 from tahsc.protocol.seeds import derive_seed
 
@@ -262,19 +263,16 @@ def condition_order(plan: list[dict[str, Any]]) -> list[str]:
 
 
 def plan_slots(plan: list[dict[str, Any]]) -> list[Slot]:
-    """Every episode of the plan, in run order. A training block's epoch e has two `train`
-    episodes, then, if `test_every` divides e, two `test` episodes (the testing epoch)."""
+    """Every episode of the plan, in run order: each block's epochs as Algorithm 1 schedules them
+    (`controller.algorithm1.schedule`: a training block's epoch e is a training epoch, then a
+    testing epoch when `test_every` divides e), one episode per direction."""
     slots: list[Slot] = []
     for si, stage in enumerate(plan):
         for bi, b in enumerate(stage["blocks"]):
-            for epoch in range(1, b["epochs"] + 1):
-                phases = ["train"] if b["train"] else ["test"]
-                if b["train"] and b["test_every"] and epoch % b["test_every"] == 0:
-                    phases.append("test")
-                for phase in phases:
-                    for episode in (0, 1):
-                        slots.append(Slot(len(slots), si, stage["stage"], bi, b["condition"],
-                                          epoch, phase, episode, bool(b["train"])))
+            for epoch, phase in schedule(b["epochs"], b["test_every"], train=bool(b["train"])):
+                for episode in range(len(DIRECTIONS)):
+                    slots.append(Slot(len(slots), si, stage["stage"], bi, b["condition"],
+                                      epoch, phase.value, episode, bool(b["train"])))
     return slots
 
 
