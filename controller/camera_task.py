@@ -11,6 +11,7 @@ import numpy as np
 
 from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
 from tahsc.controller.task_head import feature_statistics
+from tahsc.rig.camera.task_image import save_task_image
 from tahsc.rig.interface import Rig
 
 
@@ -38,9 +39,6 @@ class CameraTask:
         self.episodes += 1
         feats = self.detector.episode_features(self.episodes, frame)
         if self.frame_dir is not None:
-            # deferred: the rig.camera package imports the webcam's device module
-            from tahsc.rig.camera import save_task_image
-
             save_task_image(frame, f"{self.frame_dir}/episode-{self.episodes:04d}.png")
         info["task_frame"] = self.episodes
         self.seen.append(feats)

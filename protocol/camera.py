@@ -34,6 +34,7 @@ from tahsc.controller.training import RLController
 from tahsc.files import sha256_hex
 from tahsc.protocol.context import EngineError, SessionContext
 from tahsc.protocol.engine_state import CameraRecord, TaskExample
+from tahsc.rig.camera.task_image import load_task_image, save_task_image
 from tahsc.vocabulary import Outcome, Samples, TaskSource
 
 _DETECTORS: dict[tuple[Any, ...], TaskDetector] = {}
@@ -118,9 +119,6 @@ class CameraSource:
         hit = self._by_image.get(image)
         if hit is not None:
             return hit.copy()
-        # deferred: the rig.camera package imports the webcam's device module
-        from tahsc.rig.camera import load_task_image
-
         feats = self.detector.features(load_task_image(Path(data_dir) / image))
         self._by_image[image] = feats
         return feats.copy()
@@ -216,9 +214,6 @@ class EngineCamera:
         the data dir, as the episodes table's `first_frame_path` holds it."""
         if frame is None:
             return None
-        # deferred: the rig.camera package imports the webcam's device module
-        from tahsc.rig.camera import save_task_image
-
         ctx = self.ctx
         rel = f"frames/{ctx.subject}/session-{ctx.sid:05d}/{name}.png"
         save_task_image(frame, ctx.store.data_dir / rel)

@@ -15,8 +15,9 @@ import tahsc.protocol
 import tahsc.rig
 
 DEVICE_MODULES = ("tahsc.rig.touch", "tahsc.rig.dobot", "tahsc.rig.realtime", "tahsc.rig.real",
-                  "tahsc.rig.emulated", "tahsc.rig.camera", "tahsc.rig.check", "serial")
-"""Module name prefixes that drive or open a device (or the driver's pyserial)."""
+                  "tahsc.rig.emulated", "tahsc.rig.camera.webcam", "tahsc.rig.check", "serial")
+"""Module name prefixes that drive or open a device (or the driver's pyserial). rig.camera itself is
+not one: its task_image module is file handling, and the webcam loads on first use."""
 
 ABOVE_RIG = ("tahsc.protocol", "tahsc.simstudy", "tahsc.analysis", "tahsc.study")
 

@@ -1,13 +1,24 @@
-"""The real scene camera (a USB webcam through OpenCV) and the task image files."""
+"""The real scene camera (a USB webcam through OpenCV) and the task image files.
+
+`tahsc.rig.camera.task_image` is plain file handling and loads no device code; the webcam names
+(`WebcamCamera`, ...) are loaded from `tahsc.rig.camera.webcam` on first use (PEP 562), so
+importing this package for the task images does not import the device module."""
+
+from __future__ import annotations
+
+from typing import Any
 
 from tahsc.rig.camera.task_image import load_task_image, save_task_image
-from tahsc.rig.camera.webcam import CameraResolutionWarning, TimestampedFrame, WebcamCamera, default_backend
 
-__all__ = [
-    "CameraResolutionWarning",
-    "TimestampedFrame",
-    "WebcamCamera",
-    "default_backend",
-    "load_task_image",
-    "save_task_image",
-]
+_WEBCAM_NAMES = ("CameraResolutionWarning", "TimestampedFrame", "WebcamCamera", "default_backend")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WEBCAM_NAMES:
+        from tahsc.rig.camera import webcam  # the device module, loaded when it is asked for
+
+        return getattr(webcam, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = [*_WEBCAM_NAMES, "load_task_image", "save_task_image"]
