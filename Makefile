@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 export OMP_NUM_THREADS := 1
 export MKL_NUM_THREADS := 1
 
-.PHONY: install demo test test-postgres bench app clean
+.PHONY: install demo test test-postgres lint bench app clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH"; exit 1; }
@@ -38,6 +38,10 @@ test-postgres: $(STAMP)
 	@env=$$(sh .ci/postgres.sh start) || exit 1; eval "$$env"; \
 	trap 'sh .ci/postgres.sh stop "$$TAHSC_TEST_PG_DIR"' EXIT; \
 	$(BIN)/python -m pytest -q -p no:xdist tests/test_subjects_postgres.py tests/test_postgres_study.py
+
+# ruff format --check, ruff check, mypy on the packages (.ci/lint; docs/development.md, "Lint")
+lint: $(STAMP)
+	bash .ci/lint
 
 bench: $(STAMP)
 	$(BIN)/pip install -e '.[dev,bench]' >/dev/null

@@ -75,8 +75,13 @@ class ActorSnapshot:
         self.task = None
         if actor.task_input is not None:
             ti = actor.task_input
-            self.task = (ti.n_pos, sd["task_input.feat_mean"], sd["task_input.feat_std"],
-                         sd["task_input.head.dense.weight"].T.copy(), sd["task_input.head.dense.bias"])
+            self.task = (
+                ti.n_pos,
+                sd["task_input.feat_mean"],
+                sd["task_input.feat_std"],
+                sd["task_input.head.dense.weight"].T.copy(),
+                sd["task_input.head.dense.bias"],
+            )
         self.w1, self.b1 = sd["l1.weight"].T.copy(), sd["l1.bias"]
         self.w2, self.b2 = sd["l2.weight"].T.copy(), sd["l2.bias"]
         self.w3, self.b3 = sd["l3.weight"].T.copy(), sd["l3.bias"]
@@ -98,8 +103,15 @@ class ActorSnapshot:
 class DDPG:
     """Actor, critic, their targets and optimizers, and the replay buffer."""
 
-    def __init__(self, obs_dim: int, act_dim: int = 3, config: DDPGConfig | None = None, seed: int = 0,
-                 feature_dim: int = 0, task_dim: int = 1):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int = 3,
+        config: DDPGConfig | None = None,
+        seed: int = 0,
+        feature_dim: int = 0,
+        task_dim: int = 1,
+    ):
         """feature_dim > 0: the last feature_dim entries of the observation are camera features,
         turned into the task code by a dense task head in each network (trained by its loss)."""
         self.config = c = config or DDPGConfig()
@@ -127,8 +139,9 @@ class DDPG:
             # the critic's task head has an optimizer of its own (its own kind and learning rate)
             head = list(self.critic.task_input.head.parameters())
             head_ids = {id(p) for p in head}
-            self.critic_opt = torch.optim.Adam([p for p in self.critic.parameters() if id(p) not in head_ids],
-                                               lr=c.critic_lr, fused=True)
+            self.critic_opt = torch.optim.Adam(
+                [p for p in self.critic.parameters() if id(p) not in head_ids], lr=c.critic_lr, fused=True
+            )
             lr = c.critic_lr if c.task_head_lr is None else c.task_head_lr
             self.head_opt = torch.optim.AdamW(head, lr=lr, weight_decay=c.task_head_weight_decay, fused=True)
         else:
@@ -288,14 +301,25 @@ class DDPG:
     # --- checkpoints: everything needed to continue exactly where training stopped
     def state_dict(self) -> dict:
         return {
-            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "buffer": self.buffer.state_dict(), "updates": torch.tensor(self.updates),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "updates": torch.tensor(self.updates),
             "torch_rng": torch.get_rng_state(),
             **({"task_head_opt": self.head_opt.state_dict()} if self.head_opt is not None else {}),
-            **({"task_aux_features": self._aux_feats, "task_aux_displacements": self._aux_targets,
-                "task_aux_rng": self._aux_gen.get_state()} if self.task_aux else {}),
+            **(
+                {
+                    "task_aux_features": self._aux_feats,
+                    "task_aux_displacements": self._aux_targets,
+                    "task_aux_rng": self._aux_gen.get_state(),
+                }
+                if self.task_aux
+                else {}
+            ),
         }
 
     def load_state_dict(self, sd: dict) -> None:

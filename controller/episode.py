@@ -182,8 +182,11 @@ def run_episode(
             )
             rig.clock.tick()
             m, s = rig.master.read(), rig.slave.read()
-            if not (np.all(np.isfinite(m.position_mm)) and np.all(np.isfinite(m.velocity_mm_s))
-                    and np.all(np.isfinite(s.position_mm))):
+            if not (
+                np.all(np.isfinite(m.position_mm))
+                and np.all(np.isfinite(m.velocity_mm_s))
+                and np.all(np.isfinite(s.position_mm))
+            ):
                 raise RigFault("non-finite position or velocity read from the rig")
             felt = force if m.force_n is None else np.asarray(m.force_n, dtype=np.float64)
             r = assistive_reward(felt, m.velocity_mm_s, x=config.x_mm_s, f_max=f_max)

@@ -57,8 +57,15 @@ def _state_input(obs_dim: int, feature_dim: int, task_dim: int) -> tuple[nn.Modu
 
 
 class Actor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int = 3, hidden: tuple[int, int] = (400, 300), squash: str = "radial",
-                 feature_dim: int = 0, task_dim: int = 1):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int = 3,
+        hidden: tuple[int, int] = (400, 300),
+        squash: str = "radial",
+        feature_dim: int = 0,
+        task_dim: int = 1,
+    ):
         super().__init__()
         if squash not in ("radial", "tanh"):
             raise ValueError(f"actor squash must be 'radial' or 'tanh', got {squash!r}")
@@ -95,8 +102,14 @@ def _uninitialised_linear(in_features: int, out_features: int, bias: bool = True
 
 
 class Critic(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int = 3, hidden: tuple[int, int] = (400, 300),
-                 feature_dim: int = 0, task_dim: int = 1):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int = 3,
+        hidden: tuple[int, int] = (400, 300),
+        feature_dim: int = 0,
+        task_dim: int = 1,
+    ):
         super().__init__()
         self.task_input, in_dim = _state_input(obs_dim, feature_dim, task_dim)
         self.l1 = nn.Linear(in_dim, hidden[0])

@@ -103,8 +103,14 @@ def load_policy(data: bytes | str | Path) -> LoadedPolicy:
             f"{where}: weights checksum mismatch (metadata says {meta.get('weights_sha256')}, "
             f"weights hash to {actual}); the file is corrupt or was altered"
         )
-    actor = Actor(int(arch["obs_dim"]), int(arch["act_dim"]), tuple(arch["hidden"]), arch["squash"],
-                  int(arch.get("feature_dim", 0)), int(arch.get("task_dim", 1)))
+    actor = Actor(
+        int(arch["obs_dim"]),
+        int(arch["act_dim"]),
+        tuple(arch["hidden"]),
+        arch["squash"],
+        int(arch.get("feature_dim", 0)),
+        int(arch.get("task_dim", 1)),
+    )
     try:
         actor.load_state_dict(sd)
     except RuntimeError as e:
@@ -123,8 +129,9 @@ def policy_task_source(metadata: dict) -> TaskSource:
         try:
             return TaskSource(recorded)
         except ValueError:
-            raise PolicyFileError(f"policy metadata: architecture.task_source must be one of "
-                                  f"{', '.join(TaskSource)}, got {recorded!r}") from None
+            raise PolicyFileError(
+                f"policy metadata: architecture.task_source must be one of {', '.join(TaskSource)}, got {recorded!r}"
+            ) from None
     return TaskSource.CAMERA if int(arch.get("feature_dim", 0) or 0) > 0 else TaskSource.GIVEN
 
 

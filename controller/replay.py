@@ -111,8 +111,13 @@ class ReplayBuffer:
         rew = np.asarray(rew, dtype=np.float32).reshape(-1, 1)
         absorbing = np.asarray(absorbing, dtype=np.float32).reshape(-1, 1)
         n = len(obs)
-        for name, x, w in (("obs", obs, self.obs_dim), ("next_obs", next_obs, self.obs_dim),
-                           ("act", act, self.act_dim), ("rew", rew, 1), ("absorbing", absorbing, 1)):
+        for name, x, w in (
+            ("obs", obs, self.obs_dim),
+            ("next_obs", next_obs, self.obs_dim),
+            ("act", act, self.act_dim),
+            ("rew", rew, 1),
+            ("absorbing", absorbing, 1),
+        ):
             if x.shape != (n, w):
                 raise ValueError(f"add_batch: {name} has shape {x.shape}, expected {(n, w)}")
         pos0 = self.pos
@@ -152,9 +157,13 @@ class ReplayBuffer:
         n = self.size
         if self.feature_dim == 0:
             return {
-                "obs": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
-                "next_obs": self.next_obs[:n].clone(), "absorbing": self.absorbing[:n].clone(),
-                "pos": torch.tensor(self.pos), "gen": self.gen.get_state(),
+                "obs": self.obs[:n].clone(),
+                "act": self.act[:n].clone(),
+                "rew": self.rew[:n].clone(),
+                "next_obs": self.next_obs[:n].clone(),
+                "absorbing": self.absorbing[:n].clone(),
+                "pos": torch.tensor(self.pos),
+                "gen": self.gen.get_state(),
             }
         # only the rows in use, in table order (so a loaded buffer writes the same state back)
         live = np.flatnonzero(self._refs > 0)
@@ -163,10 +172,15 @@ class ReplayBuffer:
         index = torch.from_numpy(remap)[self.feature_index[:n]]
         return {
             "format": FEATURE_FORMAT,
-            "obs_positions": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
-            "next_obs_positions": self.next_obs[:n].clone(), "absorbing": self.absorbing[:n].clone(),
-            "feature_index": index, "features": self.features[torch.from_numpy(live)].clone(),
-            "pos": torch.tensor(self.pos), "gen": self.gen.get_state(),
+            "obs_positions": self.obs[:n].clone(),
+            "act": self.act[:n].clone(),
+            "rew": self.rew[:n].clone(),
+            "next_obs_positions": self.next_obs[:n].clone(),
+            "absorbing": self.absorbing[:n].clone(),
+            "feature_index": index,
+            "features": self.features[torch.from_numpy(live)].clone(),
+            "pos": torch.tensor(self.pos),
+            "gen": self.gen.get_state(),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -175,8 +189,10 @@ class ReplayBuffer:
         fmt = sd.get("format")
         if self.feature_dim == 0:
             if fmt is not None:
-                raise ValueError(f"replay buffer state in format {fmt!r} (with a feature table) does not fit "
-                                 "a buffer without camera features")
+                raise ValueError(
+                    f"replay buffer state in format {fmt!r} (with a feature table) does not fit "
+                    "a buffer without camera features"
+                )
             n = len(sd["obs"])
             for k in ("obs", "act", "rew", "next_obs", "absorbing"):
                 getattr(self, k)[:n] = sd[k]
@@ -189,14 +205,18 @@ class ReplayBuffer:
         elif fmt == FEATURE_FORMAT:
             self._load_table(sd)
         else:
-            raise ValueError(f"replay buffer state in format {fmt!r}: this code reads {FEATURE_FORMAT!r} "
-                             "and the earlier full-observation format")
+            raise ValueError(
+                f"replay buffer state in format {fmt!r}: this code reads {FEATURE_FORMAT!r} "
+                "and the earlier full-observation format"
+            )
         self.pos = int(sd["pos"])
         self.gen.set_state(sd["gen"])
 
     def _check_rows(self, n: int, what: str) -> None:
         if n > self.capacity:
-            raise ValueError(f"replay buffer state holds {n} transitions ({what}), more than the capacity {self.capacity}")
+            raise ValueError(
+                f"replay buffer state holds {n} transitions ({what}), more than the capacity {self.capacity}"
+            )
 
     def _load_full(self, sd: dict) -> None:
         n = len(sd["obs"])
@@ -206,17 +226,24 @@ class ReplayBuffer:
                 raise ValueError(f"replay buffer state: {k} has shape {tuple(sd[k].shape)}, expected {(n, w)}")
         self.size, self.pos = 0, 0
         self._clear_features()
-        self.add_batch(sd["obs"].numpy(), sd["act"].numpy(), sd["rew"].numpy(), sd["next_obs"].numpy(),
-                       sd["absorbing"].numpy())
+        self.add_batch(
+            sd["obs"].numpy(), sd["act"].numpy(), sd["rew"].numpy(), sd["next_obs"].numpy(), sd["absorbing"].numpy()
+        )
 
     def _load_table(self, sd: dict) -> None:
         n = len(sd["obs_positions"])
         self._check_rows(n, FEATURE_FORMAT)
         feats, index = sd["features"], sd["feature_index"]
         p = self.obs_dim - self.feature_dim
-        shapes = {"obs_positions": (n, p), "next_obs_positions": (n, p), "act": (n, self.act_dim),
-                  "rew": (n, 1), "absorbing": (n, 1), "feature_index": (n, 2),
-                  "features": (len(feats), self.feature_dim)}
+        shapes = {
+            "obs_positions": (n, p),
+            "next_obs_positions": (n, p),
+            "act": (n, self.act_dim),
+            "rew": (n, 1),
+            "absorbing": (n, 1),
+            "feature_index": (n, 2),
+            "features": (len(feats), self.feature_dim),
+        }
         for k, shape in shapes.items():
             if tuple(sd[k].shape) != shape:
                 raise ValueError(f"replay buffer state: {k} has shape {tuple(sd[k].shape)}, expected {shape}")
@@ -234,8 +261,13 @@ class ReplayBuffer:
                 raise ValueError("replay buffer state: its feature table has a repeated or unused row")
             self._rows[key] = row
         self._free = list(range(len(self.features) - 1, k - 1, -1))
-        for name, k_ in (("obs", "obs_positions"), ("act", "act"), ("rew", "rew"),
-                         ("next_obs", "next_obs_positions"), ("absorbing", "absorbing")):
+        for name, k_ in (
+            ("obs", "obs_positions"),
+            ("act", "act"),
+            ("rew", "rew"),
+            ("next_obs", "next_obs_positions"),
+            ("absorbing", "absorbing"),
+        ):
             getattr(self, name)[:n] = sd[k_]
         self.feature_index[:n] = index
         self.size = n

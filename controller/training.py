@@ -94,10 +94,15 @@ class CalibrationStopped(Exception):
     """`calibrate_x` was stopped by its `should_stop` (the app's pause): no x was measured."""
 
 
-def calibrate_x(rig: Rig, config: TrainConfig, seed: int = 0, task: TaskFn | None = None,
-                on_episode: Callable[[EpisodeResult], None] | None = None,
-                should_stop: Callable[[], bool] | None = None,
-                on_step: Callable[[int, np.ndarray], None] | None = None) -> float:
+def calibrate_x(
+    rig: Rig,
+    config: TrainConfig,
+    seed: int = 0,
+    task: TaskFn | None = None,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    on_step: Callable[[int, np.ndarray], None] | None = None,
+) -> float:
     """x = the largest user speed observed while random forces are applied (full-scale AR-p
     forces, no policy), over `calibration_episodes` episodes alternating directions (each passed
     to `on_episode` when given). `should_stop` and `on_step` go to every episode (the app's pause
@@ -108,8 +113,16 @@ def calibrate_x(rig: Rig, config: TrainConfig, seed: int = 0, task: TaskFn | Non
     for i in range(config.calibration_episodes):
         if should_stop is not None and should_stop():
             raise CalibrationStopped(f"the calibration of x was stopped before its episode {i + 1}")
-        r = run_episode(rig, 1 if i % 2 == 0 else -1, lambda o: np.zeros(3), ep, noise=noise, task=task,
-                        should_stop=should_stop, on_step=on_step)
+        r = run_episode(
+            rig,
+            1 if i % 2 == 0 else -1,
+            lambda o: np.zeros(3),
+            ep,
+            noise=noise,
+            task=task,
+            should_stop=should_stop,
+            on_step=on_step,
+        )
         if should_stop is not None and should_stop():
             raise CalibrationStopped(f"the calibration of x was stopped during its episode {i + 1}")
         if on_episode is not None:

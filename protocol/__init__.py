@@ -10,8 +10,21 @@ from tahsc.protocol.schema import Protocol, ProtocolError, load_protocol, parse_
 from tahsc.protocol.study import create_simulated_study, run_simulated_study
 
 __all__ = [
-    "EngineError", "EngineState", "EpisodeRecord", "Participant", "Protocol", "ProtocolError",
-    "SimulatedParticipant", "Slot", "SubjectEngine", "create_simulated_study", "load_protocol",
-    "parse_protocol", "plan_slots", "run_simulated_study", "shipped_protocol", "simulator_label",
+    "EngineError",
+    "EngineState",
+    "EpisodeRecord",
+    "Participant",
+    "Protocol",
+    "ProtocolError",
+    "SimulatedParticipant",
+    "Slot",
+    "SubjectEngine",
+    "create_simulated_study",
+    "load_protocol",
+    "parse_protocol",
+    "plan_slots",
+    "run_simulated_study",
+    "shipped_protocol",
+    "simulator_label",
     "subject_plan",
 ]

@@ -46,13 +46,20 @@ def detector_identity(detector: TaskDetector) -> dict[str, Any]:
     and the VGG16 weights: `{"source": "random", "seed": s}` or `{"source": "file", "sha256": h}`
     (never the file's path, which differs between computers)."""
     info = detector.weights_info
-    weights = ({"source": "random", "seed": int(info["seed"])} if info["source"] == "random"
-               else {"source": "file", "sha256": str(info["sha256"])})
-    return {"mode": detector.mode, "feature_dim": int(detector.feature_dim),
-            "input_px": TASK_IMAGE_SIZE_PX, "weights": weights,
-            # provenance only (`same_features` ignores it): the kernel each convolution ran on;
-            # kernels agree to ~1e-6 relative, so a policy is not refused over them
-            "kernels": detector.base.layer_plan(TASK_IMAGE_SIZE_PX)}
+    weights = (
+        {"source": "random", "seed": int(info["seed"])}
+        if info["source"] == "random"
+        else {"source": "file", "sha256": str(info["sha256"])}
+    )
+    return {
+        "mode": detector.mode,
+        "feature_dim": int(detector.feature_dim),
+        "input_px": TASK_IMAGE_SIZE_PX,
+        "weights": weights,
+        # provenance only (`same_features` ignores it): the kernel each convolution ran on;
+        # kernels agree to ~1e-6 relative, so a policy is not refused over them
+        "kernels": detector.base.layer_plan(TASK_IMAGE_SIZE_PX),
+    }
 
 
 def describe_identity(identity: dict[str, Any] | None) -> str:
@@ -60,10 +67,15 @@ def describe_identity(identity: dict[str, Any] | None) -> str:
     if not identity:
         return "no recorded task detector"
     w = identity.get("weights") or {}
-    weights = (f"random VGG16 weights (seed {w.get('seed')})" if w.get("source") == "random"
-               else f"the VGG16 weights file with sha256 {str(w.get('sha256'))[:16]}...")
-    return (f"{weights}, mode {identity.get('mode')!r}, {identity.get('feature_dim')} features, "
-            f"{identity.get('input_px')} px input")
+    weights = (
+        f"random VGG16 weights (seed {w.get('seed')})"
+        if w.get("source") == "random"
+        else f"the VGG16 weights file with sha256 {str(w.get('sha256'))[:16]}..."
+    )
+    return (
+        f"{weights}, mode {identity.get('mode')!r}, {identity.get('feature_dim')} features, "
+        f"{identity.get('input_px')} px input"
+    )
 
 
 def same_features(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:
@@ -88,11 +100,16 @@ class CameraSource:
                 # random weights are the norm here (no ImageNet file can be downloaded at run
                 # time); the identity records it, and the policy metadata says so
                 warnings.simplefilter("ignore", RandomFeaturesWarning)
-                detector = TaskDetector(seed=int(detector_seed), conv_backend=conv_backend or "auto",  # type: ignore[arg-type]
-                                        num_threads=None)
+                detector = TaskDetector(
+                    seed=int(detector_seed),
+                    conv_backend=conv_backend or "auto",  # type: ignore[arg-type]
+                    num_threads=None,
+                )
             if detector.mode != "first":
-                raise ValueError("the study engine's camera task source takes the first frame's "
-                                 f"features (mode 'first'), not {detector.mode!r}")
+                raise ValueError(
+                    "the study engine's camera task source takes the first frame's "
+                    f"features (mode 'first'), not {detector.mode!r}"
+                )
             _DETECTORS[key] = detector
         self.detector = detector
         self.identity = detector_identity(detector)
@@ -164,8 +181,9 @@ class EngineCamera:
         if not ctx.participant.has_camera:
             raise EngineError(
                 f"the study {ctx.study!r} takes its task code from the camera ([task] source = "
-                f"\"camera\") but {ctx.subject}'s {ctx.participant.rig_name} rig has no camera "
-                "(the real rig: set $TAHSC_CAMERA to the scene camera)")
+                f'"camera") but {ctx.subject}\'s {ctx.participant.rig_name} rig has no camera '
+                "(the real rig: set $TAHSC_CAMERA to the scene camera)"
+            )
         if self.source is None:
             backend = None if recorded is None else recorded.conv_backend
             try:
@@ -177,7 +195,8 @@ class EngineCamera:
                 f"the running session of {ctx.subject} started with the task detector on {describe_identity(recorded.detector)}; this computer's "
                 f"detector runs on {describe_identity(self.source.identity)}. Its policy and "
                 "feature statistics fit the first only: set $TAHSC_VGG16_WEIGHTS as when the "
-                "session started, or abort the session and start over")
+                "session started, or abort the session and start over"
+            )
 
     def record(self) -> CameraRecord | None:
         """The new session's camera record (None: not a camera study)."""
@@ -208,8 +227,7 @@ class EngineCamera:
         """The last episode's (task image, features), or (None, None)."""
         return self.task_frame or (None, None)
 
-    def save_task_image(self, name: str, frame: np.ndarray | None,
-                        features: np.ndarray | None) -> str | None:
+    def save_task_image(self, name: str, frame: np.ndarray | None, features: np.ndarray | None) -> str | None:
         """Store a task image under the data dir (PNG, atomic); returns its path relative to
         the data dir, as the episodes table's `first_frame_path` holds it."""
         if frame is None:
@@ -221,8 +239,7 @@ class EngineCamera:
             self.source.remember(rel, features)
         return rel
 
-    def calibration_recorder(self, attempt: int,
-                             examples: list[TaskExample]) -> Callable[[EpisodeResult], None] | None:
+    def calibration_recorder(self, attempt: int, examples: list[TaskExample]) -> Callable[[EpisodeResult], None] | None:
         """`calibrate_x`'s `on_episode` in a camera study: each calibration episode's task image
         is stored, and (if it ran) it becomes an example for the feature statistics and the task
         head's auxiliary loss. None: not a camera study."""
@@ -233,8 +250,7 @@ class EngineCamera:
             frame, feats = self.take_frame()
             self.task_frame = None
             self._calibration_episodes += 1
-            rel = self.save_task_image(f"calibration-{attempt:02d}-{self._calibration_episodes:03d}",
-                                       frame, feats)
+            rel = self.save_task_image(f"calibration-{attempt:02d}-{self._calibration_episodes:03d}", frame, feats)
             if rel is not None and r.outcome != Outcome.FAILED and r.steps > 1:
                 examples.append(task_example(self.ctx.store.data_dir, rel, r, "calibration"))
 
@@ -254,8 +270,10 @@ class EngineCamera:
             path = data_dir / e.image
             data = path.read_bytes() if path.exists() else b""
             if sha256_hex(data) != e.sha256:
-                raise EngineError(f"task image {path} of {self.ctx.subject} is missing or does not "
-                                  "match its recorded sha256; restore it from a backup")
+                raise EngineError(
+                    f"task image {path} of {self.ctx.subject} is missing or does not "
+                    "match its recorded sha256; restore it from a backup"
+                )
             rows.append(self.source.image_features(data_dir, e.image))
         return np.array(rows, dtype=np.float64)
 
@@ -275,8 +293,10 @@ class EngineCamera:
                 net.task_input.head.load_state_dict(ti.head.state_dict())
         else:
             if len(feats) < 2:
-                raise EngineError(f"{self.ctx.subject}: the camera task source needs the first frames "
-                                  f"of at least 2 unassisted episodes before training, got {len(feats)}")
+                raise EngineError(
+                    f"{self.ctx.subject}: the camera task source needs the first frames "
+                    f"of at least 2 unassisted episodes before training, got {len(feats)}"
+                )
             agent.set_feature_statistics(*feature_statistics(feats, config.task_feature_norm))
         omega = config.episode.omega_mm
         for f, e in zip(feats, examples):
@@ -298,5 +318,4 @@ class EngineCamera:
         }
 
 
-__all__ = ["CameraSource", "EngineCamera", "describe_identity", "detector_identity", "same_features",
-           "task_example"]
+__all__ = ["CameraSource", "EngineCamera", "describe_identity", "detector_identity", "same_features", "task_example"]

@@ -57,7 +57,7 @@ class PathField:
     """Direction (+1 / -1) -> (PATH_SAMPLES, 3) mean haptic path, mm."""
 
     @classmethod
-    def from_demos(cls, demos: DemoSet) -> "PathField":
+    def from_demos(cls, demos: DemoSet) -> PathField:
         return cls({d: mean_path(demos, d) for d in (1, -1)})
 
     def action(self, direction: int, haptic_mm: np.ndarray) -> np.ndarray:
@@ -93,8 +93,12 @@ def mean_path(demos: DemoSet, direction: int, n: int = PATH_SAMPLES) -> np.ndarr
 def population_subject(protocol: Protocol, population: Population, index: int) -> SimulatedSubject:
     """Subject `index` built as a simulated study builds them (protocol.study.simulated_subject),
     from `population`."""
-    return SimulatedSubject(population.traits(index), seed=derive_seed(population.seed, index, "demos"),
-                            sim=protocol.sim_config(), duration_scale=protocol.simulation.duration_scale)
+    return SimulatedSubject(
+        population.traits(index),
+        seed=derive_seed(population.seed, index, "demos"),
+        sim=protocol.sim_config(),
+        duration_scale=protocol.simulation.duration_scale,
+    )
 
 
 def episodes_before_post(protocol: Protocol) -> int:
@@ -110,8 +114,16 @@ def episodes_before_post(protocol: Protocol) -> int:
     return n
 
 
-def epoch_times(subject: SimulatedSubject, demos: DemoSet, field: PathField | None, *,
-                episode: EpisodeConfig, rig_seed: int, epochs: int, episodes_done: int) -> np.ndarray:
+def epoch_times(
+    subject: SimulatedSubject,
+    demos: DemoSet,
+    field: PathField | None,
+    *,
+    episode: EpisodeConfig,
+    rig_seed: int,
+    epochs: int,
+    episodes_done: int,
+) -> np.ndarray:
     """Epoch times (s) of `subject` under `field` (None: no assistance), `epochs` epochs."""
     rig = subject.make_rig(demos, seed=rig_seed)
     subject.practise(rig, episodes_done)
@@ -124,10 +136,16 @@ def epoch_times(subject: SimulatedSubject, demos: DemoSet, field: PathField | No
     return times
 
 
-def ceiling_table(protocol: Protocol | str | Path, n_subjects: int, spread: float | None = None, *,
-                  seed: int = 0, epochs: int = DEFAULT_EPOCHS,
-                  around: tuple[SubjectTraits, ...] = (),
-                  progress: Callable[[int, int], None] | None = None) -> pd.DataFrame:
+def ceiling_table(
+    protocol: Protocol | str | Path,
+    n_subjects: int,
+    spread: float | None = None,
+    *,
+    seed: int = 0,
+    epochs: int = DEFAULT_EPOCHS,
+    around: tuple[SubjectTraits, ...] = (),
+    progress: Callable[[int, int], None] | None = None,
+) -> pd.DataFrame:
     """The ceiling of subjects 1..n_subjects of the population `Population(seed, spread, around)`
     (spread None = the protocol's `[simulation] spread`): one row per subject, columns
     CEILING_COLUMNS. progress(subjects done, subjects) after each subject."""
@@ -150,22 +168,32 @@ def ceiling_table(protocol: Protocol | str | Path, n_subjects: int, spread: floa
     for index in range(1, int(n_subjects) + 1):
         subject = population_subject(protocol, population, index)
         demos = subject.demonstrations(n_demos)
-        fields_ = {"none": None, "subject0_field": subject0_field,
-                   "own_field": PathField.from_demos(demos)}
+        fields_ = {"none": None, "subject0_field": subject0_field, "own_field": PathField.from_demos(demos)}
         rig_seed = derive_seed(population.seed, index, "rig")
-        mean = {name: float(epoch_times(subject, demos, f, episode=episode, rig_seed=rig_seed,
-                                        epochs=int(epochs), episodes_done=done).mean())
-                for name, f in fields_.items()}
-        rows.append({"subject": f"S{index:02d}", "spread": population.spread,
-                     "none_s": mean["none"], "subject0_field_s": mean["subject0_field"],
-                     "own_field_s": mean["own_field"],
-                     "personal_gain_s": mean["subject0_field"] - mean["own_field"]})
+        mean = {
+            name: float(
+                epoch_times(
+                    subject, demos, f, episode=episode, rig_seed=rig_seed, epochs=int(epochs), episodes_done=done
+                ).mean()
+            )
+            for name, f in fields_.items()
+        }
+        rows.append(
+            {
+                "subject": f"S{index:02d}",
+                "spread": population.spread,
+                "none_s": mean["none"],
+                "subject0_field_s": mean["subject0_field"],
+                "own_field_s": mean["own_field"],
+                "personal_gain_s": mean["subject0_field"] - mean["own_field"],
+            }
+        )
         if progress is not None:
             progress(index, int(n_subjects))
     return pd.DataFrame(rows, columns=list(CEILING_COLUMNS))
 
 
-def ceiling_figure(table: pd.DataFrame) -> "Figure":
+def ceiling_figure(table: pd.DataFrame) -> Figure:
     """Per subject, the mean epoch time with no assistance, Subject 0's field and their own
     field (bars), and the personal gain (subject0_field_s - own_field_s) written above each
     subject. A matplotlib Figure, built without pyplot."""
@@ -175,8 +203,11 @@ def ceiling_figure(table: pd.DataFrame) -> "Figure":
     ax = fig.add_subplot()
     x = np.arange(len(table))
     width = 0.27
-    labels = {"none_s": "no assistance", "subject0_field_s": "field along Subject 0's path",
-              "own_field_s": "field along their own path"}
+    labels = {
+        "none_s": "no assistance",
+        "subject0_field_s": "field along Subject 0's path",
+        "own_field_s": "field along their own path",
+    }
     colours = {"none_s": "0.7", "subject0_field_s": "tab:orange", "own_field_s": "tab:blue"}
     for k, col in enumerate(labels):
         ax.bar(x + (k - 1) * width, table[col], width, label=labels[col], color=colours[col])
@@ -187,8 +218,10 @@ def ceiling_figure(table: pd.DataFrame) -> "Figure":
     ax.set_xticks(x, table["subject"])
     ax.set_ylabel("mean epoch time (s)")
     spreads = sorted(set(float(v) for v in table["spread"]))
-    ax.set_title(f"Personalization ceiling (spread {', '.join(f'{v:g}' for v in spreads)}; "
-                 f"numbers: personal gain, s per epoch)", fontsize=9)
+    ax.set_title(
+        f"Personalization ceiling (spread {', '.join(f'{v:g}' for v in spreads)}; numbers: personal gain, s per epoch)",
+        fontsize=9,
+    )
     ax.legend(fontsize=8, loc="lower right")
     return fig
 
@@ -203,6 +236,16 @@ def write_ceiling(table: pd.DataFrame, out: str | Path) -> tuple[Path, Path]:
     return csv, png
 
 
-__all__ = ["ASSISTANCES", "CEILING_COLUMNS", "DEFAULT_EPOCHS", "PathField", "ceiling_figure",
-           "ceiling_table", "epoch_times", "episodes_before_post", "mean_path", "population_subject",
-           "write_ceiling"]
+__all__ = [
+    "ASSISTANCES",
+    "CEILING_COLUMNS",
+    "DEFAULT_EPOCHS",
+    "PathField",
+    "ceiling_figure",
+    "ceiling_table",
+    "epoch_times",
+    "episodes_before_post",
+    "mean_path",
+    "population_subject",
+    "write_ceiling",
+]

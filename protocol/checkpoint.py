@@ -71,8 +71,12 @@ def set_global_rng_states(numpy_rng: list[Any], python_rng: list[Any]) -> None:
 
 def checkpoint_bytes(ck: Checkpoint) -> bytes:
     state = {
-        "noise": ck.noise, "rig_rng": ck.rig_rng, "numpy_rng": ck.numpy_rng,
-        "python_rng": ck.python_rng, "commit": ck.commit, "pending": ck.pending,
+        "noise": ck.noise,
+        "rig_rng": ck.rig_rng,
+        "numpy_rng": ck.numpy_rng,
+        "python_rng": ck.python_rng,
+        "commit": ck.commit,
+        "pending": ck.pending,
         "code_version": ck.code_version,
         **({} if ck.candidate is None else {"candidate": int(ck.candidate)}),
     }
@@ -98,9 +102,14 @@ def load_checkpoint_bytes(data: bytes, where: str = "checkpoint") -> Checkpoint:
     state = json.loads(payload["state_json"])
     samples = payload["pending_samples"].numpy()
     return Checkpoint(
-        agent=payload["agent"], noise=state["noise"], rig_rng=state["rig_rng"],
-        numpy_rng=state["numpy_rng"], python_rng=state["python_rng"], commit=int(state["commit"]),
-        pending=state["pending"], pending_samples=samples if state["pending"] is not None else None,
+        agent=payload["agent"],
+        noise=state["noise"],
+        rig_rng=state["rig_rng"],
+        numpy_rng=state["numpy_rng"],
+        python_rng=state["python_rng"],
+        commit=int(state["commit"]),
+        pending=state["pending"],
+        pending_samples=samples if state["pending"] is not None else None,
         code_version=str(state.get("code_version", "unknown")),
         candidate=None if state.get("candidate") is None else int(state["candidate"]),
     )

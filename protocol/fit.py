@@ -66,10 +66,24 @@ TWIN_REPLICATES = 10
 """How many times the twin runs the recorded unassisted schedule for the twin check."""
 UNASSISTED = "none"
 """The condition of the episodes without assistance (docs/data-tables.md)."""
-FITTED_TRAITS = ("k_u", "k_s", "stiffening", "tremor_mm_s", "practice_gain", "practice_episodes",
-                 "style.height_mm", "style.side_mm", "style.back_height_mm", "style.back_side_mm",
-                 "style.duration_s", "style.duration_sd_s", "style.speed_floor",
-                 "style.variability_mm", "style.endpoint_sd_mm", "style.tremor_mm")
+FITTED_TRAITS = (
+    "k_u",
+    "k_s",
+    "stiffening",
+    "tremor_mm_s",
+    "practice_gain",
+    "practice_episodes",
+    "style.height_mm",
+    "style.side_mm",
+    "style.back_height_mm",
+    "style.back_side_mm",
+    "style.duration_s",
+    "style.duration_sd_s",
+    "style.speed_floor",
+    "style.variability_mm",
+    "style.endpoint_sd_mm",
+    "style.tremor_mm",
+)
 """The traits the fit estimates (style.* are the DemoStyle fields)."""
 
 
@@ -233,21 +247,23 @@ class SubjectFit:
         return json.dumps({"format": FIT_FORMAT, **d}, indent=2) + "\n"
 
     @classmethod
-    def from_json(cls, text: str, source: str = "<fit>") -> "SubjectFit":
+    def from_json(cls, text: str, source: str = "<fit>") -> SubjectFit:
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:
             raise ValueError(f"{source}: not a subject fit file (invalid JSON: {e})") from None
         if not isinstance(d, dict) or d.get("format") != FIT_FORMAT:
-            raise ValueError(f"{source}: not a subject fit file (format {FIT_FORMAT}); "
-                             "write one with `tahsc subject fit`")
+            raise ValueError(
+                f"{source}: not a subject fit file (format {FIT_FORMAT}); write one with `tahsc subject fit`"
+            )
         try:
             traits = SubjectTraits.from_dict(d["traits"])
             twin = TwinCheck(**d["twin"])
             kw = {f.name: d[f.name] for f in fields(cls) if f.name not in ("traits", "twin")}
         except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{source}: damaged subject fit file ({e}); fit the subject again "
-                             "with `tahsc subject fit`") from None
+            raise ValueError(
+                f"{source}: damaged subject fit file ({e}); fit the subject again with `tahsc subject fit`"
+            ) from None
         for name in ("notes", "unassisted_episodes", "assisted_episodes", "demos"):
             kw[name] = tuple(kw[name])
         return cls(traits=traits, twin=twin, **kw)
@@ -317,11 +333,12 @@ def fit_episode(rec: Recording, demos: DemoSet, sim: SimConfig) -> EpisodeFit:
             k = float(u @ v.reshape(-1)) / max(float(u @ u), 1e-12)
             rss = float(((v.reshape(-1) - k * u) ** 2).sum())
         if best is None or rss < best.rss:
-            best = EpisodeFit(rec.episode_id, rec.direction, rec.episodes_done, j, k,
-                              float(u @ u), rss, tss, len(v), d)
+            best = EpisodeFit(rec.episode_id, rec.direction, rec.episodes_done, j, k, float(u @ u), rss, tss, len(v), d)
     if best is None:
-        raise ValueError(f"the recorded demonstrations have none in direction {rec.direction:+d}; "
-                         "the subject's familiarization is incomplete")
+        raise ValueError(
+            f"the recorded demonstrations have none in direction {rec.direction:+d}; "
+            "the subject's familiarization is incomplete"
+        )
     return best
 
 
@@ -360,8 +377,7 @@ def _standard_errors(sol: optimize.OptimizeResult, sigma2: float) -> list[float 
     return [float(math.sqrt(c)) if np.isfinite(c) and c >= 0 else None for c in np.diag(cov)]
 
 
-def practice_curve(fits: list[EpisodeFit], *, default_episodes: float = 60.0,
-                   alpha: float = 0.05) -> PracticeFit:
+def practice_curve(fits: list[EpisodeFit], *, default_episodes: float = 60.0, alpha: float = 0.05) -> PracticeFit:
     """The practice curve through the episodes' K_n. Weighting each K_n by its regressor's sum of
     squares makes this the per-step least squares with one curve instead of one K per episode.
 
@@ -375,8 +391,10 @@ def practice_curve(fits: list[EpisodeFit], *, default_episodes: float = 60.0,
     w = np.sqrt(np.array([f.weight for f in fits]))
     base_rss = float(sum(f.rss for f in fits))
     if not np.all(k > 0.0):
-        raise ValueError("an unassisted episode moved against the subject's own demonstration "
-                         "(a negative gain); the recordings do not fit the simulated user model")
+        raise ValueError(
+            "an unassisted episode moved against the subject's own demonstration "
+            "(a negative gain); the recordings do not fit the simulated user model"
+        )
 
     def curve(k0: float, g: float, tau: float) -> np.ndarray:
         return k0 * (1.0 + g * (1.0 - np.exp(-n / tau)))
@@ -385,14 +403,20 @@ def practice_curve(fits: list[EpisodeFit], *, default_episodes: float = 60.0,
     scale = max(float(k.mean()), 1e-3)
     full = None
     for tau in (10.0, default_episodes, 200.0):
-        sol = optimize.least_squares(lambda th: w * (curve(*th) - k), (float(k.min()), g0, tau),
-                                     bounds=([1e-6, 0.0, 1.0], [np.inf, 5.0, 1000.0]),
-                                     x_scale=[scale, 0.1, 30.0])
+        sol = optimize.least_squares(
+            lambda th: w * (curve(*th) - k),
+            (float(k.min()), g0, tau),
+            bounds=([1e-6, 0.0, 1.0], [np.inf, 5.0, 1000.0]),
+            x_scale=[scale, 0.1, 30.0],
+        )
         if full is None or sol.cost < full.cost:
             full = sol
-    fixed = optimize.least_squares(lambda th: w * (curve(th[0], th[1], default_episodes) - k),
-                                   (float(k.min()), g0), bounds=([1e-6, 0.0], [np.inf, 5.0]),
-                                   x_scale=[scale, 0.1])
+    fixed = optimize.least_squares(
+        lambda th: w * (curve(th[0], th[1], default_episodes) - k),
+        (float(k.min()), g0),
+        bounds=([1e-6, 0.0], [np.inf, 5.0]),
+        x_scale=[scale, 0.1],
+    )
     assert full is not None
     m = len(fits)
     bend_p = 1.0
@@ -402,12 +426,18 @@ def practice_curve(fits: list[EpisodeFit], *, default_episodes: float = 60.0,
     if bend_p < alpha:
         se = _standard_errors(full, 2.0 * float(full.cost) / (m - 3))
         k0, g, tau = (float(v) for v in full.x)
-        return PracticeFit(k0, g, tau, True, bend_p, (se[0], se[1], se[2]),
-                           base_rss + 2.0 * float(full.cost))
+        return PracticeFit(k0, g, tau, True, bend_p, (se[0], se[1], se[2]), base_rss + 2.0 * float(full.cost))
     # the gain's error given the count would understate it: the count is not known
     se = _standard_errors(fixed, 2.0 * float(fixed.cost) / max(m - 2, 1))
-    return PracticeFit(float(fixed.x[0]), float(fixed.x[1]), float(default_episodes), False, bend_p,
-                       (se[0], None, None), base_rss + 2.0 * float(fixed.cost))
+    return PracticeFit(
+        float(fixed.x[0]),
+        float(fixed.x[1]),
+        float(default_episodes),
+        False,
+        bend_p,
+        (se[0], None, None),
+        base_rss + 2.0 * float(fixed.cost),
+    )
 
 
 @dataclass(frozen=True)
@@ -434,14 +464,14 @@ def _compliance_nls(designs: list[Design], k: np.ndarray) -> ComplianceFit:
         k_s, stiff = theta
         return ((free + k_s * push) / (1.0 + stiff * c) - v).reshape(-1)
 
-    sol = optimize.least_squares(residuals, (5.0, 0.5), bounds=([1e-6, 0.0], [np.inf, np.inf]),
-                                 x_scale=[1.0, 0.5])
+    sol = optimize.least_squares(residuals, (5.0, 0.5), bounds=([1e-6, 0.0], [np.inf, np.inf]), x_scale=[1.0, 0.5])
     se = _standard_errors(sol, 2.0 * float(sol.cost) / max(v.size - 2, 1))
     return ComplianceFit(float(sol.x[0]), float(sol.x[1]), (se[0], se[1]))
 
 
-def compliance(assisted: list[Recording], demo_sets: tuple[DemoSet, ...], sim: SimConfig,
-               practice: PracticeFit, *, rounds: int = 6) -> ComplianceFit | None:
+def compliance(
+    assisted: list[Recording], demo_sets: tuple[DemoSet, ...], sim: SimConfig, practice: PracticeFit, *, rounds: int = 6
+) -> ComplianceFit | None:
     """k_s and stiffening over every assisted episode, K_n from the practice curve (None without
     any). Which demonstration each episode followed and the two traits are found in turn: a
     first pick (`fit_episode`), the traits for those picks, the picks that fit best with those
@@ -450,15 +480,24 @@ def compliance(assisted: list[Recording], demo_sets: tuple[DemoSet, ...], sim: S
         return None
     k = practice.k(np.array([r.episodes_done for r in assisted]))
     designs = [fit_episode(r, demo_sets[r.demos], sim).design for r in assisted]
-    options = [[design(r, d.haptic_mm, sim) for d in demo_sets[r.demos].of_direction(r.direction)]
-               for r in assisted]
+    options = [[design(r, d.haptic_mm, sim) for d in demo_sets[r.demos].of_direction(r.direction)] for r in assisted]
     picks: list[int] | None = None
     comp = _compliance_nls(designs, k)
     for _ in range(rounds):
         new = []
         for kn, opts in zip(k, options):
-            rss = [float((((kn * d.drive + comp.k_s * d.push) / (1.0 + comp.stiffening * d.cocontraction[:, None])
-                           - d.velocity) ** 2).sum()) for d in opts]
+            rss = [
+                float(
+                    (
+                        (
+                            (kn * d.drive + comp.k_s * d.push) / (1.0 + comp.stiffening * d.cocontraction[:, None])
+                            - d.velocity
+                        )
+                        ** 2
+                    ).sum()
+                )
+                for d in opts
+            ]
             new.append(int(np.argmin(rss)))
         if new == picks:
             break
@@ -478,8 +517,9 @@ _S_GRID = np.linspace(0.0, 1.0, 2001)
 _U_GRID = _S_GRID - 0.08 * np.sin(2 * np.pi * _S_GRID)  # horizontal progress (rig.demos), monotone
 
 
-def demo_style(demos: DemoSet, *, geometry: TaskGeometry | None = None,
-               duration_scale: float = 1.0) -> tuple[DemoStyle, dict[str, float | None]]:
+def demo_style(
+    demos: DemoSet, *, geometry: TaskGeometry | None = None, duration_scale: float = 1.0
+) -> tuple[DemoStyle, dict[str, float | None]]:
     """The demonstration style read off recorded demonstrations, and standard errors. Per
     demonstration: the path parameter s of each sample from the horizontal progress; the lift
     over the straight line between its end points (least squares on the lift shape) and the
@@ -508,16 +548,18 @@ def demo_style(demos: DemoSet, *, geometry: TaskGeometry | None = None,
         flat = lf >= 1.0 - 1e-9
         if flat.sum() >= 10:
             r = zr[flat] - lift
-            tremor_ms.append((float((r ** 2).mean()), float((np.sin(np.pi * k[flat]) ** 2).mean())))
+            tremor_ms.append((float((r**2).mean()), float((np.sin(np.pi * k[flat]) ** 2).mean())))
         lengths.append(len(h) * demos.dt_s)
         profiles.append(s)
         for which, point in ((0, a), (1, b)):
             ends.setdefault((d.direction, which), []).append(point)
     n_out, n_back = len(lifts[1]), len(lifts[-1])
     if n_out < 2 or n_back < 2:
-        raise ValueError(f"a fit needs at least two recorded demonstrations per direction "
-                         f"({n_out} out, {n_back} back): record the subject's familiarization "
-                         "with demos_per_direction >= 2")
+        raise ValueError(
+            f"a fit needs at least two recorded demonstrations per direction "
+            f"({n_out} out, {n_back} back): record the subject's familiarization "
+            "with demos_per_direction >= 2"
+        )
 
     def floor_sse(f: float) -> float:
         return float(sum(((s - speed_profile(len(s), f)) ** 2).sum() for s in profiles))
@@ -529,25 +571,39 @@ def demo_style(demos: DemoSet, *, geometry: TaskGeometry | None = None,
     end_sq = sum(float(((np.array(p) - np.mean(p, axis=0)) ** 2).sum()) for p in ends.values())
     end_dof = sum(3 * (len(p) - 1) for p in ends.values())
     endpoint = math.sqrt(end_sq / end_dof) if end_dof > 0 else DemoStyle().endpoint_sd_mm
-    tremor = (math.sqrt(2.0 * sum(m for m, _ in tremor_ms) / sum(e for _, e in tremor_ms))
-              if tremor_ms else DemoStyle().tremor_mm)
+    tremor = (
+        math.sqrt(2.0 * sum(m for m, _ in tremor_ms) / sum(e for _, e in tremor_ms))
+        if tremor_ms
+        else DemoStyle().tremor_mm
+    )
     sd_len = float(np.std(lengths, ddof=1))
     out_lift, back_lift = float(np.mean(lifts[1])), float(np.mean(lifts[-1]))
     out_side, back_side = float(np.mean(sides[1])), float(np.mean(sides[-1]))
     style = DemoStyle(
-        height_mm=out_lift - geo.obstacle_height_mm, side_mm=out_side,
-        duration_s=float(np.mean(lengths)) / duration_scale, duration_sd_s=sd_len / duration_scale,
-        speed_floor=floor, variability_mm=variability, endpoint_sd_mm=endpoint, tremor_mm=tremor,
-        back_height_mm=back_lift - out_lift, back_side_mm=back_side - out_side)
+        height_mm=out_lift - geo.obstacle_height_mm,
+        side_mm=out_side,
+        duration_s=float(np.mean(lengths)) / duration_scale,
+        duration_sd_s=sd_len / duration_scale,
+        speed_floor=floor,
+        variability_mm=variability,
+        endpoint_sd_mm=endpoint,
+        tremor_mm=tremor,
+        back_height_mm=back_lift - out_lift,
+        back_side_mm=back_side - out_side,
+    )
     both = variability * math.sqrt(1.0 / n_out + 1.0 / n_back)
     se: dict[str, float | None] = {
-        "style.height_mm": variability / math.sqrt(n_out), "style.side_mm": variability / math.sqrt(n_out),
-        "style.back_height_mm": both, "style.back_side_mm": both,
+        "style.height_mm": variability / math.sqrt(n_out),
+        "style.side_mm": variability / math.sqrt(n_out),
+        "style.back_height_mm": both,
+        "style.back_side_mm": both,
         "style.duration_s": sd_len / math.sqrt(len(lengths)) / duration_scale,
         "style.duration_sd_s": sd_len / math.sqrt(2.0 * (len(lengths) - 1)) / duration_scale,
         "style.variability_mm": variability / math.sqrt(2.0 * dof),
         "style.endpoint_sd_mm": endpoint / math.sqrt(2.0 * end_dof) if end_dof > 0 else None,
-        "style.speed_floor": None, "style.tremor_mm": None}
+        "style.speed_floor": None,
+        "style.tremor_mm": None,
+    }
     return style, se
 
 
@@ -562,10 +618,12 @@ def _unfitted_fields() -> list[str]:
 def fit_traits(rec: Recordings, *, index: int = 0) -> tuple[TraitsFit, list[EpisodeFit]]:
     """The traits from the recordings, and the per-episode fits of the unassisted episodes."""
     if len(rec.unassisted) < MIN_UNASSISTED_EPISODES:
-        raise ValueError(f"{len(rec.unassisted)} unassisted episodes recorded; a fit needs at "
-                         f"least {MIN_UNASSISTED_EPISODES}")
-    style, se = demo_style(DemoSet([d for ds in rec.demo_sets for d in ds.demos], rec.demo_sets[0].dt_s),
-                           duration_scale=rec.duration_scale)
+        raise ValueError(
+            f"{len(rec.unassisted)} unassisted episodes recorded; a fit needs at least {MIN_UNASSISTED_EPISODES}"
+        )
+    style, se = demo_style(
+        DemoSet([d for ds in rec.demo_sets for d in ds.demos], rec.demo_sets[0].dt_s), duration_scale=rec.duration_scale
+    )
     free = [fit_episode(r, rec.demo_sets[r.demos], rec.sim) for r in rec.unassisted]
     subject0 = SubjectTraits(index=0, style=DemoStyle())
     practice = practice_curve(free, default_episodes=subject0.practice_episodes)
@@ -576,31 +634,49 @@ def fit_traits(rec: Recordings, *, index: int = 0) -> tuple[TraitsFit, list[Epis
     comp = compliance(list(rec.assisted), rec.demo_sets, rec.sim, practice)
     if comp is None:
         comp = ComplianceFit(subject0.k_s, subject0.stiffening, (None, None))
-        notes.append(f"k_s and stiffening not identified: no episode with a recorded assistive "
-                     f"force; they keep Subject 0's {subject0.k_s:g} and {subject0.stiffening:g}, "
-                     "and k_u = (k_u k_s) / k_s")
+        notes.append(
+            f"k_s and stiffening not identified: no episode with a recorded assistive "
+            f"force; they keep Subject 0's {subject0.k_s:g} and {subject0.stiffening:g}, "
+            "and k_u = (k_u k_s) / k_s"
+        )
     k_u = practice.k0 / comp.k_s
     se_k0, se_g, se_tau = practice.se
     ku_se = None
     if se_k0 is not None:
         ku_se = k_u * math.sqrt((se_k0 / practice.k0) ** 2 + ((comp.se[0] or 0.0) / comp.k_s) ** 2)
     if not practice.episodes_fitted:
-        notes.append(f"practice_episodes not identified: the unassisted episodes do not show how "
-                     f"fast practice builds up (F test of the curve's bend p = {practice.bend_p:.2f}); "
-                     f"it keeps Subject 0's {practice.episodes:g} and the gain is fitted with it (no "
-                     "standard error: it depends on the count)")
+        notes.append(
+            f"practice_episodes not identified: the unassisted episodes do not show how "
+            f"fast practice builds up (F test of the curve's bend p = {practice.bend_p:.2f}); "
+            f"it keeps Subject 0's {practice.episodes:g} and the gain is fitted with it (no "
+            "standard error: it depends on the count)"
+        )
     elif se_tau is None or se_tau > 0.5 * practice.episodes:
         shown = "n/a" if se_tau is None else f"{se_tau:.0f}"
         notes.append(f"practice_episodes weakly identified (standard error {shown} episodes)")
     unfitted = _unfitted_fields()
     if unfitted:
         notes.append(f"not fitted (Subject 0's values kept): {', '.join(unfitted)}")
-    traits = SubjectTraits(index=index, style=style, k_u=k_u, k_s=comp.k_s, tremor_mm_s=tremor,
-                           practice_gain=practice.gain, practice_episodes=practice.episodes,
-                           stiffening=comp.stiffening)
-    se.update({"k_u": ku_se, "k_s": comp.se[0], "stiffening": comp.se[1],
-               "tremor_mm_s": tremor / math.sqrt(2.0 * dof),
-               "practice_gain": se_g, "practice_episodes": se_tau})
+    traits = SubjectTraits(
+        index=index,
+        style=style,
+        k_u=k_u,
+        k_s=comp.k_s,
+        tremor_mm_s=tremor,
+        practice_gain=practice.gain,
+        practice_episodes=practice.episodes,
+        stiffening=comp.stiffening,
+    )
+    se.update(
+        {
+            "k_u": ku_se,
+            "k_s": comp.se[0],
+            "stiffening": comp.se[1],
+            "tremor_mm_s": tremor / math.sqrt(2.0 * dof),
+            "practice_gain": se_g,
+            "practice_episodes": se_tau,
+        }
+    )
     tss = sum(f.tss for f in free)
     r2 = 1.0 - practice.rss / tss if tss > 0 else 0.0
     return TraitsFit(traits, se, tuple(notes), float(r2), steps), free
@@ -611,8 +687,9 @@ def _twin_seed(seed: int, replicate: int, stream: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(replicate), int(stream)]).generate_state(1)[0])
 
 
-def twin_epoch_times(traits: SubjectTraits, rec: Recordings, *, replicates: int = TWIN_REPLICATES,
-                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def twin_epoch_times(
+    traits: SubjectTraits, rec: Recordings, *, replicates: int = TWIN_REPLICATES, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """(recorded, twin) unassisted epoch times: the twin (new demonstrations drawn from its style,
     as a population drawn around it would) runs the recorded unassisted schedule (directions and
     practice counts) `replicates` times."""
@@ -624,10 +701,10 @@ def twin_epoch_times(traits: SubjectTraits, rec: Recordings, *, replicates: int 
     n_per_direction = max(1, min(len(ds.of_direction(d)) for ds in rec.demo_sets for d in (1, -1)))
     twin = []
     for rep in range(replicates):
-        subject = SimulatedSubject(traits, seed=_twin_seed(seed, rep, 0), sim=rec.sim,
-                                   duration_scale=rec.duration_scale)
-        rig = subject.make_rig(subject.demonstrations(n_per_direction),
-                               seed=_twin_seed(seed, rep, 1))
+        subject = SimulatedSubject(
+            traits, seed=_twin_seed(seed, rep, 0), sim=rec.sim, duration_scale=rec.duration_scale
+        )
+        rig = subject.make_rig(subject.demonstrations(n_per_direction), seed=_twin_seed(seed, rep, 1))
         for eps in full:
             total = 0.0
             for r in eps:
@@ -637,8 +714,9 @@ def twin_epoch_times(traits: SubjectTraits, rec: Recordings, *, replicates: int 
     return recorded, np.array(twin)
 
 
-def twin_check(traits: SubjectTraits, rec: Recordings, *, replicates: int = TWIN_REPLICATES,
-               seed: int = 0) -> TwinCheck:
+def twin_check(
+    traits: SubjectTraits, rec: Recordings, *, replicates: int = TWIN_REPLICATES, seed: int = 0
+) -> TwinCheck:
     """Recorded against twin unassisted epoch times: means, sds and a two-sample KS test."""
     recorded, twin = twin_epoch_times(traits, rec, replicates=replicates, seed=seed)
     if len(recorded) < 2:
@@ -646,8 +724,16 @@ def twin_check(traits: SubjectTraits, rec: Recordings, *, replicates: int = TWIN
     with warnings.catch_warnings():  # ties: scipy falls back from the exact to the asymptotic p
         warnings.filterwarnings("ignore", "ks_2samp: Exact calculation unsuccessful", RuntimeWarning)
         ks = stats.ks_2samp(recorded, twin)
-    return TwinCheck(len(recorded), len(twin), float(recorded.mean()), float(recorded.std(ddof=1)),
-                     float(twin.mean()), float(twin.std(ddof=1)), float(ks.statistic), float(ks.pvalue))
+    return TwinCheck(
+        len(recorded),
+        len(twin),
+        float(recorded.mean()),
+        float(recorded.std(ddof=1)),
+        float(twin.mean()),
+        float(twin.std(ddof=1)),
+        float(ks.statistic),
+        float(ks.pvalue),
+    )
 
 
 # ---- reading the store ---------------------------------------------------------------------------
@@ -655,8 +741,10 @@ def _load_demos(store: Store, ref: dict[str, Any], code: str) -> DemoSet:
     path = store.data_dir / ref["path"]
     data = path.read_bytes() if path.exists() else b""
     if hashlib.sha256(data).hexdigest() != ref["sha256"]:
-        raise RuntimeError(f"demonstrations file {path} of {code} is missing or does not match its "
-                           "recorded sha256; restore it from a backup, then fit again")
+        raise RuntimeError(
+            f"demonstrations file {path} of {code} is missing or does not match its "
+            "recorded sha256; restore it from a backup, then fit again"
+        )
     return DemoSet.load(path)
 
 
@@ -686,50 +774,75 @@ def read_recordings(store: Store, study: str, code: str) -> tuple[Recordings, li
     sessions = {s["number"]: s for s in store.list_sessions(code, study=study)}
     if len(free) < MIN_UNASSISTED_EPISODES:
         if not sessions or any(s["status"] in ("running", "paused") for s in sessions.values()):
-            todo = (f"their {'session has not started' if not sessions else 'session is not finished'}: "
-                    "run it to its end (tahsc study resume, or the app), then fit again")
+            todo = (
+                f"their {'session has not started' if not sessions else 'session is not finished'}: "
+                "run it to its end (tahsc study resume, or the app), then fit again"
+            )
         else:
-            todo = ("their protocol records no more (Subject 0, who trains policy-zero, has only "
-                    "the familiarization's): fit a subject who ran the no-assistance test blocks, "
-                    "or run a protocol with more unassisted epochs")
+            todo = (
+                "their protocol records no more (Subject 0, who trains policy-zero, has only "
+                "the familiarization's): fit a subject who ran the no-assistance test blocks, "
+                "or run a protocol with more unassisted epochs"
+            )
         raise ValueError(
             f"subject {code} of study {study!r} has {len(free)} unassisted episodes (familiarization "
             f"and the no-assistance test blocks); a fit needs at least {MIN_UNASSISTED_EPISODES}: "
-            f"{todo}")
+            f"{todo}"
+        )
     pushed = ok[ok["mean_force"] > 0.0]
     demo_sets, paths, set_of = [], [], {}
     for number in sorted(set(free["session"]) | set(pushed["session"])):
         state = store.get_engine_state(sessions[number]["id"])
         ref = state.get("demos")
         if not ref:
-            raise ValueError(f"session {number} of {code} recorded no demonstrations; a fit needs "
-                             "the familiarization's demonstrations")
+            raise ValueError(
+                f"session {number} of {code} recorded no demonstrations; a fit needs "
+                "the familiarization's demonstrations"
+            )
         set_of[number] = len(demo_sets)
         demo_sets.append(_load_demos(store, ref, code))
         paths.append(str(ref["path"]))
-    simulated = bool(store.get_engine_state(sessions[int(free["session"].iloc[0])]["id"])
-                     .get("participant", {}).get("simulated"))
+    simulated = bool(
+        store.get_engine_state(sessions[int(free["session"].iloc[0])]["id"]).get("participant", {}).get("simulated")
+    )
     samples = samples_table(store, list(free["episode_id"]) + list(pushed["episode_id"]))
     by_id = {eid: g for eid, g in samples.groupby("episode_id")}
 
     def recording(r: pd.Series) -> Recording:
         g = by_id[int(r["episode_id"])]
         return Recording(
-            int(r["episode_id"]), int(r["direction"]), int(r["episodes_done"]), set_of[int(r["session"])],
-            g[_POSITION].to_numpy(dtype=np.float64), g[_VELOCITY].to_numpy(dtype=np.float64),
-            g[_FORCE].to_numpy(dtype=np.float64), float(r["duration_s"]),
-            (int(r["session"]), str(r["stage"]), int(r["block"]), int(r["epoch"])))
+            int(r["episode_id"]),
+            int(r["direction"]),
+            int(r["episodes_done"]),
+            set_of[int(r["session"])],
+            g[_POSITION].to_numpy(dtype=np.float64),
+            g[_VELOCITY].to_numpy(dtype=np.float64),
+            g[_FORCE].to_numpy(dtype=np.float64),
+            float(r["duration_s"]),
+            (int(r["session"]), str(r["stage"]), int(r["block"]), int(r["epoch"])),
+        )
 
-    rec = Recordings(tuple(demo_sets), tuple(recording(r) for _, r in free.iterrows()),
-                     tuple(recording(r) for _, r in pushed.iterrows()), protocol.sim_config(),
-                     protocol.train_config().episode,
-                     protocol.simulation.duration_scale if simulated else 1.0)
+    rec = Recordings(
+        tuple(demo_sets),
+        tuple(recording(r) for _, r in free.iterrows()),
+        tuple(recording(r) for _, r in pushed.iterrows()),
+        protocol.sim_config(),
+        protocol.train_config().episode,
+        protocol.simulation.duration_scale if simulated else 1.0,
+    )
     return rec, paths
 
 
-def fit_subject(data_dir: str | Path, study: str, code: str, *, seed: int = 0,
-                replicates: int = TWIN_REPLICATES, now: datetime | None = None,
-                db_url: str | None = None) -> SubjectFit:
+def fit_subject(
+    data_dir: str | Path,
+    study: str,
+    code: str,
+    *,
+    seed: int = 0,
+    replicates: int = TWIN_REPLICATES,
+    now: datetime | None = None,
+    db_url: str | None = None,
+) -> SubjectFit:
     """Fit subject `code` of `study` in the store at `data_dir` (its rows in the database
     `db_url`, default the SQLite file there; read only, nothing is written)."""
     with open_store(data_dir, db_url, read_only=True) as store:  # missing: refused, nothing created
@@ -737,12 +850,21 @@ def fit_subject(data_dir: str | Path, study: str, code: str, *, seed: int = 0,
     fitted, _ = fit_traits(rec, index=subject_index(code))
     check = twin_check(fitted.traits, rec, replicates=replicates, seed=seed)
     return SubjectFit(
-        study=study, subject=code, traits=fitted.traits, standard_errors=fitted.standard_errors,
-        notes=fitted.notes, velocity_r2=fitted.velocity_r2,
-        residual_sd_mm_s=fitted.traits.tremor_mm_s, steps=fitted.steps,
+        study=study,
+        subject=code,
+        traits=fitted.traits,
+        standard_errors=fitted.standard_errors,
+        notes=fitted.notes,
+        velocity_r2=fitted.velocity_r2,
+        residual_sd_mm_s=fitted.traits.tremor_mm_s,
+        steps=fitted.steps,
         unassisted_episodes=tuple(r.episode_id for r in rec.unassisted),
-        assisted_episodes=tuple(r.episode_id for r in rec.assisted), demos=tuple(paths), twin=check,
-        code_version=code_version(), fitted_at=(now or datetime.now(UTC)).isoformat())
+        assisted_episodes=tuple(r.episode_id for r in rec.assisted),
+        demos=tuple(paths),
+        twin=check,
+        code_version=code_version(),
+        fitted_at=(now or datetime.now(UTC)).isoformat(),
+    )
 
 
 def fit_path(data_dir: str | Path, study: str, code: str) -> Path:
@@ -770,8 +892,10 @@ def load_fitted(directory: str | Path) -> tuple[SubjectTraits, ...]:
     folder in it), in path order: what `--population-from DIR` draws a population around."""
     root = Path(directory)
     if not root.is_dir():
-        raise FileNotFoundError(f"{root}: no such directory of fitted subjects; fit subjects with "
-                                "`tahsc subject fit --data DIR --study S --code C` first")
+        raise FileNotFoundError(
+            f"{root}: no such directory of fitted subjects; fit subjects with "
+            "`tahsc subject fit --data DIR --study S --code C` first"
+        )
     base = root / FITS_DIR if (root / FITS_DIR).is_dir() else root
     files = sorted(p for p in base.rglob("*.json") if not p.name.startswith("."))
     fits = []
@@ -783,14 +907,17 @@ def load_fitted(directory: str | Path) -> tuple[SubjectTraits, ...]:
             continue
         fits.append(load_fit(p).traits)
     if not fits:
-        raise FileNotFoundError(f"{root} holds no fitted subjects (fits/<study>/<code>.json); fit "
-                                "subjects with `tahsc subject fit --data DIR --study S --code C` first")
+        raise FileNotFoundError(
+            f"{root} holds no fitted subjects (fits/<study>/<code>.json); fit "
+            "subjects with `tahsc subject fit --data DIR --study S --code C` first"
+        )
     return tuple(fits)
 
 
 # ---- parameter recovery --------------------------------------------------------------------------
-def simulate_recordings(traits: SubjectTraits, protocol: Protocol, *, seed: int = 0,
-                        simulate_training: bool = False) -> Recordings:
+def simulate_recordings(
+    traits: SubjectTraits, protocol: Protocol, *, seed: int = 0, simulate_training: bool = False
+) -> Recordings:
     """What a study of `protocol` would record of a simulated subject with these traits, without
     a store: their demonstrations, then the subject's plan slot by slot (protocol.plan, with its
     counterbalancing). Unassisted slots run unassisted; the test slots with a policy run under
@@ -798,8 +925,9 @@ def simulate_recordings(traits: SubjectTraits, protocol: Protocol, *, seed: int 
     the policy. Training slots only count as practice unless `simulate_training`."""
     config = protocol.train_config()
     sim = protocol.sim_config()
-    subject = SimulatedSubject(traits, seed=_twin_seed(seed, traits.index, 2), sim=sim,
-                               duration_scale=protocol.simulation.duration_scale)
+    subject = SimulatedSubject(
+        traits, seed=_twin_seed(seed, traits.index, 2), sim=sim, duration_scale=protocol.simulation.duration_scale
+    )
     demos = subject.demonstrations(protocol.familiarization.demos_per_direction)
     rig = subject.make_rig(demos, seed=_twin_seed(seed, traits.index, 3))
     noise = ARProcess(config.ar_order, config.ar_alpha, 3, seed=_twin_seed(seed, traits.index, 4))
@@ -811,17 +939,29 @@ def simulate_recordings(traits: SubjectTraits, protocol: Protocol, *, seed: int 
             continue
         subject.practise(rig, done)
         assisted = slot.condition != UNASSISTED
-        r = run_episode(rig, slot.direction, (lambda o: np.zeros(3)) if assisted else None,
-                        config.episode, noise=noise if assisted else None)
+        r = run_episode(
+            rig,
+            slot.direction,
+            (lambda o: np.zeros(3)) if assisted else None,
+            config.episode,
+            noise=noise if assisted else None,
+        )
         if r.outcome != "failed":
             s = r.samples
-            rec = Recording(0, slot.direction, done, 0, s[:, 1:4].copy(), s[:, 4:7].copy(),
-                            s[:, 7:10].copy(), r.duration_s,
-                            (1, slot.stage, slot.block, slot.epoch))
+            rec = Recording(
+                0,
+                slot.direction,
+                done,
+                0,
+                s[:, 1:4].copy(),
+                s[:, 4:7].copy(),
+                s[:, 7:10].copy(),
+                r.duration_s,
+                (1, slot.stage, slot.block, slot.epoch),
+            )
             (pushed if assisted else free).append(rec)
             done += 1
-    return Recordings((demos,), tuple(free), tuple(pushed), sim, config.episode,
-                      protocol.simulation.duration_scale)
+    return Recordings((demos,), tuple(free), tuple(pushed), sim, config.episode, protocol.simulation.duration_scale)
 
 
 def _trait_values(traits: SubjectTraits) -> dict[str, float]:
@@ -843,8 +983,9 @@ class Recovery:
     """Wall time of the whole run, s."""
 
 
-def recover(traits: SubjectTraits, protocol: Protocol, *, seed: int = 0,
-            replicates: int = TWIN_REPLICATES) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def recover(
+    traits: SubjectTraits, protocol: Protocol, *, seed: int = 0, replicates: int = TWIN_REPLICATES
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Simulate one subject's recordings, fit them, compare: (one row per trait, the twin row)."""
     rec = simulate_recordings(traits, protocol, seed=seed)
     fitted, _ = fit_traits(rec, index=traits.index)
@@ -854,15 +995,35 @@ def recover(traits: SubjectTraits, protocol: Protocol, *, seed: int = 0,
     rows = []
     for trait in FITTED_TRAITS:
         err = abs(got[trait] - true[trait])
-        rows.append({"subject": code, "trait": trait, "true": true[trait], "fitted": got[trait],
-                     "se": fitted.standard_errors.get(trait), "abs_error": err,
-                     "rel_error": err / abs(true[trait]) if true[trait] != 0 else float("nan")})
-    return rows, {"subject": code, **asdict(check), "velocity_r2": fitted.velocity_r2,
-                  "unassisted_episodes": len(rec.unassisted), "assisted_episodes": len(rec.assisted)}
+        rows.append(
+            {
+                "subject": code,
+                "trait": trait,
+                "true": true[trait],
+                "fitted": got[trait],
+                "se": fitted.standard_errors.get(trait),
+                "abs_error": err,
+                "rel_error": err / abs(true[trait]) if true[trait] != 0 else float("nan"),
+            }
+        )
+    return rows, {
+        "subject": code,
+        **asdict(check),
+        "velocity_r2": fitted.velocity_r2,
+        "unassisted_episodes": len(rec.unassisted),
+        "assisted_episodes": len(rec.assisted),
+    }
 
 
-def recovery(out_dir: str | Path | None, n_subjects: int = 12, *, protocol: Protocol | None = None,
-             seed: int = 0, replicates: int = TWIN_REPLICATES, quiet: bool = True) -> Recovery:
+def recovery(
+    out_dir: str | Path | None,
+    n_subjects: int = 12,
+    *,
+    protocol: Protocol | None = None,
+    seed: int = 0,
+    replicates: int = TWIN_REPLICATES,
+    quiet: bool = True,
+) -> Recovery:
     """Parameter recovery: subjects 1..n of the population with study seed `seed` run the
     protocol's plan (default the shipped paper protocol) in simulation, are fitted and compared
     with their known traits. Writes recovery.csv, recovery_summary.csv and twin.csv to `out_dir`
@@ -893,31 +1054,45 @@ def recovery_summary(result: Recovery) -> pd.DataFrame:
     """Per trait: subjects, median relative error, median absolute error, the worst relative
     error and the median true value."""
     g = result.traits.groupby("trait", sort=False)
-    return pd.DataFrame({
-        "subjects": g["subject"].count(), "median_rel_error": g["rel_error"].median(),
-        "median_abs_error": g["abs_error"].median(), "max_rel_error": g["rel_error"].max(),
-        "median_true": g["true"].median()}).reset_index()
+    return pd.DataFrame(
+        {
+            "subjects": g["subject"].count(),
+            "median_rel_error": g["rel_error"].median(),
+            "median_abs_error": g["abs_error"].median(),
+            "max_rel_error": g["rel_error"].max(),
+            "median_true": g["true"].median(),
+        }
+    ).reset_index()
 
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m protocol.fit recovery [--subjects 12] [--seed 0] [--out DIR]`."""
-    p = argparse.ArgumentParser(prog="python -m protocol.fit",
-                                description="Parameter recovery of the subject fit (docs/fit.md).")
+    p = argparse.ArgumentParser(
+        prog="python -m protocol.fit", description="Parameter recovery of the subject fit (docs/fit.md)."
+    )
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("recovery", help="simulate subjects with known traits, fit them, compare")
     r.add_argument("--subjects", type=int, default=12, help="simulated subjects (default 12)")
     r.add_argument("--seed", type=int, default=0, help="study seed: which subjects are drawn (default 0)")
-    r.add_argument("--replicates", type=int, default=TWIN_REPLICATES,
-                   help=f"twin check: times the twin runs the recorded schedule (default {TWIN_REPLICATES})")
-    r.add_argument("--protocol", default="paper",
-                   help="protocol whose plan the subjects run: a shipped name (default paper) or a file")
+    r.add_argument(
+        "--replicates",
+        type=int,
+        default=TWIN_REPLICATES,
+        help=f"twin check: times the twin runs the recorded schedule (default {TWIN_REPLICATES})",
+    )
+    r.add_argument(
+        "--protocol",
+        default="paper",
+        help="protocol whose plan the subjects run: a shipped name (default paper) or a file",
+    )
     r.add_argument("--out", default="runs/fit-recovery", help="output directory (default runs/fit-recovery)")
     args = p.parse_args(argv)
     try:
         path = Path(args.protocol)
         protocol = load_protocol(path if path.suffix == ".toml" else shipped_protocol(args.protocol))
-        res = recovery(args.out, args.subjects, protocol=protocol, seed=args.seed,
-                       replicates=args.replicates, quiet=False)
+        res = recovery(
+            args.out, args.subjects, protocol=protocol, seed=args.seed, replicates=args.replicates, quiet=False
+        )
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"python -m protocol.fit: error: {e}", file=sys.stderr)
         return 2
@@ -925,12 +1100,16 @@ def main(argv: list[str] | None = None) -> int:
     print("| trait | subjects | median relative error | median absolute error | median true value |")
     print("|---|---|---|---|---|")
     for _, row in summary.iterrows():
-        print(f"| {row['trait']} | {row['subjects']} | {row['median_rel_error']:.1%} | "
-              f"{row['median_abs_error']:.3g} | {row['median_true']:.3g} |")
+        print(
+            f"| {row['trait']} | {row['subjects']} | {row['median_rel_error']:.1%} | "
+            f"{row['median_abs_error']:.3g} | {row['median_true']:.3g} |"
+        )
     tw = res.twin
-    print(f"twin check: KS p > 0.05 for {int((tw['ks_p'] > 0.05).sum())} of {len(tw)} subjects; "
-          f"recorded {tw['recorded_mean_s'].mean():.2f} s against twin {tw['twin_mean_s'].mean():.2f} s "
-          f"mean unassisted epoch time; wall time {res.wall_s:.0f} s")
+    print(
+        f"twin check: KS p > 0.05 for {int((tw['ks_p'] > 0.05).sum())} of {len(tw)} subjects; "
+        f"recorded {tw['recorded_mean_s'].mean():.2f} s against twin {tw['twin_mean_s'].mean():.2f} s "
+        f"mean unassisted epoch time; wall time {res.wall_s:.0f} s"
+    )
     print(f"wrote {args.out}/recovery.csv, recovery_summary.csv, twin.csv")
     return 0
 

@@ -67,8 +67,9 @@ class Participant(Protocol):
         """What to record about the participant (a simulated subject's traits)."""
         ...
 
-    def observe(self, *, should_stop: Callable[[], bool] | None = None,
-                on_step: Callable[[int, np.ndarray], None] | None = None) -> None:
+    def observe(
+        self, *, should_stop: Callable[[], bool] | None = None, on_step: Callable[[int, np.ndarray], None] | None = None
+    ) -> None:
         """Hooks for the familiarization recording: a stop test and a live view."""
         ...
 
@@ -120,15 +121,20 @@ class SimulatedParticipant:
         set_rig_rng_state(rig, state)
 
     def describe(self) -> dict[str, Any]:
-        out = {"simulated": True, "traits": self.subject.traits.to_dict(),
-               "demo_seed": self.subject.seed, "rig_seed": self.rig_seed,
-               "duration_scale": self.subject.duration_scale}
+        out = {
+            "simulated": True,
+            "traits": self.subject.traits.to_dict(),
+            "demo_seed": self.subject.seed,
+            "rig_seed": self.rig_seed,
+            "duration_scale": self.subject.duration_scale,
+        }
         if self.camera_seed is not None:
             out["camera"] = {"kind": "synthetic", "seed": self.camera_seed}
         return out
 
-    def observe(self, *, should_stop: Callable[[], bool] | None = None,
-                on_step: Callable[[int, np.ndarray], None] | None = None) -> None:
+    def observe(
+        self, *, should_stop: Callable[[], bool] | None = None, on_step: Callable[[int, np.ndarray], None] | None = None
+    ) -> None:
         """Ignored: the simulator's familiarization draws demonstrations (it records no
         episodes) and its calibration runs to its end, so its hooks stay None."""
 

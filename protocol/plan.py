@@ -117,8 +117,11 @@ def counterbalance_rows(protocol: Protocol, role: str, index: int, seed: int) ->
     the plan file and the session's engine state record); empty for Subject 0."""
     if role != ROLE_SUBJECT:
         return {}
-    return {s.name: counterbalance_row_index(len(s.blocks), index, seed)
-            for s in protocol.stages if s.order == "counterbalanced"}
+    return {
+        s.name: counterbalance_row_index(len(s.blocks), index, seed)
+        for s in protocol.stages
+        if s.order == "counterbalanced"
+    }
 
 
 def policy_zero_candidate(protocol: Protocol, index: int, seed: int) -> int:
@@ -139,13 +142,23 @@ def policy_zero_candidate(protocol: Protocol, index: int, seed: int) -> int:
 def subject_plan(protocol: Protocol, role: str, index: int, seed: int) -> list[dict[str, Any]]:
     """The stages (with blocks in run order) this subject goes through, as JSON-ready dicts."""
     fam = protocol.familiarization
-    plan: list[dict[str, Any]] = [{
-        "stage": "familiarization",
-        "blocks": [] if fam.epochs == 0 else [{
-            "condition": "none", "epochs": fam.epochs, "train": False, "test_every": 0,
-            "init": "scratch", "protocol_block": 0,
-        }],
-    }]
+    plan: list[dict[str, Any]] = [
+        {
+            "stage": "familiarization",
+            "blocks": []
+            if fam.epochs == 0
+            else [
+                {
+                    "condition": "none",
+                    "epochs": fam.epochs,
+                    "train": False,
+                    "test_every": 0,
+                    "init": "scratch",
+                    "protocol_block": 0,
+                }
+            ],
+        }
+    ]
     for stage in protocol.stages:
         if role == ROLE_POLICY_ZERO and stage.name != "training":
             continue
@@ -157,12 +170,16 @@ def subject_plan(protocol: Protocol, role: str, index: int, seed: int) -> list[d
             b = stage.blocks[j]
             if role == ROLE_POLICY_ZERO and not b.train:
                 continue  # Subject 0's training stage: the training blocks only
-            blocks.append({
-                "condition": b.condition, "epochs": b.epochs, "train": b.train,
-                "test_every": b.test_every,
-                "init": "scratch" if role == ROLE_POLICY_ZERO else b.init,
-                "protocol_block": j,
-            })
+            blocks.append(
+                {
+                    "condition": b.condition,
+                    "epochs": b.epochs,
+                    "train": b.train,
+                    "test_every": b.test_every,
+                    "init": "scratch" if role == ROLE_POLICY_ZERO else b.init,
+                    "protocol_block": j,
+                }
+            )
         k = protocol.policy_zero.seeds
         if role == ROLE_POLICY_ZERO and k > 1:  # K runs of the training blocks, one per candidate
             blocks = [dict(b, candidate=c) for c in range(k) for b in blocks]
@@ -200,7 +217,7 @@ class BlockProgress:
         return self.slots > 0 and self.done == self.slots
 
     def state(self, cursor: int) -> str:
-        """"done", "current" (begun, or next when the cursor is at its first slot) or "to do"."""
+        """ "done", "current" (begun, or next when the cursor is at its first slot) or "to do"."""
         if self.done == self.slots:
             return "done"
         return "current" if (self.done or self.first_slot == cursor) else "to do"
@@ -214,9 +231,19 @@ def block_progress(plan: list[dict[str, Any]], cursor: int) -> list[BlockProgres
     for si, stage in enumerate(plan):
         for bi, b in enumerate(stage["blocks"]):
             idx = [s.index for s in slots if s.stage_index == si and s.block == bi]
-            out.append(BlockProgress(si, stage["stage"], bi, b["condition"], int(b["epochs"]),
-                                     bool(b["train"]), len(idx), sum(1 for i in idx if i < cursor),
-                                     idx[0] if idx else None))
+            out.append(
+                BlockProgress(
+                    si,
+                    stage["stage"],
+                    bi,
+                    b["condition"],
+                    int(b["epochs"]),
+                    bool(b["train"]),
+                    len(idx),
+                    sum(1 for i in idx if i < cursor),
+                    idx[0] if idx else None,
+                )
+            )
     return out
 
 
@@ -246,8 +273,11 @@ def practice_episodes(plan: list[dict[str, Any]], slot_index: int) -> int:
     it were the only one (they are parallel runs of the same person, not one after another); with
     K = 1 this is the slot index itself."""
     slots = plan_slots(plan)
-    own = block_candidate(plan[slots[slot_index].stage_index]["blocks"][slots[slot_index].block]) \
-        if slot_index < len(slots) else None
+    own = (
+        block_candidate(plan[slots[slot_index].stage_index]["blocks"][slots[slot_index].block])
+        if slot_index < len(slots)
+        else None
+    )
     n = 0
     for s in slots[:slot_index]:
         c = block_candidate(plan[s.stage_index]["blocks"][s.block])
@@ -271,8 +301,19 @@ def plan_slots(plan: list[dict[str, Any]]) -> list[Slot]:
         for bi, b in enumerate(stage["blocks"]):
             for epoch, phase in schedule(b["epochs"], b["test_every"], train=bool(b["train"])):
                 for episode in range(len(DIRECTIONS)):
-                    slots.append(Slot(len(slots), si, stage["stage"], bi, b["condition"],
-                                      epoch, phase.value, episode, bool(b["train"])))
+                    slots.append(
+                        Slot(
+                            len(slots),
+                            si,
+                            stage["stage"],
+                            bi,
+                            b["condition"],
+                            epoch,
+                            phase.value,
+                            episode,
+                            bool(b["train"]),
+                        )
+                    )
     return slots
 
 

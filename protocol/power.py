@@ -36,14 +36,29 @@ import pandas as pd
 
 from tahsc.analysis.design import cell_name
 from tahsc.analysis.group import paired_test_name
-from tahsc.analysis.power import (analytic_power, analytic_sensitivity, check_request, distinct_studies,
-                            power_figure, power_table, resample_tests, save_figure, smallest_n,
-                            subject_values)
+from tahsc.analysis.power import (
+    analytic_power,
+    analytic_sensitivity,
+    check_request,
+    distinct_studies,
+    power_figure,
+    power_table,
+    resample_tests,
+    save_figure,
+    smallest_n,
+    subject_values,
+)
 from tahsc.analysis.primary import PRIMARY_MEASURE, primary_test, resolve_primary
 from tahsc.files import atomic_write
 from tahsc.protocol.schema import Protocol, load_protocol, parse_protocol
-from tahsc.protocol.study import (create_simulated_study, load_population_from, plan_file,
-                            run_simulated_study, simulated_studies, study_progress)
+from tahsc.protocol.study import (
+    create_simulated_study,
+    load_population_from,
+    plan_file,
+    run_simulated_study,
+    simulated_studies,
+    study_progress,
+)
 from tahsc.rig.simulated_subject import DEFAULT_SPREAD
 from tahsc.subjects import open_store
 from tahsc.subjects.tables import episodes_table
@@ -96,8 +111,10 @@ def shard_seed(pool_seed: int, index: int) -> int:
 def plan_shards(size: int, n_shards: int, pool_seed: int) -> list[Shard]:
     """M subjects split over `n_shards` studies as evenly as possible (at most one per subject)."""
     n_shards = max(1, min(int(n_shards), int(size)))
-    return [Shard(f"shard-{j:02d}", size // n_shards + (1 if j < size % n_shards else 0),
-                  shard_seed(pool_seed, j)) for j in range(n_shards)]
+    return [
+        Shard(f"shard-{j:02d}", size // n_shards + (1 if j < size % n_shards else 0), shard_seed(pool_seed, j))
+        for j in range(n_shards)
+    ]
 
 
 def spread_dir(out: str | Path, spread: float) -> Path:
@@ -109,23 +126,22 @@ def with_policy_zero_seeds(text: str, k: int, source: str = "<protocol>") -> str
     """The protocol TOML `text` with ``[policy_zero] seeds = k`` (a line in its `[policy_zero]`
     table, added or replaced; the table is added when missing), validated."""
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        raise ValueError(f"--pz-seeds must be a whole number >= 1 (policy-zero candidates), "
-                         f"got {k!r}")
+        raise ValueError(f"--pz-seeds must be a whole number >= 1 (policy-zero candidates), got {k!r}")
     line = f"seeds = {k}  # set by tahsc study power (--pz-seeds)"
     lines = text.splitlines()
-    head = next((i for i, ln in enumerate(lines)
-                 if re.fullmatch(r"\s*\[policy_zero\]\s*(#.*)?", ln)), None)
+    head = next((i for i, ln in enumerate(lines) if re.fullmatch(r"\s*\[policy_zero\]\s*(#.*)?", ln)), None)
     if head is None:
         out = text.rstrip("\n") + f"\n\n[policy_zero]\n{line}\n"
     else:
-        end = next((i for i in range(head + 1, len(lines)) if re.match(r"\s*\[", lines[i])),
-                   len(lines))
-        body = [ln for ln in lines[head + 1:end] if not re.match(r"\s*seeds\s*=", ln)]
-        out = "\n".join(lines[:head + 1] + [line] + body + lines[end:]) + "\n"
+        end = next((i for i in range(head + 1, len(lines)) if re.match(r"\s*\[", lines[i])), len(lines))
+        body = [ln for ln in lines[head + 1 : end] if not re.match(r"\s*seeds\s*=", ln)]
+        out = "\n".join(lines[: head + 1] + [line] + body + lines[end:]) + "\n"
     if parse_protocol(out, source).policy_zero.seeds != k:
-        raise ValueError(f"{source}: cannot set its policy-zero candidates (the file sets them in "
-                         f"a form this command does not edit); set [policy_zero] seeds in the "
-                         f"file instead")
+        raise ValueError(
+            f"{source}: cannot set its policy-zero candidates (the file sets them in "
+            f"a form this command does not edit); set [policy_zero] seeds in the "
+            f"file instead"
+        )
     return out
 
 
@@ -140,11 +156,17 @@ def pool_protocol_text(spec: PoolSpec) -> str:
 
 
 def _manifest(spec: PoolSpec, text: str, shards: list[Shard]) -> dict[str, object]:
-    return {"format": POOL_FORMAT, "protocol_file": str(spec.protocol_path),
-            "protocol_sha256": hashlib.sha256(text.encode()).hexdigest(),
-            "size": spec.size, "spread": spec.spread, "pz_seeds": spec.pz_seeds,
-            "seed": spec.seed, "population_from": spec.population_from,
-            "shards": [asdict(s) for s in shards]}
+    return {
+        "format": POOL_FORMAT,
+        "protocol_file": str(spec.protocol_path),
+        "protocol_sha256": hashlib.sha256(text.encode()).hexdigest(),
+        "size": spec.size,
+        "spread": spec.spread,
+        "pz_seeds": spec.pz_seeds,
+        "seed": spec.seed,
+        "population_from": spec.population_from,
+        "shards": [asdict(s) for s in shards],
+    }
 
 
 _COMPARED = ("protocol_sha256", "size", "spread", "pz_seeds", "seed", "population_from")
@@ -159,8 +181,7 @@ def check_pool(spec: PoolSpec, directory: str | Path) -> list[Shard] | None:
     manifest_path = directory / "pool.json"
     if not manifest_path.exists():
         if directory.exists() and any(directory.iterdir()):
-            raise ValueError(f"{directory} exists and holds no pool manifest (pool.json); give "
-                             f"another --out")
+            raise ValueError(f"{directory} exists and holds no pool manifest (pool.json); give another --out")
         return None
     try:
         old = json.loads(manifest_path.read_text())
@@ -171,10 +192,14 @@ def check_pool(spec: PoolSpec, directory: str | Path) -> list[Shard] | None:
     new = _manifest(spec, text, [])
     changed = [k for k in _COMPARED if old.get(k) != new[k]]
     if changed:
-        was = ", ".join(f"{k.replace('_sha256', ' file')} {old.get(k)!r}" if k != "protocol_sha256"
-                        else "another protocol text" for k in changed)
-        raise ValueError(f"{directory} holds a pool made with other settings ({was}); rerun with "
-                         f"those settings to continue it, or give another --out")
+        was = ", ".join(
+            f"{k.replace('_sha256', ' file')} {old.get(k)!r}" if k != "protocol_sha256" else "another protocol text"
+            for k in changed
+        )
+        raise ValueError(
+            f"{directory} holds a pool made with other settings ({was}); rerun with "
+            f"those settings to continue it, or give another --out"
+        )
     return [Shard(**s) for s in old["shards"]]
 
 
@@ -189,14 +214,19 @@ def prepare_pool(spec: PoolSpec, directory: str | Path, n_shards: int) -> list[S
         shards = plan_shards(spec.size, n_shards, spec.seed)
         directory.mkdir(parents=True, exist_ok=True)
         atomic_write(directory / "protocol.toml", text.encode())
-        atomic_write(directory / "pool.json",
-                     json.dumps(_manifest(spec, text, shards), indent=2).encode())
+        atomic_write(directory / "pool.json", json.dumps(_manifest(spec, text, shards), indent=2).encode())
     for shard in shards:
         data = directory / shard.name
         if not plan_file(data, POOL_STUDY).exists():
-            create_simulated_study(data, directory / "protocol.toml", shard.n_subjects,
-                                   seed=shard.seed, study=POOL_STUDY, spread=spec.spread,
-                                   population_from=spec.population_from)
+            create_simulated_study(
+                data,
+                directory / "protocol.toml",
+                shard.n_subjects,
+                seed=shard.seed,
+                study=POOL_STUDY,
+                spread=spec.spread,
+                population_from=spec.population_from,
+            )
     return shards
 
 
@@ -232,9 +262,14 @@ def _run_shard(args: tuple[str, str, object]) -> dict[str, object]:
     return {"shard": name, "complete": summary.complete, "statuses": summary.statuses}
 
 
-def run_pool(directory: str | Path, shards: list[Shard], *, processes: int = 1,
-             progress: Progress | None = None,
-             should_stop: ShouldStop | None = None) -> list[dict[str, object]]:
+def run_pool(
+    directory: str | Path,
+    shards: list[Shard],
+    *,
+    processes: int = 1,
+    progress: Progress | None = None,
+    should_stop: ShouldStop | None = None,
+) -> list[dict[str, object]]:
     """Run every shard to its end (or continue it), `processes` shards at a time, each process
     on one torch thread; `should_stop` (in-process runs only, processes = 1) stops between
     episodes, as an interruption would. Returns one summary per shard."""
@@ -258,14 +293,14 @@ def run_pool(directory: str | Path, shards: list[Shard], *, processes: int = 1,
         _one_thread()
         out = []
         for shard in shards:
-            def on_progress(code: str, record: object, done: int, total_: int,
-                            name: str = shard.name) -> None:
+
+            def on_progress(code: str, record: object, done: int, total_: int, name: str = shard.name) -> None:
                 report(name, done)
 
-            summary = run_simulated_study(directory / shard.name, study=POOL_STUDY,
-                                          progress=on_progress, should_stop=should_stop)[0]
-            out.append({"shard": shard.name, "complete": summary.complete,
-                        "statuses": summary.statuses})
+            summary = run_simulated_study(
+                directory / shard.name, study=POOL_STUDY, progress=on_progress, should_stop=should_stop
+            )[0]
+            out.append({"shard": shard.name, "complete": summary.complete, "statuses": summary.statuses})
             if not summary.complete:
                 break
         return out
@@ -276,7 +311,8 @@ def run_pool(directory: str | Path, shards: list[Shard], *, processes: int = 1,
         queue = manager.Queue()
         with ctx.Pool(processes, initializer=_one_thread) as pool:
             pending = pool.map_async(
-                _run_shard, [(str(directory / s.name), s.name, queue) for s in shards], chunksize=1)
+                _run_shard, [(str(directory / s.name), s.name, queue) for s in shards], chunksize=1
+            )
             while not pending.ready() or not queue.empty():
                 try:
                     name, done = queue.get(timeout=0.2)
@@ -298,18 +334,21 @@ def pool_episodes(directory: str | Path, shards: list[Shard]) -> pd.DataFrame:
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
 
 
-def build_pool(spec: PoolSpec, directory: str | Path, *, processes: int = 1,
-               progress: Progress | None = None,
-               should_stop: ShouldStop | None = None) -> pd.DataFrame:
+def build_pool(
+    spec: PoolSpec,
+    directory: str | Path,
+    *,
+    processes: int = 1,
+    progress: Progress | None = None,
+    should_stop: ShouldStop | None = None,
+) -> pd.DataFrame:
     """Create (or continue) the pool in `directory` and run it to its end; returns its pooled
     episodes table. Raises RuntimeError when it stopped before the end (run again to continue)."""
     shards = prepare_pool(spec, directory, processes)
-    summaries = run_pool(directory, shards, processes=processes, progress=progress,
-                         should_stop=should_stop)
+    summaries = run_pool(directory, shards, processes=processes, progress=progress, should_stop=should_stop)
     unfinished = [s for s in summaries if not s["complete"]]
     if unfinished or len(summaries) < len(shards):
-        raise RuntimeError(f"the pool in {directory} stopped before its end; run the same "
-                           f"command again to continue it")
+        raise RuntimeError(f"the pool in {directory} stopped before its end; run the same command again to continue it")
     return pool_episodes(directory, shards)
 
 
@@ -324,8 +363,12 @@ def pool_spread(protocol: Protocol, spread: float | None) -> float:
 
 def protocol_cells(protocol: Protocol) -> set[tuple[str, str]]:
     """The (stage, condition) cells of the test stages a subject of `protocol` goes through."""
-    return {(stage.name, block.condition) for stage in protocol.stages
-            if stage.name in ("pre", "post") for block in stage.blocks}
+    return {
+        (stage.name, block.condition)
+        for stage in protocol.stages
+        if stage.name in ("pre", "post")
+        for block in stage.blocks
+    }
 
 
 @dataclass(frozen=True)
@@ -402,15 +445,19 @@ def check_power(request: PowerRequest) -> tuple[Protocol, str, tuple[float, ...]
     missing = [cell_name(c) for c in (contrast.a, contrast.b) if c not in cells]
     if missing:
         held = ", ".join(sorted(cell_name(c) for c in cells)) or "none"
-        raise ValueError(f"the contrast {contrast.name} needs {' and '.join(missing)}, which "
-                         f"{Path(request.protocol_path).name}'s test stages do not hold (they "
-                         f"hold {held}); pick a contrast of those cells or another protocol")
-    for name, value, low in (("--pool", request.pool, 1), ("--seed", request.seed, 0),
-                             ("--processes", request.processes, 1)):
+        raise ValueError(
+            f"the contrast {contrast.name} needs {' and '.join(missing)}, which "
+            f"{Path(request.protocol_path).name}'s test stages do not hold (they "
+            f"hold {held}); pick a contrast of those cells or another protocol"
+        )
+    for name, value, low in (
+        ("--pool", request.pool, 1),
+        ("--seed", request.seed, 0),
+        ("--processes", request.processes, 1),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be a whole number >= {low}, got {value!r}")
-    check_request(list(request.n_values), request.simulations, request.pool,
-                  test=paired_test_name(PRIMARY_MEASURE))
+    check_request(list(request.n_values), request.simulations, request.pool, test=paired_test_name(PRIMARY_MEASURE))
     if len(set(request.n_values)) != len(request.n_values):
         raise ValueError(f"--n lists a study size twice: {request.n_values}")
     spreads = tuple(pool_spread(protocol, s) for s in request.spreads)
@@ -418,9 +465,11 @@ def check_power(request: PowerRequest) -> tuple[Protocol, str, tuple[float, ...]
         raise ValueError("--spread needs at least one value, e.g. --spread 0,1")
     for spread in spreads:
         if not (math.isfinite(spread) and 0 <= spread <= 10):
-            raise ValueError(f"--spread must be between 0 and 10 (0 = every subject is Subject "
-                             f"0's twin, {DEFAULT_SPREAD:g} = the documented population), "
-                             f"got {spread:g}")
+            raise ValueError(
+                f"--spread must be between 0 and 10 (0 = every subject is Subject "
+                f"0's twin, {DEFAULT_SPREAD:g} = the documented population), "
+                f"got {spread:g}"
+            )
     if len(set(spreads)) != len(spreads):
         raise ValueError(f"--spread lists a spread twice: {', '.join(f'{s:g}' for s in spreads)}")
     if request.population_from is not None:
@@ -431,8 +480,9 @@ def check_power(request: PowerRequest) -> tuple[Protocol, str, tuple[float, ...]
 
 
 def _spec(request: PowerRequest, spread: float) -> PoolSpec:
-    return PoolSpec(Path(request.protocol_path), request.pool, spread, request.pz_seeds,
-                    request.seed, request.population_from)
+    return PoolSpec(
+        Path(request.protocol_path), request.pool, spread, request.pz_seeds, request.seed, request.population_from
+    )
 
 
 def candidates_met(episodes: pd.DataFrame, subjects: list[str]) -> int:
@@ -442,9 +492,13 @@ def candidates_met(episodes: pd.DataFrame, subjects: list[str]) -> int:
     return int(pz["policy_id"].replace("", np.nan).dropna().nunique())
 
 
-def run_power(request: PowerRequest, *, on_pool: Callable[[float, int, int], None] | None = None,
-              on_tests: Callable[[float, int, int], None] | None = None,
-              clock: Callable[[], float] = time.perf_counter) -> PowerResult:
+def run_power(
+    request: PowerRequest,
+    *,
+    on_pool: Callable[[float, int, int], None] | None = None,
+    on_tests: Callable[[float, int, int], None] | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> PowerResult:
     """Simulate (or continue) one pool per spread, draw the studies, write the results to
     `request.out`; see `PowerRequest`. on_pool(spread, slots done, slots) and
     on_tests(spread, studies done, studies) report progress."""
@@ -455,43 +509,73 @@ def run_power(request: PowerRequest, *, on_pool: Callable[[float, int, int], Non
     for spread in spreads:
         t1 = clock()
         progress = None if on_pool is None else (lambda d, t, s=spread: on_pool(s, d, t))
-        episodes = build_pool(_spec(request, spread), spread_dir(out, spread),
-                              processes=request.processes, progress=progress)
+        episodes = build_pool(
+            _spec(request, spread), spread_dir(out, spread), processes=request.processes, progress=progress
+        )
         pool_s = clock() - t1
         whole = primary_test(episodes, primary=contrast)
         subjects = subject_values(episodes, resolve_primary(set(), contrast))["subject"].tolist()
         tick = None if on_tests is None else (lambda d, t, s=spread: on_tests(s, d, t))
-        draws = resample_tests(episodes, list(request.n_values), simulations=request.simulations,
-                               seed=request.seed, primary=contrast, progress=tick)
+        draws = resample_tests(
+            episodes,
+            list(request.n_values),
+            simulations=request.simulations,
+            seed=request.seed,
+            primary=contrast,
+            progress=tick,
+        )
         table = power_table(draws, pool=len(subjects), spread=spread)
         tables.append(table)
         draws_all.append(draws.assign(spread=spread))
         distinct.append(distinct_studies(draws).assign(spread=spread))
-        facts.append(PoolFacts(spread, len(subjects), candidates_met(episodes, subjects),
-                               float(whole["effect_size"]), float(whole["p"]), pool_s))
+        facts.append(
+            PoolFacts(
+                spread,
+                len(subjects),
+                candidates_met(episodes, subjects),
+                float(whole["effect_size"]),
+                float(whole["p"]),
+                pool_s,
+            )
+        )
         analytic = analytic_power(float(whole["effect_size"]), list(request.n_values))
-        sens.append(pd.DataFrame({"spread": spread, "n": table["n"],
-                                  "d_z_80": analytic_sensitivity(list(request.n_values))["d_z"],
-                                  "pool_d_z": float(whole["effect_size"]),
-                                  "analytic_power": analytic["power"],
-                                  "simulated_power": table["power"]}))
+        sens.append(
+            pd.DataFrame(
+                {
+                    "spread": spread,
+                    "n": table["n"],
+                    "d_z_80": analytic_sensitivity(list(request.n_values))["d_z"],
+                    "pool_d_z": float(whole["effect_size"]),
+                    "analytic_power": analytic["power"],
+                    "simulated_power": table["power"],
+                }
+            )
+        )
         # written after every spread: an interrupted run keeps the spreads it finished
         combined = pd.concat(tables, ignore_index=True)
         sensitivity = pd.concat(sens, ignore_index=True)
         files = _write(out, combined, pd.concat(draws_all, ignore_index=True), sensitivity)
-        summary = {"request": {k: (str(v) if isinstance(v, Path) else v)
-                               for k, v in asdict(request).items()},
-                   "protocol": protocol.name, "contrast": contrast,
-                   "spreads_done": [f.spread for f in facts],
-                   "pools": [asdict(f) for f in facts], "wall_s": clock() - t0}
+        summary = {
+            "request": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(request).items()},
+            "protocol": protocol.name,
+            "contrast": contrast,
+            "spreads_done": [f.spread for f in facts],
+            "pools": [asdict(f) for f in facts],
+            "wall_s": clock() - t0,
+        }
         atomic_write(out / "summary.json", json.dumps(summary, indent=2, default=list).encode())
-    return PowerResult(combined, sensitivity, smallest_n(combined),
-                       pd.concat(distinct, ignore_index=True), tuple(facts),
-                       (*files, out / "summary.json"), clock() - t0)
+    return PowerResult(
+        combined,
+        sensitivity,
+        smallest_n(combined),
+        pd.concat(distinct, ignore_index=True),
+        tuple(facts),
+        (*files, out / "summary.json"),
+        clock() - t0,
+    )
 
 
-def _write(out: Path, table: pd.DataFrame, draws: pd.DataFrame,
-           sensitivity: pd.DataFrame) -> tuple[Path, ...]:
+def _write(out: Path, table: pd.DataFrame, draws: pd.DataFrame, sensitivity: pd.DataFrame) -> tuple[Path, ...]:
     out.mkdir(parents=True, exist_ok=True)
     files = (out / "power.csv", out / "draws.csv", out / "sensitivity.csv", out / "power.png")
     for path, frame in zip(files, (table, draws, sensitivity)):
@@ -502,8 +586,28 @@ def _write(out: Path, table: pd.DataFrame, draws: pd.DataFrame,
     return files
 
 
-__all__ = ["POOL_FORMAT", "POOL_STUDY", "PoolSpec", "Shard", "build_pool", "check_pool",
-           "plan_shards", "pool_episodes", "pool_protocol_text", "pool_slots", "pool_spread",
-           "PoolFacts", "PowerRequest", "PowerResult", "candidates_met", "check_power",
-           "prepare_pool", "protocol_cells", "run_power", "run_pool", "shard_seed", "spread_dir",
-           "with_policy_zero_seeds"]
+__all__ = [
+    "POOL_FORMAT",
+    "POOL_STUDY",
+    "PoolSpec",
+    "Shard",
+    "build_pool",
+    "check_pool",
+    "plan_shards",
+    "pool_episodes",
+    "pool_protocol_text",
+    "pool_slots",
+    "pool_spread",
+    "PoolFacts",
+    "PowerRequest",
+    "PowerResult",
+    "candidates_met",
+    "check_power",
+    "prepare_pool",
+    "protocol_cells",
+    "run_power",
+    "run_pool",
+    "shard_seed",
+    "spread_dir",
+    "with_policy_zero_seeds",
+]

@@ -153,8 +153,9 @@ class Protocol(_Strict):
     def train_config(self) -> TrainConfig:
         """TrainConfig defaults with this protocol's overrides applied (validated at load)."""
         config = _apply_overrides(TrainConfig(), self.hyperparameters, "hyperparameters")
-        return _replace(config, calibration_episodes=self.familiarization.calibration_episodes,
-                        task_source=self.task.source)
+        return _replace(
+            config, calibration_episodes=self.familiarization.calibration_episodes, task_source=self.task.source
+        )
 
     def sim_config(self) -> SimConfig:
         return _apply_overrides(SimConfig(), self.simulation.sim, "simulation.sim")
@@ -219,8 +220,7 @@ def _problem(err: dict[str, Any]) -> str:
     if kind == "missing":
         return "required field is missing"
     if kind in ("greater_than_equal", "greater_than", "less_than_equal", "less_than"):
-        op = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=",
-              "less_than": "<"}[kind]
+        op = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=", "less_than": "<"}[kind]
         bound = next(iter(ctx.values()))
         return f"must be {op} {bound}, got {got!r}"
     if kind == "literal_error":
@@ -240,16 +240,20 @@ def _semantic_problems(p: Protocol) -> list[tuple[str, str]]:
     try:
         validate_subject_code(p.policy_zero.subject)
     except ValueError:
-        out.append(("policy_zero.subject", f"{p.policy_zero.subject!r} is not a subject code "
-                    f"(must match {SUBJECT_CODE_RULE}: no spaces or path characters)"))
+        out.append(
+            (
+                "policy_zero.subject",
+                f"{p.policy_zero.subject!r} is not a subject code "
+                f"(must match {SUBJECT_CODE_RULE}: no spaces or path characters)",
+            )
+        )
     names = [s.name for s in p.stages]
     for i, name in enumerate(names):
         if name in names[:i]:
             out.append((f"stages[{i}].name", f"stage {name!r} appears twice"))
     present = [n for n in STAGE_ORDER if n in names]
     if [n for n in names if n in STAGE_ORDER] != present and len(set(names)) == len(names):
-        out.append(("stages", f"stages must run in the order {', '.join(STAGE_ORDER)}; got "
-                    f"{', '.join(names)}"))
+        out.append(("stages", f"stages must run in the order {', '.join(STAGE_ORDER)}; got {', '.join(names)}"))
     if "training" not in names:
         out.append(("stages", "a 'training' stage is required (Subject 0 trains policy-zero in it)"))
     seen_training = False
@@ -260,46 +264,71 @@ def _semantic_problems(p: Protocol) -> list[tuple[str, str]]:
             if b.train:
                 trains += 1
                 if stage.name != "training":
-                    out.append((f"{where}.train", f"only the training stage trains; stage "
-                                f"{stage.name!r} is a test stage"))
+                    out.append(
+                        (f"{where}.train", f"only the training stage trains; stage {stage.name!r} is a test stage")
+                    )
                 if b.condition != "own":
-                    out.append((f"{where}.condition", f"a training block trains the subject's "
-                                f"own policy: must be 'own', got {b.condition!r}"))
+                    out.append(
+                        (
+                            f"{where}.condition",
+                            f"a training block trains the subject's own policy: must be 'own', got {b.condition!r}",
+                        )
+                    )
             else:
                 for field, default in (("test_every", 0), ("init", "scratch")):
                     if getattr(b, field) != default:
-                        out.append((f"{where}.{field}", "only a training block (train = true) "
-                                    "takes this field"))
+                        out.append((f"{where}.{field}", "only a training block (train = true) takes this field"))
             if b.condition == "own" and not b.train and not seen_training:
-                out.append((f"{where}.condition", "'own' before the training stage: the subject "
-                            "has no policy of their own yet"))
+                out.append(
+                    (
+                        f"{where}.condition",
+                        "'own' before the training stage: the subject has no policy of their own yet",
+                    )
+                )
             if b.test_every > b.epochs:
-                out.append((f"{where}.test_every", f"must be <= epochs ({b.epochs}), got "
-                            f"{b.test_every}; 0 = no testing epochs"))
+                out.append(
+                    (
+                        f"{where}.test_every",
+                        f"must be <= epochs ({b.epochs}), got {b.test_every}; 0 = no testing epochs",
+                    )
+                )
         if stage.name == "training":
             seen_training = True
             if trains == 0:
-                out.append((f"stages[{i}].blocks", "the training stage needs a block with "
-                            "train = true"))
+                out.append((f"stages[{i}].blocks", "the training stage needs a block with train = true"))
     if p.analysis.primary is not None:
         valid = valid_primary_names()
         if p.analysis.primary not in valid:
-            out.append(("analysis.primary", f"{p.analysis.primary!r} is not a planned contrast; "
-                        f"use one of: {'; '.join(repr(v) for v in valid)}"))
+            out.append(
+                (
+                    "analysis.primary",
+                    f"{p.analysis.primary!r} is not a planned contrast; "
+                    f"use one of: {'; '.join(repr(v) for v in valid)}",
+                )
+            )
         else:
-            cells = {f"{s.name}:{b.condition}" for s in p.stages if s.name in TEST_STAGES
-                     for b in s.blocks}
+            cells = {f"{s.name}:{b.condition}" for s in p.stages if s.name in TEST_STAGES for b in s.blocks}
             missing = [c for c in p.analysis.primary.split(" vs ") if c not in cells]
             if missing:
-                out.append(("analysis.primary", f"this protocol's test stages never run "
-                            f"{' or '.join(missing)}, so {p.analysis.primary!r} cannot be "
-                            "tested; add that block or name another contrast"))
+                out.append(
+                    (
+                        "analysis.primary",
+                        f"this protocol's test stages never run "
+                        f"{' or '.join(missing)}, so {p.analysis.primary!r} cannot be "
+                        "tested; add that block or name another contrast",
+                    )
+                )
     if p.task.source == "camera":
         frames = p.familiarization.calibration_episodes + 2 * p.familiarization.epochs
         if frames < 2:
-            out.append(("familiarization", "the camera task source fixes its feature statistics "
-                        "from the unassisted episodes before training (calibration episodes + 2 "
-                        f"per familiarization epoch): needs at least 2, this protocol has {frames}"))
+            out.append(
+                (
+                    "familiarization",
+                    "the camera task source fixes its feature statistics "
+                    "from the unassisted episodes before training (calibration episodes + 2 "
+                    f"per familiarization epoch): needs at least 2, this protocol has {frames}",
+                )
+            )
     for where, what in _override_problems(TrainConfig(), p.hyperparameters, "hyperparameters"):
         out.append((where, what))
     for where, what in _override_problems(SimConfig(), p.simulation.sim, "simulation.sim"):
@@ -328,31 +357,42 @@ def _override_problems(default: Any, overrides: dict[str, Any], prefix: str) -> 
     for key, value in overrides.items():
         where = f"{prefix}.{key}"
         if key not in known:
-            out.append((where, f"unknown field of {type(default).__name__} (known: "
-                        f"{', '.join(sorted(known - set(PROTOCOL_OWNED)))})"))
+            out.append(
+                (
+                    where,
+                    f"unknown field of {type(default).__name__} (known: "
+                    f"{', '.join(sorted(known - set(PROTOCOL_OWNED)))})",
+                )
+            )
             continue
         if prefix == "hyperparameters" and key in PROTOCOL_OWNED:
-            owner = {"calibration_episodes": "familiarization.calibration_episodes",
-                     "task_source": "the [task] table's source"}.get(key, f"the training block's {key}")
+            owner = {
+                "calibration_episodes": "familiarization.calibration_episodes",
+                "task_source": "the [task] table's source",
+            }.get(key, f"the training block's {key}")
             out.append((where, f"set by the protocol itself ({owner}), not as an override"))
             continue
         if prefix == "simulation.sim" and key in TRAIT_FIELDS:
-            out.append((where, "is a simulated subject's trait (rig.simulated_subject), not a "
-                        "simulator setting"))
+            out.append((where, "is a simulated subject's trait (rig.simulated_subject), not a simulator setting"))
             continue
         current = getattr(default, key)
         if is_dataclass(current):
             if not isinstance(value, dict):
-                out.append((where, f"must be a table of {type(current).__name__} fields, got "
-                            f"{type(value).__name__} {value!r}"))
+                out.append(
+                    (where, f"must be a table of {type(current).__name__} fields, got {type(value).__name__} {value!r}")
+                )
             else:
                 out += _override_problems(current, value, where)
             continue
         try:
             TypeAdapter(hints[key]).validate_python(value, strict=not isinstance(current, tuple))
         except ValidationError as e:
-            out.append((where, f"must be {_type_name(hints[key])}, got {type(value).__name__} "
-                        f"{value!r} ({e.errors()[0]['msg']})"))
+            out.append(
+                (
+                    where,
+                    f"must be {_type_name(hints[key])}, got {type(value).__name__} {value!r} ({e.errors()[0]['msg']})",
+                )
+            )
             continue
         if isinstance(current, bool) != isinstance(value, bool):
             out.append((where, f"must be {_type_name(hints[key])}, got {type(value).__name__} {value!r}"))

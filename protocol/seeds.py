@@ -23,6 +23,5 @@ def candidate_controller_seed(study_seed: int, index: int, candidate: int) -> in
     policy-zero of old), the others draw independent seeds from the study seed."""
     if candidate == 0:
         return derive_seed(study_seed, index, "controller")
-    seq = np.random.SeedSequence([int(study_seed), int(index), PURPOSES.index("controller"),
-                                  int(candidate)])
+    seq = np.random.SeedSequence([int(study_seed), int(index), PURPOSES.index("controller"), int(candidate)])
     return int(seq.generate_state(1, dtype=np.uint32)[0] >> 1)

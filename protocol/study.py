@@ -23,9 +23,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from tahsc.files import atomic_write
 from tahsc.protocol.engine import EpisodeRecord, SubjectEngine
 from tahsc.protocol.participant import SimulatedParticipant
-from tahsc.files import atomic_write
 from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
@@ -93,31 +93,36 @@ def protocol_spread(protocol: Protocol) -> float:
     return DEFAULT_SPREAD if spread is None else float(spread)
 
 
-def population(protocol: Protocol, study_seed: int,
-               around: tuple[SubjectTraits, ...] = ()) -> Population:
+def population(protocol: Protocol, study_seed: int, around: tuple[SubjectTraits, ...] = ()) -> Population:
     """The study's simulated population: seeded by the study seed, the protocol's spread, drawn
     around Subject 0 or around fitted subjects (`around`)."""
     return Population(int(study_seed), protocol_spread(protocol), tuple(around))
 
 
-def simulated_subject(protocol: Protocol, study_seed: int, code: str,
-                      around: tuple[SubjectTraits, ...] = ()) -> SimulatedSubject:
+def simulated_subject(
+    protocol: Protocol, study_seed: int, code: str, around: tuple[SubjectTraits, ...] = ()
+) -> SimulatedSubject:
     """The simulated subject behind `code`: `population(protocol, study_seed, around)`'s traits
     for the subject index; their demonstrations seeded from the study seed and the index."""
     index = subject_index(code)
-    return SimulatedSubject(population(protocol, study_seed, around).traits(index),
-                            seed=derive_seed(study_seed, index, "demos"),
-                            sim=protocol.sim_config(),
-                            duration_scale=protocol.simulation.duration_scale)
+    return SimulatedSubject(
+        population(protocol, study_seed, around).traits(index),
+        seed=derive_seed(study_seed, index, "demos"),
+        sim=protocol.sim_config(),
+        duration_scale=protocol.simulation.duration_scale,
+    )
 
 
-def make_participant(protocol: Protocol, study_seed: int, code: str, *,
-                     around: tuple[SubjectTraits, ...] = ()) -> SimulatedParticipant:
+def make_participant(
+    protocol: Protocol, study_seed: int, code: str, *, around: tuple[SubjectTraits, ...] = ()
+) -> SimulatedParticipant:
     """The simulated subject behind `code` on the simulator (`around`: the fitted subjects the
     population is drawn around, as the study's plan file records them)."""
-    return SimulatedParticipant(simulated_subject(protocol, study_seed, code, around),
-                                rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
-                                camera_seed=_camera_seed(protocol, study_seed, code))
+    return SimulatedParticipant(
+        simulated_subject(protocol, study_seed, code, around),
+        rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
+        camera_seed=_camera_seed(protocol, study_seed, code),
+    )
 
 
 def plan_around(plan: dict[str, Any]) -> tuple[SubjectTraits, ...]:
@@ -132,9 +137,11 @@ def load_population_from(directory: str | Path) -> tuple[SubjectTraits, ...]:
     try:
         fit = importlib.import_module("tahsc.protocol.fit")
     except ImportError:
-        raise RuntimeError("drawing a population around fitted subjects (--population-from) needs "
-                           "the subject fit (protocol/fit.py, `tahsc subject fit`), which this "
-                           "installation does not have") from None
+        raise RuntimeError(
+            "drawing a population around fitted subjects (--population-from) needs "
+            "the subject fit (protocol/fit.py, `tahsc subject fit`), which this "
+            "installation does not have"
+        ) from None
     traits = tuple(fit.load_fitted(directory))
     if not traits:
         raise ValueError(f"{directory}: holds no fitted subjects; fit some with `tahsc subject fit`")
@@ -146,8 +153,10 @@ def with_spread(text: str, spread: float, source: str = "<protocol>") -> str:
     `[simulation]` table, added or replaced; the table is added when missing). The study stores
     this text, so whatever reads the study's protocol sees the spread it ran with."""
     if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not spread >= 0:
-        raise ValueError(f"--spread must be a number >= 0 (0 = every subject is Subject 0's twin, "
-                         f"{DEFAULT_SPREAD:g} = the documented population), got {spread!r}")
+        raise ValueError(
+            f"--spread must be a number >= 0 (0 = every subject is Subject 0's twin, "
+            f"{DEFAULT_SPREAD:g} = the documented population), got {spread!r}"
+        )
     line = f"spread = {float(spread)!r}  # set when the study was created (--spread)"
     lines = text.splitlines()
     head = next((i for i, ln in enumerate(lines) if re.fullmatch(r"\s*\[simulation\]\s*(#.*)?", ln)), None)
@@ -155,16 +164,19 @@ def with_spread(text: str, spread: float, source: str = "<protocol>") -> str:
         out = text.rstrip("\n") + f"\n\n[simulation]\n{line}\n"
     else:
         end = next((i for i in range(head + 1, len(lines)) if re.match(r"\s*\[", lines[i])), len(lines))
-        body = [ln for ln in lines[head + 1:end] if not re.match(r"\s*spread\s*=", ln)]
-        out = "\n".join(lines[:head + 1] + [line] + body + lines[end:]) + "\n"
+        body = [ln for ln in lines[head + 1 : end] if not re.match(r"\s*spread\s*=", ln)]
+        out = "\n".join(lines[: head + 1] + [line] + body + lines[end:]) + "\n"
     try:
         got = parse_protocol(out, source).simulation.spread
     except ProtocolError as e:
-        raise ValueError(f"{source}: cannot set its spread ({e}); set [simulation] spread in the "
-                         "file instead") from None
+        raise ValueError(
+            f"{source}: cannot set its spread ({e}); set [simulation] spread in the file instead"
+        ) from None
     if got != float(spread):
-        raise ValueError(f"{source}: cannot set its spread (the file sets it in a form this "
-                         "command does not edit); set [simulation] spread in the file instead")
+        raise ValueError(
+            f"{source}: cannot set its spread (the file sets it in a form this "
+            "command does not edit); set [simulation] spread in the file instead"
+        )
     return out
 
 
@@ -175,9 +187,14 @@ def _camera_seed(protocol: Protocol, study_seed: int, code: str) -> int | None:
     return derive_seed(study_seed, subject_index(code), "camera")
 
 
-def make_rig_participant(protocol: Protocol, study_seed: int, code: str,
-                         config: RigConfig | None = None, *,
-                         around: tuple[SubjectTraits, ...] = ()) -> RigParticipant:
+def make_rig_participant(
+    protocol: Protocol,
+    study_seed: int,
+    code: str,
+    config: RigConfig | None = None,
+    *,
+    around: tuple[SubjectTraits, ...] = (),
+) -> RigParticipant:
     """The subject behind `code` at the real-time rig `config` (default: the emulated rig).
 
     On the emulated rig with the simulated master, the subject is the same simulated subject
@@ -187,11 +204,13 @@ def make_rig_participant(protocol: Protocol, study_seed: int, code: str,
     config = config or RigConfig()
     simulated = config.simulated_master  # the simulated user is the only one with traits here
     return rig_participant(
-        config, episode=protocol.train_config().episode,
+        config,
+        episode=protocol.train_config().episode,
         subject=simulated_subject(protocol, study_seed, code, around) if simulated else None,
         rig_seed=derive_seed(study_seed, subject_index(code), "rig"),
         n_intended=protocol.familiarization.demos_per_direction,
-        synthetic_camera_seed=_camera_seed(protocol, study_seed, code))
+        synthetic_camera_seed=_camera_seed(protocol, study_seed, code),
+    )
 
 
 @dataclass(frozen=True)
@@ -245,12 +264,23 @@ def check_simulated_study(
     if seed < 0:
         raise ValueError(f"--seed must be >= 0, got {seed}")
     if plan_file(data_dir, name).exists():
-        raise ValueError(f"{data_dir} already holds the simulated study {name!r}; continue it "
-                         f"with `tahsc study resume --data {data_dir}` or pick another --data")
+        raise ValueError(
+            f"{data_dir} already holds the simulated study {name!r}; continue it "
+            f"with `tahsc study resume --data {data_dir}` or pick another --data"
+        )
     around = () if population_from is None else tuple(load_population_from(population_from))
-    return StudyRequest(Path(data_dir), text_path, protocol, text, name, seed, kind,
-                        subject_codes(protocol, n_subjects),
-                        None if population_from is None else Path(population_from), around)
+    return StudyRequest(
+        Path(data_dir),
+        text_path,
+        protocol,
+        text,
+        name,
+        seed,
+        kind,
+        subject_codes(protocol, n_subjects),
+        None if population_from is None else Path(population_from),
+        around,
+    )
 
 
 def create_simulated_study(
@@ -276,13 +306,26 @@ def create_simulated_study(
     Returns the plan (also saved as `simulated-study-<name>.json` next to the database): the
     subject codes, the spread, and per subject their counterbalancing rows and policy-zero
     candidate."""
-    r = check_simulated_study(data_dir, protocol_path, n_subjects, seed=seed, study=study, rig=rig,
-                              spread=spread, population_from=population_from)
+    r = check_simulated_study(
+        data_dir,
+        protocol_path,
+        n_subjects,
+        seed=seed,
+        study=study,
+        rig=rig,
+        spread=spread,
+        population_from=population_from,
+    )
     with _store_of(data_dir, store) as store:
         store.add_study(r.name, r.text, r.seed, exist_ok=True)
-        plan: dict[str, Any] = {"format": PLAN_FORMAT, "study": r.name, "seed": r.seed,
-                                "subjects": r.codes, "protocol_file": str(r.protocol_path),
-                                "created_at": datetime.now(UTC).isoformat()}
+        plan: dict[str, Any] = {
+            "format": PLAN_FORMAT,
+            "study": r.name,
+            "seed": r.seed,
+            "subjects": r.codes,
+            "protocol_file": str(r.protocol_path),
+            "created_at": datetime.now(UTC).isoformat(),
+        }
         if r.rig != RigKind.SIMULATOR:  # a plan without "rig" runs on the simulator
             plan["rig"] = r.rig.value
         plan["spread"] = protocol_spread(r.protocol)
@@ -308,11 +351,12 @@ def subject_assignments(protocol: Protocol, seed: int, codes: list[str]) -> dict
             out[code] = {"role": ROLE_POLICY_ZERO, "trains_candidates": protocol.policy_zero.seeds}
             continue
         plan = subject_plan(protocol, ROLE_SUBJECT, index, seed)
-        out[code] = {"role": ROLE_SUBJECT,
-                     "counterbalance_rows": counterbalance_rows(protocol, ROLE_SUBJECT, index, seed),
-                     "post_order": [b["condition"] for s in plan if s["stage"] == "post"
-                                    for b in s["blocks"]],
-                     "policy_zero_candidate": policy_zero_candidate(protocol, index, seed)}
+        out[code] = {
+            "role": ROLE_SUBJECT,
+            "counterbalance_rows": counterbalance_rows(protocol, ROLE_SUBJECT, index, seed),
+            "post_order": [b["condition"] for s in plan if s["stage"] == "post" for b in s["blocks"]],
+            "policy_zero_candidate": policy_zero_candidate(protocol, index, seed),
+        }
     return out
 
 
@@ -363,32 +407,38 @@ def run_simulated_study(
     Returns one summary per study."""
     plans = [p for p in simulated_studies(data_dir) if study is None or p["study"] == study]
     if not plans:
-        raise FileNotFoundError(f"no simulated study{'' if study is None else ' ' + repr(study)} "
-                                f"in {data_dir}; create one with `tahsc study run --simulated`")
+        raise FileNotFoundError(
+            f"no simulated study{'' if study is None else ' ' + repr(study)} "
+            f"in {data_dir}; create one with `tahsc study run --simulated`"
+        )
     for plan in plans:
         _check_same_population(plan, spread, population_from)
     with _store_of(data_dir, store) as opened:
         return [_run_one(opened, plan, progress, should_stop) for plan in plans]
 
 
-def _check_same_population(plan: dict[str, Any], spread: float | None,
-                           population_from: str | Path | None) -> None:
+def _check_same_population(plan: dict[str, Any], spread: float | None, population_from: str | Path | None) -> None:
     name = plan["study"]
     recorded = float(plan.get("spread", DEFAULT_SPREAD))
     if spread is not None and float(spread) != recorded:
-        raise ValueError(f"simulated study {name!r} was created with spread {recorded:g}, not "
-                         f"{float(spread):g}; a study keeps its population: create a new study "
-                         "(another --data) for another spread")
+        raise ValueError(
+            f"simulated study {name!r} was created with spread {recorded:g}, not "
+            f"{float(spread):g}; a study keeps its population: create a new study "
+            "(another --data) for another spread"
+        )
     if population_from is not None:
         around = [t.to_dict() for t in load_population_from(population_from)]
         if json.loads(json.dumps(around)) != json.loads(json.dumps(plan.get("around") or [])):
-            raise ValueError(f"simulated study {name!r} was not created around the fitted subjects "
-                             f"in {population_from}; a study keeps its population: create a new "
-                             "study (another --data) for another population")
+            raise ValueError(
+                f"simulated study {name!r} was not created around the fitted subjects "
+                f"in {population_from}; a study keeps its population: create a new "
+                "study (another --data) for another population"
+            )
 
 
-def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
-             should_stop: Callable[[], bool] | None) -> StudySummary:
+def _run_one(
+    store: Store, plan: dict[str, Any], progress: Progress | None, should_stop: Callable[[], bool] | None
+) -> StudySummary:
     name, codes = plan["study"], list(plan["subjects"])
     row = store.get_study(name)
     protocol = parse_protocol(row["protocol_toml"], f"study {name!r} protocol")
@@ -409,9 +459,9 @@ def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
         if rig == RigKind.SIMULATOR:
             participant: Any = make_participant(protocol, int(row["seed"]), code, around=around)
         else:
-            participant = make_rig_participant(protocol, int(row["seed"]), code,
-                                               RigConfig(kind=rig), around=around)
+            participant = make_rig_participant(protocol, int(row["seed"]), code, RigConfig(kind=rig), around=around)
         engine = SubjectEngine(store, name, code, participant)
+
         def on_episode(record: EpisodeRecord, code: str = code) -> None:
             nonlocal done
             if not record.repeated:
@@ -429,9 +479,15 @@ def _run_one(store: Store, plan: dict[str, Any], progress: Progress | None,
         statuses[code] = engine.status
         if engine.status != "finished":
             break
-    return StudySummary(study=name, subjects=codes, statuses=statuses, rig=rig,
-                        complete=all(statuses.get(c) == "finished" for c in codes),
-                        policy_zero=store.policy_zero(name), wall_s=time.perf_counter() - t0)
+    return StudySummary(
+        study=name,
+        subjects=codes,
+        statuses=statuses,
+        rig=rig,
+        complete=all(statuses.get(c) == "finished" for c in codes),
+        policy_zero=store.policy_zero(name),
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 @contextmanager
@@ -452,7 +508,23 @@ def _add_missing_subjects(store: Store, study: str, codes: list[str]) -> None:
             store.add_subject(study, code)
 
 
-__all__ = ["ProtocolError", "STUDY_RIGS", "StudySummary", "create_simulated_study", "load_population_from",
-           "make_participant", "make_rig_participant", "plan_around", "plan_file", "population",
-           "protocol_spread", "run_simulated_study", "simulated_studies", "simulated_subject",
-           "study_progress", "subject_assignments", "subject_codes", "with_spread"]
+__all__ = [
+    "ProtocolError",
+    "STUDY_RIGS",
+    "StudySummary",
+    "create_simulated_study",
+    "load_population_from",
+    "make_participant",
+    "make_rig_participant",
+    "plan_around",
+    "plan_file",
+    "population",
+    "protocol_spread",
+    "run_simulated_study",
+    "simulated_studies",
+    "simulated_subject",
+    "study_progress",
+    "subject_assignments",
+    "subject_codes",
+    "with_spread",
+]

@@ -43,12 +43,12 @@ from tahsc.rig.probe import (
 )
 from tahsc.rig.simulated_subject import SimulatedSubject
 from tahsc.rig.synthetic_camera import SyntheticCamera
-
 from tahsc.vocabulary import Outcome, RigKind, Samples
 
 if TYPE_CHECKING:  # the device modules, for the annotations only
     from tahsc.rig.emulated import RealTimeUser
     from tahsc.rig.real import RealRig
+
 
 class MasterKind(StrEnum):
     """Who or what is at the master side of a real-time rig."""
@@ -119,8 +119,7 @@ class RigConfig:
         object.__setattr__(self, "kind", kind)
         masters = MASTERS[kind]
         if self.master not in masters:
-            raise ValueError(f"the {kind} rig's master side is one of {', '.join(masters)}, "
-                             f"got {str(self.master)!r}")
+            raise ValueError(f"the {kind} rig's master side is one of {', '.join(masters)}, got {str(self.master)!r}")
         object.__setattr__(self, "master", MasterKind(self.master))
         if not self.period_s > 0 or self.max_attempts < 1:
             raise ValueError("period_s must be > 0 and max_attempts >= 1")
@@ -139,10 +138,14 @@ class RigConfig:
         $TAHSC_RIG_DEMOS (default: the shipped demos)."""
         text = os.environ.get(CAMERA_ENV)
         camera = parse_camera(text) if text else None
-        values: dict[str, Any] = {"kind": RigKind.REAL, "master": MasterKind.TOUCH,
-                                  "port": os.environ.get(PORT_ENV) or DEFAULT_PORT,
-                                  "libhd": os.environ.get(LIBHD_ENV) or None, "camera": camera,
-                                  "geometry_demos": os.environ.get(DEMOS_ENV) or None}
+        values: dict[str, Any] = {
+            "kind": RigKind.REAL,
+            "master": MasterKind.TOUCH,
+            "port": os.environ.get(PORT_ENV) or DEFAULT_PORT,
+            "libhd": os.environ.get(LIBHD_ENV) or None,
+            "camera": camera,
+            "geometry_demos": os.environ.get(DEMOS_ENV) or None,
+        }
         values.update(overrides)
         return cls(**values)
 
@@ -158,6 +161,7 @@ class RigConfig:
     def describe(self) -> dict[str, Any]:
         """The configuration as recorded with the session: device kinds, ports, emulated or
         not. File paths are reduced to their file name (a path may hold a user's name)."""
+
         def name_of(value: Any) -> Any:
             if value is None or isinstance(value, int) or str(value).startswith("/dev/"):
                 return value
@@ -165,21 +169,29 @@ class RigConfig:
 
         emulated = self.kind is RigKind.EMULATED
         out: dict[str, Any] = {
-            "rig": self.kind.value, "emulated": emulated, "master": self.master.value,
+            "rig": self.kind.value,
+            "emulated": emulated,
+            "master": self.master.value,
             "slave": "dobot-emulator" if emulated else "dobot-magician",
             "dobot_port": "emulator pty" if emulated else self.dobot_port,
-            "libhd": (None if self.master is MasterKind.SIMULATED else
-                      name_of(self.libhd) or ("stub, built here" if self.master is MasterKind.TOUCH_STUB
-                                              else "$TAHSC_LIBHD or the system's")),
-            "camera": name_of(self.camera), "period_s": self.period_s,
-            "move_speed_mm_s": self.move_speed(), "start_tolerance_mm": self.start_tolerance(),
+            "libhd": (
+                None
+                if self.master is MasterKind.SIMULATED
+                else name_of(self.libhd)
+                or ("stub, built here" if self.master is MasterKind.TOUCH_STUB else "$TAHSC_LIBHD or the system's")
+            ),
+            "camera": name_of(self.camera),
+            "period_s": self.period_s,
+            "move_speed_mm_s": self.move_speed(),
+            "start_tolerance_mm": self.start_tolerance(),
             "max_attempts": self.max_attempts,
         }
         if self.kind is RigKind.REAL:
-            out.update(start_timeout_s=self.start_timeout_s,
-                       geometry_demos=name_of(self.geometry_demos) or "shipped default demos",
-                       workspace_mm=None if self.workspace_mm is None else
-                       [list(r) for r in self.workspace_mm])
+            out.update(
+                start_timeout_s=self.start_timeout_s,
+                geometry_demos=name_of(self.geometry_demos) or "shipped default demos",
+                workspace_mm=None if self.workspace_mm is None else [list(r) for r in self.workspace_mm],
+            )
         return out
 
     def move_speed(self) -> float:
@@ -198,8 +210,9 @@ class RigConfig:
         check` opens the devices."""
         if self.kind is RigKind.EMULATED:
             return emulator_problems(touch_stub=self.master is MasterKind.TOUCH_STUB, libhd=self.libhd)
-        return real_rig_problems(port=self.dobot_port, libhd=self.libhd,
-                                 geometry_demos=self.geometry_demos, camera=self.camera)
+        return real_rig_problems(
+            port=self.dobot_port, libhd=self.libhd, geometry_demos=self.geometry_demos, camera=self.camera
+        )
 
 
 class RigParticipant:
@@ -222,9 +235,16 @@ class RigParticipant:
       (`rng_state` is None).
     """
 
-    def __init__(self, config: RigConfig, *, episode: EpisodeConfig | None = None,
-                 subject: SimulatedSubject | None = None, rig_seed: int = 0,
-                 n_intended: int = 10, synthetic_camera_seed: int | None = None):
+    def __init__(
+        self,
+        config: RigConfig,
+        *,
+        episode: EpisodeConfig | None = None,
+        subject: SimulatedSubject | None = None,
+        rig_seed: int = 0,
+        n_intended: int = 10,
+        synthetic_camera_seed: int | None = None,
+    ):
         """episode: the protocol's episode settings (time limit, teleoperation map) for the
         recording episodes; subject: the simulated user of the emulated rig (its traits and
         demonstrations); rig_seed: the emulated rig's RNG (demo draws, tremor); n_intended: how
@@ -266,11 +286,15 @@ class RigParticipant:
     @property
     def has_camera(self) -> bool:
         """The rig has a scene camera (the real rig's webcam, the emulated rig's synthetic one)."""
-        return (self.config.camera is not None if self.config.kind is RigKind.REAL
-                else self.synthetic_camera_seed is not None)
+        return (
+            self.config.camera is not None
+            if self.config.kind is RigKind.REAL
+            else self.synthetic_camera_seed is not None
+        )
 
-    def observe(self, *, should_stop: Callable[[], bool] | None = None,
-                on_step: Callable[[int, np.ndarray], None] | None = None) -> None:
+    def observe(
+        self, *, should_stop: Callable[[], bool] | None = None, on_step: Callable[[int, np.ndarray], None] | None = None
+    ) -> None:
         """Hooks for the familiarization recording (the engine gives none there): a stop test
         (the app's pause) and a live view."""
         self.should_stop, self.on_step = should_stop, on_step
@@ -296,12 +320,19 @@ class RigParticipant:
             if self.subject is not None:
                 demos = self.subject.demonstrations(self.n_intended)
                 sim = replace(self.subject.sim, dt_s=c.period_s)
-            camera = (None if self.synthetic_camera_seed is None
-                      else SyntheticCamera(self.synthetic_camera_seed))
-            rig = EmulatedRig(c.master.value, demos=demos, sim_config=sim, seed=self.rig_seed,
-                              period_s=c.period_s, xi=teleop.xi,
-                              offset_mm=tuple(teleop.offset_mm), libhd=c.libhd,
-                              move_speed_mm_s=c.move_speed(), camera=camera)
+            camera = None if self.synthetic_camera_seed is None else SyntheticCamera(self.synthetic_camera_seed)
+            rig = EmulatedRig(
+                c.master.value,
+                demos=demos,
+                sim_config=sim,
+                seed=self.rig_seed,
+                period_s=c.period_s,
+                xi=teleop.xi,
+                offset_mm=tuple(teleop.offset_mm),
+                libhd=c.libhd,
+                move_speed_mm_s=c.move_speed(),
+                camera=camera,
+            )
             self._user = rig.user
             return rig
         from tahsc.rig.camera import WebcamCamera
@@ -312,8 +343,7 @@ class RigParticipant:
 
         ref = DemoSet.load(c.geometry_demos) if c.geometry_demos else default_demos()
         geometry = RigGeometry.from_demos(ref, xi=teleop.xi, offset_mm=tuple(teleop.offset_mm))
-        box = (WorkspaceBox(*c.workspace_mm) if c.workspace_mm is not None
-               else task_workspace(ref, geometry))
+        box = WorkspaceBox(*c.workspace_mm) if c.workspace_mm is not None else task_workspace(ref, geometry)
         touch: TouchDevice | None = None
         dobot: DobotSlave | None = None
         camera: WebcamCamera | None = None
@@ -322,10 +352,16 @@ class RigParticipant:
             dobot = DobotSlave(DobotConfig(port=c.dobot_port, workspace=box))
             if c.camera is not None:
                 camera = WebcamCamera(c.camera)
-            return RealRig(touch, dobot, camera, RealTimeClock(c.period_s), geometry,
-                           move_speed_mm_s=c.move_speed(),
-                           start_tolerance_mm=c.start_tolerance(),
-                           start_timeout_s=c.start_timeout_s)
+            return RealRig(
+                touch,
+                dobot,
+                camera,
+                RealTimeClock(c.period_s),
+                geometry,
+                move_speed_mm_s=c.move_speed(),
+                start_tolerance_mm=c.start_tolerance(),
+                start_timeout_s=c.start_timeout_s,
+            )
         except BaseException:
             for dev in (camera, dobot, touch):
                 if dev is not None:
@@ -375,12 +411,17 @@ class RigParticipant:
             direction = 1 if k % 2 == 0 else -1
             for attempt in range(1, self.config.max_attempts + 1):
                 self._check_stop(rig)
-                r = run_episode(rig, direction, None, config, should_stop=self.should_stop,
-                                on_step=self.on_step)
-                self.recordings.append({
-                    "direction": direction, "attempt": attempt, "outcome": r.outcome,
-                    "duration_s": r.duration_s, "steps": r.steps,
-                    "fault": r.info.get("fault") or r.info.get("stopped")})
+                r = run_episode(rig, direction, None, config, should_stop=self.should_stop, on_step=self.on_step)
+                self.recordings.append(
+                    {
+                        "direction": direction,
+                        "attempt": attempt,
+                        "outcome": r.outcome,
+                        "duration_s": r.duration_s,
+                        "steps": r.steps,
+                        "fault": r.info.get("fault") or r.info.get("stopped"),
+                    }
+                )
                 self._check_stop(rig)
                 demo = _demo_of(r, dt) if r.outcome == Outcome.SUCCESSFUL else None
                 if demo is not None:
@@ -392,12 +433,18 @@ class RigParticipant:
                     f"familiarization: {self.config.max_attempts} attempts in a row at a "
                     f"demonstration in direction {direction:+d} did not reach the goal (last: "
                     f"{last['outcome']}{', ' + last['fault'] if last['fault'] else ''}); check "
-                    "the rig and the subject's set-up, then continue the session")
+                    "the rig and the subject's set-up, then continue the session"
+                )
         geo = rig.geometry
-        meta = {"source": f"{self.config.kind.value}-rig-recording", "rig": self.config.describe(),
-                "xi": float(geo.xi), "offset_mm": [float(v) for v in geo.offset_mm],
-                "arm_xi": float(geo.arm_xi), "arm_offset_mm": [float(v) for v in geo.arm_offset_mm],
-                "attempts": self.recordings}
+        meta = {
+            "source": f"{self.config.kind.value}-rig-recording",
+            "rig": self.config.describe(),
+            "xi": float(geo.xi),
+            "offset_mm": [float(v) for v in geo.offset_mm],
+            "arm_xi": float(geo.arm_xi),
+            "arm_offset_mm": [float(v) for v in geo.arm_offset_mm],
+            "attempts": self.recordings,
+        }
         if self.subject is not None:
             meta.update(traits=self.subject.traits.to_dict(), demo_seed=self.subject.seed)
         return DemoSet(demos=demos, dt_s=dt, meta=meta)
@@ -437,17 +484,27 @@ class RigParticipant:
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"simulated": self.subject is not None, **self.config.describe()}
         if self.subject is not None:
-            out.update(traits=self.subject.traits.to_dict(), demo_seed=self.subject.seed,
-                       rig_seed=self.rig_seed, duration_scale=self.subject.duration_scale,
-                       intended_demos_per_direction=self.n_intended)
+            out.update(
+                traits=self.subject.traits.to_dict(),
+                demo_seed=self.subject.seed,
+                rig_seed=self.rig_seed,
+                duration_scale=self.subject.duration_scale,
+                intended_demos_per_direction=self.n_intended,
+            )
         if self.synthetic_camera_seed is not None:
             out["camera"] = {"kind": "synthetic", "seed": self.synthetic_camera_seed}
         return out
 
 
-def participant(kind: RigKind | str | RigConfig, *, episode: EpisodeConfig | None = None,
-                subject: SimulatedSubject | None = None, rig_seed: int = 0, n_intended: int = 10,
-                synthetic_camera_seed: int | None = None) -> RigParticipant:
+def participant(
+    kind: RigKind | str | RigConfig,
+    *,
+    episode: EpisodeConfig | None = None,
+    subject: SimulatedSubject | None = None,
+    rig_seed: int = 0,
+    n_intended: int = 10,
+    synthetic_camera_seed: int | None = None,
+) -> RigParticipant:
     """A participant on the real-time rig of kind `kind` (or built from a `RigConfig`): the
     emulated rig's default is the simulated user (`subject`, its `rig_seed`, following
     `n_intended` of its demonstrations per direction, with a synthetic camera if
@@ -460,8 +517,14 @@ def participant(kind: RigKind | str | RigConfig, *, episode: EpisodeConfig | Non
         return RigParticipant(config, episode=episode)
     if not config.simulated_master:
         return RigParticipant(config, episode=episode, synthetic_camera_seed=synthetic_camera_seed)
-    return RigParticipant(config, episode=episode, subject=subject, rig_seed=rig_seed,
-                          n_intended=n_intended, synthetic_camera_seed=synthetic_camera_seed)
+    return RigParticipant(
+        config,
+        episode=episode,
+        subject=subject,
+        rig_seed=rig_seed,
+        n_intended=n_intended,
+        synthetic_camera_seed=synthetic_camera_seed,
+    )
 
 
 def _demo_of(result: EpisodeResult, dt: float) -> Demo | None:
@@ -480,8 +543,9 @@ def _demo_of(result: EpisodeResult, dt: float) -> Demo | None:
         block = s[:, cols]
         return np.stack([np.interp(grid, t, block[:, i]) for i in range(3)], axis=1)
 
-    return Demo(haptic_mm=on_grid(Samples.HAPTIC_POS), manip_mm=on_grid(Samples.MANIP_POS),
-                direction=int(result.direction))
+    return Demo(
+        haptic_mm=on_grid(Samples.HAPTIC_POS), manip_mm=on_grid(Samples.MANIP_POS), direction=int(result.direction)
+    )
 
 
 def _close_quietly(close: Callable[[], object]) -> None:

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+
 from tahsc.rig.camera import WebcamCamera
 from tahsc.rig.demos import DemoSet, default_demos
 from tahsc.rig.dobot import DobotConfig, DobotLink, DobotSlave, describe_alarms
@@ -60,8 +61,10 @@ def probe_touch(library: str | None, config: TouchConfig | None = None) -> tuple
         "servo_rate_hz": round(st.servo_rate_hz, 1),
         "position_mm": dev.read().position_mm.round(1).tolist(),
     }
-    msg = (f"found: force limit {dev.force_limit_n:.2f} N enforced (nominal {dev.limits.max_force_n:.2f} N peak, "
-           f"{dev.limits.max_continuous_force_n:.2f} N continuous), servo {st.servo_rate_hz:.0f} Hz")
+    msg = (
+        f"found: force limit {dev.force_limit_n:.2f} N enforced (nominal {dev.limits.max_force_n:.2f} N peak, "
+        f"{dev.limits.max_continuous_force_n:.2f} N continuous), servo {st.servo_rate_hz:.0f} Hz"
+    )
     return DeviceCheck("touch", True, True, msg, details), dev
 
 
@@ -99,8 +102,10 @@ def probe_dobot(port: str, config: DobotConfig | None = None) -> tuple[DeviceChe
         slave = DobotSlave(cfg)
     except RigFault as exc:
         return DeviceCheck("dobot", False, True, f"answers on {port!r} but cannot be driven: {exc}", details), None
-    msg = (f"found on {port}: tip at {np.round(pose.position_mm, 1).tolist()} mm, alarms "
-           f"{'none' if not alarms else describe_alarms(alarms) + ' (cleared)'}, queue {left} free")
+    msg = (
+        f"found on {port}: tip at {np.round(pose.position_mm, 1).tolist()} mm, alarms "
+        f"{'none' if not alarms else describe_alarms(alarms) + ' (cleared)'}, queue {left} free"
+    )
     return DeviceCheck("dobot", True, True, msg, details), slave
 
 
@@ -144,12 +149,23 @@ def check_rig(
         demos, geo = task
         problem = first_unreachable(demos, geo)
         n = sum(len(d.haptic_mm) for d in demos.demos)
-        details = {"arm_map": f"p_arm = {geo.arm_xi:g} p_H + {tuple(geo.arm_offset_mm)} mm",
-                   "task_map": f"p = {geo.xi:g} p_H + {tuple(geo.offset_mm)} mm", "points": n}
-        checks.append(DeviceCheck(
-            "task", problem is None, True,
-            f"every one of the {n} points of the {len(demos.demos)} demos is within the Magician's "
-            "reach and joint ranges" if problem is None else f"does not fit: {problem}", details))
+        details = {
+            "arm_map": f"p_arm = {geo.arm_xi:g} p_H + {tuple(geo.arm_offset_mm)} mm",
+            "task_map": f"p = {geo.xi:g} p_H + {tuple(geo.offset_mm)} mm",
+            "points": n,
+        }
+        checks.append(
+            DeviceCheck(
+                "task",
+                problem is None,
+                True,
+                f"every one of the {n} points of the {len(demos.demos)} demos is within the Magician's "
+                "reach and joint ranges"
+                if problem is None
+                else f"does not fit: {problem}",
+                details,
+            )
+        )
     touch: TouchDevice | None = None
     slave: DobotSlave | None = None
     cam: WebcamCamera | None = None
@@ -207,8 +223,9 @@ class RigCheck:
         return {"devices": [vars(c) for c in self.devices], "loop": self.loop, "ok": self.ok}
 
 
-def task_of(demos_path: str | None = None, arm_xi: float | None = None,
-            arm_offset_mm: tuple[float, float, float] | None = None) -> tuple[DemoSet, RigGeometry]:
+def task_of(
+    demos_path: str | None = None, arm_xi: float | None = None, arm_offset_mm: tuple[float, float, float] | None = None
+) -> tuple[DemoSet, RigGeometry]:
     """The task `check_rig` checks against the arm: the demonstrations at `demos_path` (None: the
     shipped demos) under the arm map (None: `ARM_XI`, `ARM_OFFSET_MM`)."""
     demos = DemoSet.load(demos_path) if demos_path else default_demos()
@@ -219,17 +236,32 @@ def task_of(demos_path: str | None = None, arm_xi: float | None = None,
     return demos, RigGeometry.from_demos(demos, arm_xi=xi, arm_offset_mm=offset)
 
 
-def check_emulated_rig(*, libhd: str | None = None, camera: int | str | None = None,
-                       seconds: float = 2.0, period_s: float = 0.01, require_camera: bool = False,
-                       task: tuple[DemoSet, RigGeometry] | None = None) -> RigCheck:
+def check_emulated_rig(
+    *,
+    libhd: str | None = None,
+    camera: int | str | None = None,
+    seconds: float = 2.0,
+    period_s: float = 0.01,
+    require_camera: bool = False,
+    task: tuple[DemoSet, RigGeometry] | None = None,
+) -> RigCheck:
     """`check_rig` on the emulated devices: the Dobot emulator on a fresh pty, and the Touch on
     `libhd` (None: the stub libHD, built here when a C compiler is found; without one the Touch
     is skipped and not required)."""
     with emulated_devices(touch_stub=True) as env:
         notes = [f"Dobot: the emulator on {env['port']}", f"Touch: {env['touch_note']}"]
         lib = libhd or env["libhd"]
-        report = check_rig(port=env["port"], libhd=lib, camera=camera, check_touch=lib is not None,
-                           seconds=seconds, period_s=period_s, require_touch=lib is not None,
-                           require_camera=require_camera, dobot_config=env["dobot_config"], task=task)
+        report = check_rig(
+            port=env["port"],
+            libhd=lib,
+            camera=camera,
+            check_touch=lib is not None,
+            seconds=seconds,
+            period_s=period_s,
+            require_touch=lib is not None,
+            require_camera=require_camera,
+            dobot_config=env["dobot_config"],
+            task=task,
+        )
     report.notes[:0] = notes
     return report

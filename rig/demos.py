@@ -73,7 +73,7 @@ class DemoSet:
         return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
 
     @classmethod
-    def load(cls, path: str | Path) -> "DemoSet":
+    def load(cls, path: str | Path) -> DemoSet:
         path = Path(path)
         try:
             z = np.load(path, allow_pickle=False)
@@ -94,8 +94,7 @@ class DemoSet:
             raise ValueError(f"{path}: demo positions contain non-finite values")
         meta = json.loads(str(z["meta_json"]))
         demos = [
-            Demo(h[off[i] : off[i + 1]].copy(), m[off[i] : off[i + 1]].copy(), int(dirs[i]))
-            for i in range(len(dirs))
+            Demo(h[off[i] : off[i + 1]].copy(), m[off[i] : off[i + 1]].copy(), int(dirs[i])) for i in range(len(dirs))
         ]
         return cls(demos=demos, dt_s=float(z["dt_s"]), meta=meta)
 

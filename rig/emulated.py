@@ -36,6 +36,7 @@ from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RealRig, RigGeometry, task_wor
 from tahsc.rig.realtime import RealTimeClock, WatchdogMaster
 from tahsc.rig.sim import SimConfig, SimulatedUser
 
+
 def emulated_arm_config(**overrides) -> EmulatorConfig:
     """The emulator settings of the emulated rig: the real Magician's reach and joint ranges
     (no widening); `overrides` are EmulatorConfig fields."""
@@ -180,9 +181,14 @@ class EmulatedRig(RealRig):
         self.demos = demos or default_demos()
         self.sim_config = sim_config or SimConfig(dt_s=period_s)
         self.rng = np.random.default_rng(seed)
-        geometry = RigGeometry.from_demos(self.demos, xi=xi, offset_mm=offset_mm,
-                                          goal_tolerance_mm=self.sim_config.goal_tolerance_mm,
-                                          arm_xi=arm_xi, arm_offset_mm=arm_offset_mm)
+        geometry = RigGeometry.from_demos(
+            self.demos,
+            xi=xi,
+            offset_mm=offset_mm,
+            goal_tolerance_mm=self.sim_config.goal_tolerance_mm,
+            arm_xi=arm_xi,
+            arm_offset_mm=arm_offset_mm,
+        )
         self.workspace = workspace or task_workspace(self.demos, geometry)
         self.emulator = DobotEmulator(emulator_config or emulated_arm_config())
         self._tmpdir: str | None = None
@@ -269,8 +275,13 @@ def emulated_devices(touch_stub: bool = True) -> Iterator[dict]:
             note = "the Touch stub was not asked for"
         demos = default_demos()
         workspace = task_workspace(demos, RigGeometry.from_demos(demos))
-        yield {"port": port, "libhd": libhd, "touch_note": note, "emulator": emu,
-               "dobot_config": DobotConfig(port=port, workspace=workspace, reply_timeout_s=0.5)}
+        yield {
+            "port": port,
+            "libhd": libhd,
+            "touch_note": note,
+            "emulator": emu,
+            "dobot_config": DobotConfig(port=port, workspace=workspace, reply_timeout_s=0.5),
+        }
     finally:
         emu.stop()
         if tmp is not None:

@@ -78,11 +78,12 @@ def _pty_problems() -> list[str]:
 def port_problem(port: str) -> str | None:
     """The Dobot's serial port is missing or cannot be opened by this user (with what to do)."""
     if not os.path.exists(port):
-        return (f"no Dobot serial port at {port} (plug the arm in, see `dmesg | tail`; "
-                f"set ${PORT_ENV} to its port)")
+        return f"no Dobot serial port at {port} (plug the arm in, see `dmesg | tail`; set ${PORT_ENV} to its port)"
     if not os.access(port, os.R_OK | os.W_OK):
-        return (f"no permission to open {port}: add your user to the dialout group "
-                "(sudo usermod -aG dialout $USER, then log in again)")
+        return (
+            f"no permission to open {port}: add your user to the dialout group "
+            "(sudo usermod -aG dialout $USER, then log in again)"
+        )
     return None
 
 
@@ -96,8 +97,9 @@ def camera_path(camera: int | str) -> str:
     return f"/dev/video{camera}" if isinstance(camera, int) else str(camera)
 
 
-def real_rig_problems(*, port: str, libhd: str | None, geometry_demos: str | None,
-                      camera: int | str | None) -> list[str]:
+def real_rig_problems(
+    *, port: str, libhd: str | None, geometry_demos: str | None, camera: int | str | None
+) -> list[str]:
     """What keeps the real rig from running here, one line each (empty: it can)."""
     out: list[str] = []
     problem = port_problem(port)
@@ -105,8 +107,7 @@ def real_rig_problems(*, port: str, libhd: str | None, geometry_demos: str | Non
         out.append(problem)
     found = find_libhd(libhd, os.environ.get(LIBHD_ENV))
     if found is None:
-        out.append("libHD.so (OpenHaptics) not found: install OpenHaptics and the Touch "
-                   f"driver, or set ${LIBHD_ENV}")
+        out.append(f"libHD.so (OpenHaptics) not found: install OpenHaptics and the Touch driver, or set ${LIBHD_ENV}")
     elif os.sep in found and not os.path.exists(found):
         out.append(f"libHD.so not found at {found} (${LIBHD_ENV})")
     if geometry_demos is not None and not os.path.exists(geometry_demos):
@@ -114,6 +115,8 @@ def real_rig_problems(*, port: str, libhd: str | None, geometry_demos: str | Non
     if camera is not None:
         path = camera_path(camera)
         if not os.path.exists(path):
-            out.append(f"no camera at {path} (see `v4l2-ctl --list-devices`; set "
-                       f"${CAMERA_ENV}, or leave it empty for no camera)")
+            out.append(
+                f"no camera at {path} (see `v4l2-ctl --list-devices`; set "
+                f"${CAMERA_ENV}, or leave it empty for no camera)"
+            )
     return out

@@ -113,8 +113,7 @@ class RigGeometry:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.xi) and self.xi > 0 and np.isfinite(self.arm_xi) and self.arm_xi > 0):
-            raise ValueError(f"the teleoperation maps' scales must be > 0, got xi={self.xi}, "
-                             f"arm_xi={self.arm_xi}")
+            raise ValueError(f"the teleoperation maps' scales must be > 0, got xi={self.xi}, arm_xi={self.arm_xi}")
 
     def slave_mm(self, master_mm: np.ndarray) -> np.ndarray:
         """The arm position (task frame) the teleoperation map puts under a stylus position
@@ -185,8 +184,17 @@ class RigGeometry:
                     )
             pts[d] = (hs, hg)
         t = lambda a: tuple(float(v) for v in a)  # noqa: E731
-        return cls(t(pts[1][0]), t(pts[1][1]), t(pts[-1][0]), t(pts[-1][1]), float(xi),
-                   t(offset_mm), float(goal_tolerance_mm), float(arm_xi), t(arm_offset_mm))
+        return cls(
+            t(pts[1][0]),
+            t(pts[1][1]),
+            t(pts[-1][0]),
+            t(pts[-1][1]),
+            float(xi),
+            t(offset_mm),
+            float(goal_tolerance_mm),
+            float(arm_xi),
+            t(arm_offset_mm),
+        )
 
 
 def task_workspace(
@@ -229,21 +237,28 @@ def first_unreachable(
         for k, demo in enumerate(demos.of_direction(direction)):
             pts = geometry.arm_mm(demo.haptic_mm)
             for i, p in enumerate(pts):
-                where = (f"direction {direction:+d}, demo {k} (of {len(demos.of_direction(direction))}), "
-                         f"sample {i} of {len(pts)}: the arm target ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm "
-                         f"(arm map xi {geometry.arm_xi:g}, offset {tuple(geometry.arm_offset_mm)} mm)")
+                where = (
+                    f"direction {direction:+d}, demo {k} (of {len(demos.of_direction(direction))}), "
+                    f"sample {i} of {len(pts)}: the arm target ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm "
+                    f"(arm map xi {geometry.arm_xi:g}, offset {tuple(geometry.arm_offset_mm)} mm)"
+                )
                 alarm = reach_alarm(p, arm, planning=True)
                 if alarm is not None:
                     why = f"{alarm_name(alarm)}: {alarm_meaning(alarm)}"
                     joints = inverse_kinematics(p, arm)
                     if joints is not None:
-                        bad = [f"{n} at {j:.1f} deg, range {lo:g}..{hi:g}"
-                               for n, j, (lo, hi) in zip(names, joints, ranges) if not lo <= j <= hi]
+                        bad = [
+                            f"{n} at {j:.1f} deg, range {lo:g}..{hi:g}"
+                            for n, j, (lo, hi) in zip(names, joints, ranges)
+                            if not lo <= j <= hi
+                        ]
                         why += f" ({'; '.join(bad)})"
                     return f"{where} is out of the Magician's reach, {why}"
                 if workspace is not None and not workspace.contains(p):
-                    return (f"{where} is outside the arm's workspace box x {workspace.x_mm}, "
-                            f"y {workspace.y_mm}, z {workspace.z_mm} mm")
+                    return (
+                        f"{where} is outside the arm's workspace box x {workspace.x_mm}, "
+                        f"y {workspace.y_mm}, z {workspace.z_mm} mm"
+                    )
     return None
 
 
@@ -265,8 +280,9 @@ class _GuardedMaster:
         with self._rig._guard():
             r = self.inner.read()
             if not (np.all(np.isfinite(r.position_mm)) and np.all(np.isfinite(r.velocity_mm_s))):
-                raise RigFault(f"the master side returned a non-finite reading ({r.position_mm} mm, "
-                               f"{r.velocity_mm_s} mm/s)")
+                raise RigFault(
+                    f"the master side returned a non-finite reading ({r.position_mm} mm, {r.velocity_mm_s} mm/s)"
+                )
             self._rig._check_camera()
             return r
 
@@ -385,8 +401,7 @@ class RealRig:
 
     def _raise_if_estopped(self) -> None:
         if self._estop.is_set():
-            raise EmergencyStop(f"{self._estop_reason}: force is off and the arm stopped; "
-                                "clear_estop() to continue")
+            raise EmergencyStop(f"{self._estop_reason}: force is off and the arm stopped; clear_estop() to continue")
 
     # -- the guard -----------------------------------------------------------------------------------
 
@@ -457,8 +472,11 @@ class RealRig:
             self.recover()
             self.dobot.move_to(self.geometry.to_arm(ms), self.move_speed_mm_s)
             self._raise_if_estopped()
-            info: dict = {"rig": self.kind, "arm_xi": self.geometry.arm_xi,
-                          "arm_offset_mm": list(self.geometry.arm_offset_mm)}
+            info: dict = {
+                "rig": self.kind,
+                "arm_xi": self.geometry.arm_xi,
+                "arm_offset_mm": list(self.geometry.arm_offset_mm),
+            }
             self._prepare_scene(direction)
             if self.camera is not None:
                 info["first_frame"] = self._first_frame()
@@ -487,8 +505,7 @@ class RealRig:
         if isinstance(self.touch, WatchdogMaster):
             info["loop_watchdog_trips"] = self.touch.watchdog.trips
         before = self._warnings_at_start
-        new = {k: n - before.get(k, 0) for k, n in self._master_warnings().items()
-               if n > before.get(k, 0)}
+        new = {k: n - before.get(k, 0) for k, n in self._master_warnings().items() if n > before.get(k, 0)}
         if new:  # the device warned and carried on (e.g. HD_WARM_MOTORS), docs/rig.md
             info["touch_warnings"] = new
         info["dobot_nonfinite_commands"] = self.dobot.nonfinite_commands
@@ -544,8 +561,9 @@ class RealRig:
             img = cam.frame()
         img = np.asarray(img)
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            raise RigFault(f"the camera's first frame is not an HxWx3 uint8 image (shape {img.shape}, "
-                           f"dtype {img.dtype})")
+            raise RigFault(
+                f"the camera's first frame is not an HxWx3 uint8 image (shape {img.shape}, dtype {img.dtype})"
+            )
         return img
 
     def _wait_for_stylus(self, start_mm: np.ndarray) -> None:
@@ -556,6 +574,8 @@ class RealRig:
             if d <= self.start_tolerance_mm:
                 return
             if time.perf_counter() > deadline:
-                raise RigFault(f"the stylus stayed {d:.0f} mm from the start point {np.round(start_mm, 1)} "
-                               f"for {self.start_timeout_s:.0f} s: bring it to the start platform")
+                raise RigFault(
+                    f"the stylus stayed {d:.0f} mm from the start point {np.round(start_mm, 1)} "
+                    f"for {self.start_timeout_s:.0f} s: bring it to the start platform"
+                )
             time.sleep(0.01)

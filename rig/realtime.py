@@ -132,12 +132,16 @@ class RealTimeClock:
         overruns, resyncs, ticks, period_ms. The percentiles are 0.0 before the first tick."""
         j = self.jitter_s() * 1e3
         p50, p99, mx = (
-            (float(np.percentile(j, 50)), float(np.percentile(j, 99)), float(j.max()))
-            if len(j) else (0.0, 0.0, 0.0)
+            (float(np.percentile(j, 50)), float(np.percentile(j, 99)), float(j.max())) if len(j) else (0.0, 0.0, 0.0)
         )
         return {
-            "p50_ms": p50, "p99_ms": p99, "max_ms": mx, "overruns": self.overruns,
-            "resyncs": self.resyncs, "ticks": self.ticks, "period_ms": self.period_s * 1e3,
+            "p50_ms": p50,
+            "p99_ms": p99,
+            "max_ms": mx,
+            "overruns": self.overruns,
+            "resyncs": self.resyncs,
+            "ticks": self.ticks,
+            "period_ms": self.period_s * 1e3,
         }
 
 
@@ -146,9 +150,12 @@ def episode_timing_info(stats: dict) -> dict:
     they sit next to the rest of `EpisodeResult.info`): loop_jitter_p50_ms, loop_jitter_p99_ms,
     loop_jitter_max_ms, loop_overruns, loop_resyncs, loop_ticks, loop_period_ms."""
     return {
-        "loop_jitter_p50_ms": stats["p50_ms"], "loop_jitter_p99_ms": stats["p99_ms"],
-        "loop_jitter_max_ms": stats["max_ms"], "loop_overruns": stats["overruns"],
-        "loop_resyncs": stats["resyncs"], "loop_ticks": stats["ticks"],
+        "loop_jitter_p50_ms": stats["p50_ms"],
+        "loop_jitter_p99_ms": stats["p99_ms"],
+        "loop_jitter_max_ms": stats["max_ms"],
+        "loop_overruns": stats["overruns"],
+        "loop_resyncs": stats["resyncs"],
+        "loop_ticks": stats["ticks"],
         "loop_period_ms": stats["period_ms"],
     }
 
@@ -177,8 +184,9 @@ class ForceWatchdog:
         time_fn: time source, s.
     """
 
-    def __init__(self, master: MasterSide, timeout_s: float = 0.05, *,
-                 time_fn: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self, master: MasterSide, timeout_s: float = 0.05, *, time_fn: Callable[[], float] = time.perf_counter
+    ) -> None:
         if not (math.isfinite(timeout_s) and timeout_s > 0):
             raise ValueError(f"ForceWatchdog timeout_s must be a positive number of seconds, got {timeout_s!r}")
         self.master = master
@@ -252,8 +260,14 @@ class WatchdogMaster:
         resumes.
     """
 
-    def __init__(self, master: MasterSide, timeout_s: float = 0.05, *, latch: bool = True,
-                 time_fn: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        master: MasterSide,
+        timeout_s: float = 0.05,
+        *,
+        latch: bool = True,
+        time_fn: Callable[[], float] = time.perf_counter,
+    ) -> None:
         self.inner = master
         self.latch = latch
         self.watchdog = ForceWatchdog(master, timeout_s, time_fn=time_fn)

@@ -160,7 +160,7 @@ class SimulatedArm:
 class SimClock:
     """Advances both simulated sides by one period per tick: simulated time, not wall time."""
 
-    def __init__(self, rig: "SimRig", period_s: float):
+    def __init__(self, rig: SimRig, period_s: float):
         self._rig = rig
         self.period_s = period_s
         self._t = 0.0

@@ -37,7 +37,6 @@ import numpy as np
 from tahsc.rig.demos import DemoSet, DemoStyle, generate_demos
 from tahsc.rig.sim import SimConfig, SimRig
 
-
 DEFAULT_SPREAD = 1.0
 """The documented population: every between-subject difference at the ranges on `SubjectTraits.draw`."""
 
@@ -48,8 +47,10 @@ def _check_spread(spread: float) -> float:
     except (TypeError, ValueError):
         raise ValueError(f"the population spread must be a number >= 0, got {spread!r}") from None
     if not np.isfinite(value) or value < 0.0:
-        raise ValueError(f"the population spread must be a number >= 0 (0 = every subject is "
-                         f"Subject 0's twin, {DEFAULT_SPREAD:g} = the documented population), got {spread!r}")
+        raise ValueError(
+            f"the population spread must be a number >= 0 (0 = every subject is "
+            f"Subject 0's twin, {DEFAULT_SPREAD:g} = the documented population), got {spread!r}"
+        )
     return value
 
 
@@ -87,8 +88,9 @@ class SubjectTraits:
     paper's user, who lets any push add to their motion (rig.sim.SimConfig.stiffening)."""
 
     @classmethod
-    def draw(cls, index: int, population_seed: int = 0, spread: float = DEFAULT_SPREAD,
-             around: "SubjectTraits | None" = None) -> "SubjectTraits":
+    def draw(
+        cls, index: int, population_seed: int = 0, spread: float = DEFAULT_SPREAD, around: SubjectTraits | None = None
+    ) -> SubjectTraits:
         """The traits of subject `index`. Index 0 is the paper's simulated user; others draw
         (at spread 1) from `numpy.random.default_rng([population_seed, index])`:
 
@@ -120,12 +122,15 @@ class SubjectTraits:
             return replace(centre, index=0)
         origin = cls(index=0, style=DemoStyle())
         raw_style, raw = _raw_draw(index, population_seed)
-        style = {name: _scale(kind, getattr(centre.style, name), raw_style[name],
-                              getattr(origin.style, name), spread)
-                 for name, kind in _STYLE_KINDS.items()}
+        style = {
+            name: _scale(kind, getattr(centre.style, name), raw_style[name], getattr(origin.style, name), spread)
+            for name, kind in _STYLE_KINDS.items()
+        }
         style = _clip(style, _STYLE_BOUNDS)
-        traits = {name: _scale(kind, getattr(centre, name), raw[name], getattr(origin, name), spread)
-                  for name, kind in _TRAIT_KINDS.items()}
+        traits = {
+            name: _scale(kind, getattr(centre, name), raw[name], getattr(origin, name), spread)
+            for name, kind in _TRAIT_KINDS.items()
+        }
         traits = _clip(traits, _TRAIT_BOUNDS)
         return cls(index=index, style=replace(centre.style, **style), **traits)
 
@@ -139,7 +144,7 @@ class SubjectTraits:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SubjectTraits":
+    def from_dict(cls, d: dict[str, Any]) -> SubjectTraits:
         """The traits `to_dict` wrote. Unknown or non-numeric fields are refused, naming them;
         fields left out take their defaults (Subject 0's)."""
         if not isinstance(d, dict):
@@ -147,8 +152,9 @@ class SubjectTraits:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown simulated subject trait(s) {', '.join(unknown)} "
-                             f"(known: {', '.join(sorted(known))})")
+            raise ValueError(
+                f"unknown simulated subject trait(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+            )
         style_d = d.get("style", {})
         if isinstance(style_d, DemoStyle):
             style = style_d
@@ -158,8 +164,9 @@ class SubjectTraits:
             style_known = {f.name for f in fields(DemoStyle)}
             bad = sorted(set(style_d) - style_known)
             if bad:
-                raise ValueError(f"unknown demonstration style field(s) {', '.join(bad)} "
-                                 f"(known: {', '.join(sorted(style_known))})")
+                raise ValueError(
+                    f"unknown demonstration style field(s) {', '.join(bad)} (known: {', '.join(sorted(style_known))})"
+                )
             style = DemoStyle(**{k: _number(f"style.{k}", v) for k, v in style_d.items()})
         values = {k: _number(k, v) for k, v in d.items() if k not in ("style", "index")}
         index = d.get("index", 0)
@@ -169,18 +176,34 @@ class SubjectTraits:
 
 
 def _number(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not np.isfinite(value):
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float, np.integer, np.floating))
+        or not np.isfinite(value)
+    ):
         raise ValueError(f"the simulated subject trait '{name}' must be a finite number, got {value!r}")
     return float(value)
 
 
-_STYLE_KINDS = {"height_mm": "add", "side_mm": "add", "duration_s": "mul", "speed_floor": "add",
-                "variability_mm": "mul", "tremor_mm": "mul", "back_side_mm": "add",
-                "back_height_mm": "add"}
+_STYLE_KINDS = {
+    "height_mm": "add",
+    "side_mm": "add",
+    "duration_s": "mul",
+    "speed_floor": "add",
+    "variability_mm": "mul",
+    "tremor_mm": "mul",
+    "back_side_mm": "add",
+    "back_height_mm": "add",
+}
 """How each drawn DemoStyle field scales with the spread (`_scale`)."""
-_TRAIT_KINDS = {"k_u": "mul", "k_s": "mul", "tremor_mm_s": "add", "practice_gain": "add",
-                "practice_episodes": "mul", "stiffening": "add"}
+_TRAIT_KINDS = {
+    "k_u": "mul",
+    "k_s": "mul",
+    "tremor_mm_s": "add",
+    "practice_gain": "add",
+    "practice_episodes": "mul",
+    "stiffening": "add",
+}
 """How each drawn SubjectTraits field scales with the spread (`_scale`)."""
 _STYLE_BOUNDS = {"speed_floor": (0.05, 0.95)}
 """Physical limits a large spread must not cross (a speed floor is a fraction of the mean speed)."""
@@ -209,9 +232,13 @@ def _raw_draw(index: int, population_seed: int) -> tuple[dict[str, float], dict[
         "tremor_mm": float(rng.uniform(0.1, 0.5)),
     }
     gain = lambda: float(np.clip(5.0 * np.exp(rng.normal(0.0, 0.15)), 3.5, 7.0))  # noqa: E731
-    traits = {"k_u": gain(), "k_s": gain(), "tremor_mm_s": float(rng.uniform(0.0, 15.0)),
-              "practice_gain": float(rng.uniform(0.05, 0.20)),
-              "practice_episodes": float(rng.uniform(30.0, 90.0))}
+    traits = {
+        "k_u": gain(),
+        "k_s": gain(),
+        "tremor_mm_s": float(rng.uniform(0.0, 15.0)),
+        "practice_gain": float(rng.uniform(0.05, 0.20)),
+        "practice_episodes": float(rng.uniform(30.0, 90.0)),
+    }
     # drawn after the traits above, which keep the values they had before these existed
     style["back_side_mm"] = float(rng.uniform(-30.0, 30.0))
     style["back_height_mm"] = float(rng.uniform(-10.0, 10.0))
@@ -261,8 +288,9 @@ class PracticedSimRig(SimRig):
 class SimulatedSubject:
     """A simulated person: their traits, their demonstrations, and a simulator they drive."""
 
-    def __init__(self, traits: SubjectTraits, *, seed: int = 0, sim: SimConfig | None = None,
-                 duration_scale: float = 1.0):
+    def __init__(
+        self, traits: SubjectTraits, *, seed: int = 0, sim: SimConfig | None = None, duration_scale: float = 1.0
+    ):
         """seed: drives the demonstrations drawn from the style (the rig has its own RNG).
         sim: simulator settings other than the traits (their k_u, k_s, tremor replace its own).
         duration_scale: multiplies the style's demo duration (short demos = short episodes)."""
@@ -271,13 +299,25 @@ class SimulatedSubject:
         self.traits = traits
         self.seed = int(seed)
         self.duration_scale = float(duration_scale)
-        self.sim = replace(sim or SimConfig(), k_u=traits.k_u, k_s=traits.k_s,
-                           tremor_mm_s=traits.tremor_mm_s, stiffening=traits.stiffening)
+        self.sim = replace(
+            sim or SimConfig(),
+            k_u=traits.k_u,
+            k_s=traits.k_s,
+            tremor_mm_s=traits.tremor_mm_s,
+            stiffening=traits.stiffening,
+        )
 
     @classmethod
-    def from_index(cls, index: int, *, population_seed: int = 0, seed: int | None = None,
-                   spread: float = DEFAULT_SPREAD, around: tuple[SubjectTraits, ...] = (),
-                   **kwargs) -> "SimulatedSubject":
+    def from_index(
+        cls,
+        index: int,
+        *,
+        population_seed: int = 0,
+        seed: int | None = None,
+        spread: float = DEFAULT_SPREAD,
+        around: tuple[SubjectTraits, ...] = (),
+        **kwargs,
+    ) -> SimulatedSubject:
         """Subject `index` of `Population(population_seed, spread, around)`; `seed` drives their
         demonstrations (default: the index)."""
         traits = Population(population_seed, spread, around).traits(index)
@@ -285,12 +325,15 @@ class SimulatedSubject:
 
     def demonstrations(self, n_per_direction: int) -> DemoSet:
         """Their demonstrations (seeded: the same subject and seed give the same set)."""
-        style = replace(self.traits.style,
-                        duration_s=self.traits.style.duration_s * self.duration_scale,
-                        duration_sd_s=self.traits.style.duration_sd_s * self.duration_scale)
+        style = replace(
+            self.traits.style,
+            duration_s=self.traits.style.duration_s * self.duration_scale,
+            duration_sd_s=self.traits.style.duration_sd_s * self.duration_scale,
+        )
         demos = generate_demos(n_per_direction, seed=self.seed, style=style)
-        demos.meta.update({"source": "simulated-subject", "traits": self.traits.to_dict(),
-                           "duration_scale": self.duration_scale})
+        demos.meta.update(
+            {"source": "simulated-subject", "traits": self.traits.to_dict(), "duration_scale": self.duration_scale}
+        )
         return demos
 
     def make_rig(self, demos: DemoSet, seed: int, camera=None) -> PracticedSimRig:

@@ -81,9 +81,19 @@ class CameraJitter:
 
 
 _SCALABLE = (
-    "brightness", "contrast", "colour_temperature", "illumination_gradient", "hue_deg",
-    "platform_hue_deg", "saturation", "rotation_deg", "scale", "translation", "perspective",
-    "placement", "blur_sigma_px",
+    "brightness",
+    "contrast",
+    "colour_temperature",
+    "illumination_gradient",
+    "hue_deg",
+    "platform_hue_deg",
+    "saturation",
+    "rotation_deg",
+    "scale",
+    "translation",
+    "perspective",
+    "placement",
+    "blur_sigma_px",
 )
 
 
@@ -116,9 +126,7 @@ class SceneAppearance:
         return asdict(self)
 
 
-def draw_appearance(
-    rng: np.random.Generator, jitter: CameraJitter, width: int, height: int
-) -> SceneAppearance:
+def draw_appearance(rng: np.random.Generator, jitter: CameraJitter, width: int, height: int) -> SceneAppearance:
     """Draw one episode's appearance from `rng` (pure: same generator state, same appearance)."""
 
     def u(a: float) -> float:
@@ -137,7 +145,8 @@ def draw_appearance(
     offsets = tuple((u(jitter.placement), u(jitter.placement)) for _ in range(3))
 
     homography = _viewpoint_homography(
-        width, height,
+        width,
+        height,
         rotation_deg=u(jitter.rotation_deg),
         scale=1.0 + u(jitter.scale),
         shift_px=(u(jitter.translation) * width, u(jitter.translation) * height),
@@ -146,8 +155,14 @@ def draw_appearance(
     t = u(jitter.colour_temperature)
     lo, hi = jitter.noise_std
     return SceneAppearance(
-        wall_bgr=wall, table_bgr=table, obstacle_bgr=obstacle, platform_a_bgr=platform_a,
-        platform_b_bgr=platform_b, ball_bgr=ball, arm_bgr=arm, offsets=offsets,
+        wall_bgr=wall,
+        table_bgr=table,
+        obstacle_bgr=obstacle,
+        platform_a_bgr=platform_a,
+        platform_b_bgr=platform_b,
+        ball_bgr=ball,
+        arm_bgr=arm,
+        offsets=offsets,
         homography=tuple(tuple(float(v) for v in row) for row in homography),
         brightness=u(jitter.brightness),
         contrast=1.0 + u(jitter.contrast),
@@ -185,8 +200,13 @@ def _layout(appearance: SceneAppearance, width: int, height: int) -> _Layout:
 
 
 def render_scene(
-    direction: int, progress: float, appearance: SceneAppearance, width: int, height: int,
-    *, arm: bool = True,
+    direction: int,
+    progress: float,
+    appearance: SceneAppearance,
+    width: int,
+    height: int,
+    *,
+    arm: bool = True,
 ) -> np.ndarray:
     """The noise-free picture of the scene: HxWx3 uint8 BGR.
 
@@ -207,8 +227,13 @@ def render_scene(
     table_far_y = 0.34 * h
     table = np.array([[0.06 * w, table_far_y], [0.94 * w, table_far_y], [1.15 * w, h], [-0.15 * w, h]])
     _draw_table(img, table, appearance)
-    _line(img, (0.06 * w, table_far_y), (0.94 * w, table_far_y), _scale_colour(appearance.table_bgr, 0.6),
-          max(1, w // 320))
+    _line(
+        img,
+        (0.06 * w, table_far_y),
+        (0.94 * w, table_far_y),
+        _scale_colour(appearance.table_bgr, 0.6),
+        max(1, w // 320),
+    )
 
     # Where the ball is: on the start platform at progress 0, on an arc over the obstacle, on the
     # goal platform at progress 1.
@@ -280,8 +305,13 @@ class SyntheticCamera:
     """
 
     def __init__(
-        self, seed: int, width: int = 640, height: int = 480,
-        jitter: CameraJitter | float = 1.0, *, arm: bool = True,
+        self,
+        seed: int,
+        width: int = 640,
+        height: int = 480,
+        jitter: CameraJitter | float = 1.0,
+        *,
+        arm: bool = True,
     ) -> None:
         if width < 32 or height < 32:
             raise ValueError(f"frame size must be at least 32x32 px, got {width}x{height}")
@@ -341,8 +371,11 @@ class SyntheticCamera:
         """The camera's random state (JSON-ready): its appearance and noise generators and the
         appearance count. Restored with `set_state` before an episode (whose `set_scene(...,
         new_episode=True)` draws its appearance), that episode's frames come out the same again."""
-        return {"appearance": self._appearance_rng.bit_generator.state,
-                "noise": self._noise_rng.bit_generator.state, "episodes": self._episodes}
+        return {
+            "appearance": self._appearance_rng.bit_generator.state,
+            "noise": self._noise_rng.bit_generator.state,
+            "episodes": self._episodes,
+        }
 
     def set_state(self, state: dict) -> None:
         self._appearance_rng.bit_generator.state = state["appearance"]
@@ -401,8 +434,13 @@ def _shift_colour(bgr: Bgr, hue_deg: float, sat_scale: float, val_scale: float) 
 
 
 def _viewpoint_homography(
-    width: int, height: int, *, rotation_deg: float, scale: float,
-    shift_px: tuple[float, float], corner_px: list[tuple[float, float]],
+    width: int,
+    height: int,
+    *,
+    rotation_deg: float,
+    scale: float,
+    shift_px: tuple[float, float],
+    corner_px: list[tuple[float, float]],
 ) -> np.ndarray:
     """Roll/zoom/shift about the image centre, then a small keystone from displaced corners."""
     centre = (width / 2.0, height / 2.0)
@@ -419,8 +457,14 @@ def _fill(img: np.ndarray, points: np.ndarray, bgr: Bgr | int) -> None:
     cv2.fillPoly(img, [_px(points)], bgr if isinstance(bgr, int) else _c(bgr), cv2.LINE_AA, _SHIFT)
 
 
-def _ellipse(img: np.ndarray, centre: tuple[float, float], axes: tuple[float, float], bgr: Bgr | int,
-             thickness: int = -1, arc_deg: tuple[float, float] = (0, 360)) -> None:
+def _ellipse(
+    img: np.ndarray,
+    centre: tuple[float, float],
+    axes: tuple[float, float],
+    bgr: Bgr | int,
+    thickness: int = -1,
+    arc_deg: tuple[float, float] = (0, 360),
+) -> None:
     colour = bgr if isinstance(bgr, int) else _c(bgr)
     cv2.ellipse(img, _pt(*centre), _pt(*axes), 0, *arc_deg, colour, thickness, cv2.LINE_AA, _SHIFT)
 
@@ -435,8 +479,9 @@ def _line(img: np.ndarray, a: tuple[float, float], b: tuple[float, float], bgr: 
 
 def _quad(x: float, y: float, half_bottom: float, half_top: float, height: float) -> np.ndarray:
     """A trapezoid standing on (x, y): bottom edge 2*half_bottom wide, top 2*half_top, `height` up."""
-    return np.array([[x - half_bottom, y], [x + half_bottom, y],
-                     [x + half_top, y - height], [x - half_top, y - height]])
+    return np.array(
+        [[x - half_bottom, y], [x + half_bottom, y], [x + half_top, y - height], [x - half_top, y - height]]
+    )
 
 
 def _draw_table(img: np.ndarray, corners: np.ndarray, appearance: SceneAppearance) -> None:
@@ -452,8 +497,7 @@ def _draw_table(img: np.ndarray, corners: np.ndarray, appearance: SceneAppearanc
     img[:] = np.clip(img * (1.0 - alpha) + table * alpha, 0, 255).astype(np.uint8)
 
 
-def _shadow(img: np.ndarray, centre: tuple[float, float], axes: tuple[float, float],
-            strength: float = 0.35) -> None:
+def _shadow(img: np.ndarray, centre: tuple[float, float], axes: tuple[float, float], strength: float = 0.35) -> None:
     """A soft dark ellipse on what is already drawn (only the region around it is touched)."""
     if strength <= 0:
         return
@@ -470,8 +514,7 @@ def _shadow(img: np.ndarray, centre: tuple[float, float], axes: tuple[float, flo
     roi[:] = np.clip(roi.astype(np.float32) * factor[..., None], 0, 255).astype(np.uint8)
 
 
-def _draw_cylinder(img: np.ndarray, base: tuple[float, float], *, radius: float, height: float,
-                   bgr: Bgr) -> None:
+def _draw_cylinder(img: np.ndarray, base: tuple[float, float], *, radius: float, height: float, bgr: Bgr) -> None:
     """A cylinder standing at `base` (centre of its bottom ellipse)."""
     x, y = base
     ry = radius * 0.28
@@ -482,8 +525,7 @@ def _draw_cylinder(img: np.ndarray, base: tuple[float, float], *, radius: float,
     _ellipse(img, (x, y - height), (radius, ry), _scale_colour(bgr, 0.6), thickness=1)
 
 
-def _draw_box(img: np.ndarray, base: tuple[float, float], *, half_width: float, height: float,
-              bgr: Bgr) -> None:
+def _draw_box(img: np.ndarray, base: tuple[float, float], *, half_width: float, height: float, bgr: Bgr) -> None:
     """A square box standing at `base` (centre of its front bottom edge)."""
     x, y = base
     depth = half_width * _BOX_DEPTH
@@ -547,8 +589,13 @@ def _draw_arm_links(img: np.ndarray, tip: tuple[float, float], ball_r: float, bg
 def _draw_gripper(img: np.ndarray, centre: tuple[float, float], r: float, bgr: Bgr) -> None:
     x, y = centre
     for side in (-1, 1):
-        _line(img, (x + side * 0.5 * r, y - 1.1 * r), (x + side * 1.0 * r, y - 0.1 * r),
-              _scale_colour(bgr, 0.8), max(1, int(0.25 * r)))
+        _line(
+            img,
+            (x + side * 0.5 * r, y - 1.1 * r),
+            (x + side * 1.0 * r, y - 0.1 * r),
+            _scale_colour(bgr, 0.8),
+            max(1, int(0.25 * r)),
+        )
 
 
 def _light(img: np.ndarray, appearance: SceneAppearance) -> np.ndarray:
@@ -557,8 +604,10 @@ def _light(img: np.ndarray, appearance: SceneAppearance) -> np.ndarray:
     out = img.astype(np.float32)
     if appearance.gradient_amplitude > 0:
         ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        along = ((xs - w / 2) * math.cos(appearance.gradient_angle_rad)
-                 + (ys - h / 2) * math.sin(appearance.gradient_angle_rad)) / (0.5 * math.hypot(w, h))
+        along = (
+            (xs - w / 2) * math.cos(appearance.gradient_angle_rad)
+            + (ys - h / 2) * math.sin(appearance.gradient_angle_rad)
+        ) / (0.5 * math.hypot(w, h))
         out *= (1.0 + appearance.gradient_amplitude * along)[..., None]
     gains = np.array(appearance.colour_gains_bgr, np.float32) * np.float32(appearance.contrast)
     offset = 128.0 * np.array(appearance.colour_gains_bgr, np.float32) + np.float32(appearance.brightness)

@@ -7,8 +7,7 @@ import streamlit as st
 
 from tahsc.study.app_state import land_unknown_addresses_on_the_start_page, show_error
 
-st.set_page_config(page_title="TAHSC study", page_icon=":material/precision_manufacturing:",
-                   layout="wide")
+st.set_page_config(page_title="TAHSC study", page_icon=":material/precision_manufacturing:", layout="wide")
 PAGES = [
     st.Page("app_pages/subjects.py", title="Subjects", icon=":material/group:"),
     st.Page("app_pages/session.py", title="Session", icon=":material/play_circle:", default=True),

@@ -23,8 +23,7 @@ import pandas as pd
 from tahsc.analysis.metrics import epoch_metrics
 from tahsc.protocol.plan import ROLE_POLICY_ZERO, Slot, block_progress
 from tahsc.protocol.schema import Protocol
-from tahsc.study.services import (Position, export_tables, subject_position, tlx_due,
-                                  write_study_report)
+from tahsc.study.services import Position, export_tables, subject_position, tlx_due, write_study_report
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, questionnaires_table
 
@@ -34,50 +33,75 @@ TLX_SCALES = {
     "physical": "Physical demand: how physically demanding was the task?",
     "temporal": "Temporal demand: how hurried or rushed was the pace of the task?",
     "performance": "Performance: how successful were you in accomplishing what you were asked "
-                   "to do? (0 = perfect, 100 = failure)",
+    "to do? (0 = perfect, 100 = failure)",
     "effort": "Effort: how hard did you have to work to accomplish your level of performance?",
-    "frustration": "Frustration: how insecure, discouraged, irritated, stressed and annoyed "
-                   "were you?",
+    "frustration": "Frustration: how insecure, discouraged, irritated, stressed and annoyed were you?",
 }
 
 
 # ---- studies and protocols ---------------------------------------------------------------------
 def protocol_blocks(protocol: Protocol) -> pd.DataFrame:
     """The protocol's stages and blocks as a table (for Settings)."""
-    rows = [{"stage": "familiarization", "block": 1, "condition": "none",
-             "epochs": protocol.familiarization.epochs, "train": False, "order": "fixed",
-             "note": f"{protocol.familiarization.demos_per_direction} demos per direction, "
-                     f"{protocol.familiarization.calibration_episodes} calibration episodes"}]
+    rows = [
+        {
+            "stage": "familiarization",
+            "block": 1,
+            "condition": "none",
+            "epochs": protocol.familiarization.epochs,
+            "train": False,
+            "order": "fixed",
+            "note": f"{protocol.familiarization.demos_per_direction} demos per direction, "
+            f"{protocol.familiarization.calibration_episodes} calibration episodes",
+        }
+    ]
     for stage in protocol.stages:
         for j, b in enumerate(stage.blocks):
-            note = (f"test every {b.test_every} epochs, init {b.init}" if b.train else "")
-            rows.append({"stage": stage.name, "block": j + 1, "condition": b.condition,
-                         "epochs": b.epochs, "train": b.train, "order": stage.order,
-                         "note": note})
+            note = f"test every {b.test_every} epochs, init {b.init}" if b.train else ""
+            rows.append(
+                {
+                    "stage": stage.name,
+                    "block": j + 1,
+                    "condition": b.condition,
+                    "epochs": b.epochs,
+                    "train": b.train,
+                    "order": stage.order,
+                    "note": note,
+                }
+            )
     return pd.DataFrame(rows)
 
 
 # ---- where a subject is (study.services.subject_position) -------------------------------------
 def describe_slot(slot: Slot | dict[str, Any] | None, plan: list[dict[str, Any]]) -> str:
-    """"pre · block 2 of 2 (policy-zero) · epoch 1 of 3 · train · episode 1 of 2 (to the goal)"."""
+    """ "pre · block 2 of 2 (policy-zero) · epoch 1 of 3 · train · episode 1 of 2 (to the goal)"."""
     if slot is None:
         return "the plan is done"
     s = slot if isinstance(slot, dict) else slot.describe()
     blocks = plan[s["stage_index"]]["blocks"]
     epochs = blocks[s["block"]]["epochs"]
     way = "to the goal" if s["episode"] == 0 else "back"
-    return (f"{s['stage']} · block {s['block'] + 1} of {len(blocks)} ({s['condition']}) · "
-            f"epoch {s['epoch']} of {epochs} · {s['phase']} · episode {s['episode'] + 1} of 2 "
-            f"({way})")
+    return (
+        f"{s['stage']} · block {s['block'] + 1} of {len(blocks)} ({s['condition']}) · "
+        f"epoch {s['epoch']} of {epochs} · {s['phase']} · episode {s['episode'] + 1} of 2 "
+        f"({way})"
+    )
 
 
 def plan_table(position: Position) -> pd.DataFrame:
     """One row per block of the subject's plan: slots done / total and done / current / to do."""
-    rows = [{"stage": b.stage, "block": b.block + 1, "condition": b.condition, "epochs": b.epochs,
-             "train": b.train, "episodes": f"{b.done} / {b.slots}", "state": b.state(position.done)}
-            for b in block_progress(position.plan, position.done)]
-    return pd.DataFrame(rows, columns=["stage", "block", "condition", "epochs", "train",
-                                       "episodes", "state"])
+    rows = [
+        {
+            "stage": b.stage,
+            "block": b.block + 1,
+            "condition": b.condition,
+            "epochs": b.epochs,
+            "train": b.train,
+            "episodes": f"{b.done} / {b.slots}",
+            "state": b.state(position.done),
+        }
+        for b in block_progress(position.plan, position.done)
+    ]
+    return pd.DataFrame(rows, columns=["stage", "block", "condition", "epochs", "train", "episodes", "state"])
 
 
 def questionnaires(store: Store, study: str, code: str | None = None) -> pd.DataFrame:
@@ -92,20 +116,39 @@ def subjects_overview(store: Store, study: str) -> pd.DataFrame:
         pos = subject_position(store, study, s["code"])
         sessions = store.list_sessions(s["code"], study=study)
         nxt = pos.next
-        rows.append({
-            "subject": s["code"],
-            "role": role_label(pos),
-            "consent_at": "" if s["consent_at"] is None else
-            s["consent_at"].astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "age_band": s["age_band"] or "", "handedness": s["handedness"] or "",
-            "sex": s["sex"] or "", "sessions": len(sessions), "status": pos.status,
-            "progress": pos.done / pos.total if pos.total else 0.0,
-            "episodes": f"{pos.done} / {pos.total}",
-            "next": "" if nxt is None else f"{nxt.stage} · {nxt.condition} · epoch {nxt.epoch}",
-        })
-    return pd.DataFrame(rows, columns=["subject", "role", "consent_at", "age_band", "handedness",
-                                       "sex", "sessions", "status", "progress", "episodes",
-                                       "next"])
+        rows.append(
+            {
+                "subject": s["code"],
+                "role": role_label(pos),
+                "consent_at": ""
+                if s["consent_at"] is None
+                else s["consent_at"].astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+                "age_band": s["age_band"] or "",
+                "handedness": s["handedness"] or "",
+                "sex": s["sex"] or "",
+                "sessions": len(sessions),
+                "status": pos.status,
+                "progress": pos.done / pos.total if pos.total else 0.0,
+                "episodes": f"{pos.done} / {pos.total}",
+                "next": "" if nxt is None else f"{nxt.stage} · {nxt.condition} · epoch {nxt.epoch}",
+            }
+        )
+    return pd.DataFrame(
+        rows,
+        columns=[
+            "subject",
+            "role",
+            "consent_at",
+            "age_band",
+            "handedness",
+            "sex",
+            "sessions",
+            "status",
+            "progress",
+            "episodes",
+            "next",
+        ],
+    )
 
 
 def role_label(position: Position) -> str:
@@ -122,8 +165,19 @@ def held_policy(store: Store, study: str, code: str) -> str:
     return f"v{p['version']} · {p['id'][:8]}" + (" (policy-zero)" if p["is_policy_zero"] else "")
 
 
-STATUS_COLUMNS = ("subject", "role", "consent", "status", "session", "rig", "episodes", "next",
-                  "last_episode", "policy", "tlx_due")
+STATUS_COLUMNS = (
+    "subject",
+    "role",
+    "consent",
+    "status",
+    "session",
+    "rig",
+    "episodes",
+    "next",
+    "last_episode",
+    "policy",
+    "tlx_due",
+)
 
 
 def study_status(store: Store, study: str) -> pd.DataFrame:
@@ -141,21 +195,26 @@ def study_status(store: Store, study: str) -> pd.DataFrame:
             last = "none yet"
         else:
             e = mine.sort_values("episode_id").iloc[-1]
-            last = (f"{str(e['started_at'])[:19].replace('T', ' ')} UTC · {e['stage']} · "
-                    f"{e['condition']} · {e['outcome']}")
+            last = (
+                f"{str(e['started_at'])[:19].replace('T', ' ')} UTC · {e['stage']} · {e['condition']} · {e['outcome']}"
+            )
         when = consent_at[code]
         due = tlx_due(store, study, code)
-        rows.append({
-            "subject": code,
-            "role": role_label(pos),
-            "consent": "not recorded" if when is None else
-            when.astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "status": pos.status, "session": pos.session or "", "rig": pos.rig or "",
-            "episodes": f"{pos.done} / {pos.total}",
-            "next": describe_slot(pos.next, pos.plan),
-            "last_episode": last, "policy": held_policy(store, study, code),
-            "tlx_due": ", ".join(f"{st} {c}" for st, c in due),
-        })
+        rows.append(
+            {
+                "subject": code,
+                "role": role_label(pos),
+                "consent": "not recorded" if when is None else when.astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+                "status": pos.status,
+                "session": pos.session or "",
+                "rig": pos.rig or "",
+                "episodes": f"{pos.done} / {pos.total}",
+                "next": describe_slot(pos.next, pos.plan),
+                "last_episode": last,
+                "policy": held_policy(store, study, code),
+                "tlx_due": ", ".join(f"{st} {c}" for st, c in due),
+            }
+        )
     return pd.DataFrame(rows, columns=list(STATUS_COLUMNS))
 
 
@@ -167,8 +226,16 @@ def policy_label(p: dict[str, Any]) -> str:
 
 def policy_test_results(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per policy and subject: the test epochs run with it (pre/post blocks) and their means."""
-    cols = ["policy_id", "subject", "test_epochs", "time_per_epoch_s", "reward", "success_rate",
-            "mean_speed_mm_s", "mean_force_n"]
+    cols = [
+        "policy_id",
+        "subject",
+        "test_epochs",
+        "time_per_epoch_s",
+        "reward",
+        "success_rate",
+        "mean_speed_mm_s",
+        "mean_force_n",
+    ]
     if episodes is None or episodes.empty:
         return pd.DataFrame(columns=cols)
     epochs = epoch_metrics(episodes)
@@ -176,10 +243,14 @@ def policy_test_results(episodes: pd.DataFrame) -> pd.DataFrame:
     if epochs.empty:
         return pd.DataFrame(columns=cols)
     g = epochs.groupby(["policy_id", "subject"])
-    out = g.agg(test_epochs=("epoch", "size"), time_per_epoch_s=("time_per_epoch_s", "mean"),
-                reward=("reward", "mean"), success_rate=("success_rate", "mean"),
-                mean_speed_mm_s=("mean_speed_mm_s", "mean"),
-                mean_force_n=("mean_force_n", "mean")).reset_index()
+    out = g.agg(
+        test_epochs=("epoch", "size"),
+        time_per_epoch_s=("time_per_epoch_s", "mean"),
+        reward=("reward", "mean"),
+        success_rate=("success_rate", "mean"),
+        mean_speed_mm_s=("mean_speed_mm_s", "mean"),
+        mean_force_n=("mean_force_n", "mean"),
+    ).reset_index()
     return out[cols]
 
 
@@ -200,27 +271,52 @@ def policies_overview(store: Store, study: str, episodes: pd.DataFrame | None = 
             chain.append(parent[:8] + " (not in this study)")
         r = results[results["policy_id"] == p["id"]]
         weights = r["test_epochs"]
-        def mean(col: str) -> float:
+
+        def mean(col: str, r: pd.DataFrame = r, weights: pd.Series = weights) -> float:
             return float((r[col] * weights).sum() / weights.sum()) if len(r) else float("nan")
+
         meta = p.get("meta") or {}
-        rows.append({
-            "policy": policy_label(p), "policy_id": p["id"], "subject": p["subject"],
-            "version": p["version"], "policy_zero": bool(p["is_policy_zero"]),
-            "lineage": _lineage(chain, p, meta),
-            "sha256": p["sha256"], "size_kb": round(p["size_bytes"] / 1024, 1),
-            "training_episodes": len(p["trained_on_episode_ids"] or []),
-            "tested_on": ", ".join(sorted(r["subject"])) if len(r) else "",
-            "test_epochs": int(weights.sum()) if len(r) else 0,
-            "test_time_per_epoch_s": mean("time_per_epoch_s"),
-            "test_success_rate": mean("success_rate"),
-            "test_mean_force_n": mean("mean_force_n"),
-            "created_at": p["created_at"].astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "code_version": p["code_version"],
-        })
-    return pd.DataFrame(rows, columns=[
-        "policy", "policy_id", "subject", "version", "policy_zero", "lineage", "sha256",
-        "size_kb", "training_episodes", "tested_on", "test_epochs", "test_time_per_epoch_s",
-        "test_success_rate", "test_mean_force_n", "created_at", "code_version"])
+        rows.append(
+            {
+                "policy": policy_label(p),
+                "policy_id": p["id"],
+                "subject": p["subject"],
+                "version": p["version"],
+                "policy_zero": bool(p["is_policy_zero"]),
+                "lineage": _lineage(chain, p, meta),
+                "sha256": p["sha256"],
+                "size_kb": round(p["size_bytes"] / 1024, 1),
+                "training_episodes": len(p["trained_on_episode_ids"] or []),
+                "tested_on": ", ".join(sorted(r["subject"])) if len(r) else "",
+                "test_epochs": int(weights.sum()) if len(r) else 0,
+                "test_time_per_epoch_s": mean("time_per_epoch_s"),
+                "test_success_rate": mean("success_rate"),
+                "test_mean_force_n": mean("mean_force_n"),
+                "created_at": p["created_at"].astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+                "code_version": p["code_version"],
+            }
+        )
+    return pd.DataFrame(
+        rows,
+        columns=[
+            "policy",
+            "policy_id",
+            "subject",
+            "version",
+            "policy_zero",
+            "lineage",
+            "sha256",
+            "size_kb",
+            "training_episodes",
+            "tested_on",
+            "test_epochs",
+            "test_time_per_epoch_s",
+            "test_success_rate",
+            "test_mean_force_n",
+            "created_at",
+            "code_version",
+        ],
+    )
 
 
 def _lineage(chain: list[str], p: dict[str, Any], meta: dict[str, Any]) -> str:
@@ -240,23 +336,37 @@ def compare_policies(store: Store, study: str, a: str, b: str) -> tuple[pd.DataF
     la, lb = policy_label(pa), policy_label(pb)
     rows = []
     for subject in sorted(set(results[results["policy_id"].isin([a, b])]["subject"])):
-        for measure, unit in (("time_per_epoch_s", "s"), ("success_rate", ""),
-                              ("mean_speed_mm_s", "mm/s"), ("mean_force_n", "N"),
-                              ("reward", ""), ("test_epochs", "")):
+        for measure, unit in (
+            ("time_per_epoch_s", "s"),
+            ("success_rate", ""),
+            ("mean_speed_mm_s", "mm/s"),
+            ("mean_force_n", "N"),
+            ("reward", ""),
+            ("test_epochs", ""),
+        ):
             va = results[(results.policy_id == a) & (results.subject == subject)][measure]
             vb = results[(results.policy_id == b) & (results.subject == subject)][measure]
-            rows.append({"subject": subject, "measure": measure + (f" ({unit})" if unit else ""),
-                         la: float(va.iloc[0]) if len(va) else float("nan"),
-                         lb: float(vb.iloc[0]) if len(vb) else float("nan")})
+            rows.append(
+                {
+                    "subject": subject,
+                    "measure": measure + (f" ({unit})" if unit else ""),
+                    la: float(va.iloc[0]) if len(va) else float("nan"),
+                    lb: float(vb.iloc[0]) if len(vb) else float("nan"),
+                }
+            )
     tests = pd.DataFrame(rows, columns=["subject", "measure", la, lb])
-    diffs = [{"field": "training episodes", la: str(len(pa["trained_on_episode_ids"] or [])),
-              lb: str(len(pb["trained_on_episode_ids"] or []))},
-             {"field": "parent", la: (pa["parent_id"] or "-")[:8], lb: (pb["parent_id"] or "-")[:8]}]
+    diffs = [
+        {
+            "field": "training episodes",
+            la: str(len(pa["trained_on_episode_ids"] or [])),
+            lb: str(len(pb["trained_on_episode_ids"] or [])),
+        },
+        {"field": "parent", la: (pa["parent_id"] or "-")[:8], lb: (pb["parent_id"] or "-")[:8]},
+    ]
     ha, hb = pa["hyperparameters"] or {}, pb["hyperparameters"] or {}
     for key in sorted(set(ha) | set(hb)):
         if ha.get(key) != hb.get(key):
-            diffs.append({"field": f"hyperparameter {key}", la: str(ha.get(key)),
-                          lb: str(hb.get(key))})
+            diffs.append({"field": f"hyperparameter {key}", la: str(ha.get(key)), lb: str(hb.get(key))})
     return tests, pd.DataFrame(diffs, columns=["field", la, lb])
 
 
@@ -277,15 +387,19 @@ def build_study_report(store: Store, study: str, subject: str | None = None) -> 
     return existing_report(store.data_dir, study, subject) or {}
 
 
-def existing_report(data_dir: str | os.PathLike[str], study: str,
-                    subject: str | None) -> dict[str, Path] | None:
+def existing_report(data_dir: str | os.PathLike[str], study: str, subject: str | None) -> dict[str, Path] | None:
     """The report files built earlier for this scope, or None."""
     out = report_dir(data_dir, study, subject)
     if not (out / "report.html").is_file():
         return None
-    paths = {"html": out / "report.html", "pdf": out / "report.pdf", "stats": out / "stats.csv",
-             "epochs": out / "epochs.csv", "summary": out / "subject_summary.csv",
-             "figures_dir": out / "figures"}
+    paths = {
+        "html": out / "report.html",
+        "pdf": out / "report.pdf",
+        "stats": out / "stats.csv",
+        "epochs": out / "epochs.csv",
+        "summary": out / "subject_summary.csv",
+        "figures_dir": out / "figures",
+    }
     for png in sorted((out / "figures").glob("*.png")):
         paths[f"figure_{png.stem}"] = png
     return {k: v for k, v in paths.items() if v.exists()}
@@ -316,21 +430,31 @@ def file_age(path: Path) -> str:
     return when.strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
-
 # ---- device checks ----------------------------------------------------------------------------
 def rig_check_available() -> bool:
     return importlib.util.find_spec("tahsc.study.rig_cmds") is not None
 
 
-def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = None,
-              seconds: float = 1.0) -> dict[str, Any]:
+def rig_check(
+    kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = None, seconds: float = 1.0
+) -> dict[str, Any]:
     """`tahsc rig check --rig <kind> --json` in a child process (a device library that crashes
     takes the child down, not the app). Returns {"returncode", "report" (the JSON, or None),
     "output" (what it printed)}."""
     if kind not in ("emulated", "real"):
         raise ValueError(f"rig must be emulated or real, got {kind!r}")
-    cmd = [sys.executable, "-m", "tahsc.study.cli", "rig", "check", "--rig", kind, "--json",
-           "--seconds", f"{seconds:g}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "tahsc.study.cli",
+        "rig",
+        "check",
+        "--rig",
+        kind,
+        "--json",
+        "--seconds",
+        f"{seconds:g}",
+    ]
     if kind == "real":
         cmd += ["--port", port]
     cmd += ["--camera", camera] if camera else ["--no-camera"]
@@ -341,14 +465,35 @@ def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = Non
         report = json.loads(proc.stdout) if proc.stdout.strip().startswith("{") else None
     except json.JSONDecodeError:
         report = None
-    return {"returncode": proc.returncode, "report": report,
-            "output": (proc.stdout + proc.stderr).strip(), "command": " ".join(cmd[1:])}
+    return {
+        "returncode": proc.returncode,
+        "report": report,
+        "output": (proc.stdout + proc.stderr).strip(),
+        "command": " ".join(cmd[1:]),
+    }
 
 
 __all__ = [
-    "AGE_BANDS", "STATUS_COLUMNS", "TLX_SCALES", "build_export_zip", "build_study_report",
-    "compare_policies", "describe_slot", "existing_report", "file_age", "held_policy",
-    "plan_table", "policies_overview", "policy_label", "policy_test_results", "protocol_blocks",
-    "questionnaires", "report_dir", "rig_check", "rig_check_available", "role_label",
-    "study_status", "subjects_overview",
+    "AGE_BANDS",
+    "STATUS_COLUMNS",
+    "TLX_SCALES",
+    "build_export_zip",
+    "build_study_report",
+    "compare_policies",
+    "describe_slot",
+    "existing_report",
+    "file_age",
+    "held_policy",
+    "plan_table",
+    "policies_overview",
+    "policy_label",
+    "policy_test_results",
+    "protocol_blocks",
+    "questionnaires",
+    "report_dir",
+    "rig_check",
+    "rig_check_available",
+    "role_label",
+    "study_status",
+    "subjects_overview",
 ]

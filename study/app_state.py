@@ -9,8 +9,8 @@ import logging
 import os
 import uuid
 from dataclasses import dataclass
-from pathlib import Path
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import streamlit as st
@@ -108,8 +108,11 @@ class Frame:
 
 def _estop() -> None:
     n = context().emergency_stop()
-    flash(f"EMERGENCY STOP: {n} running session(s) stopped; the episode in progress is recorded "
-          "as failed and repeated later. Release the e-stop before starting again.", "error")
+    flash(
+        f"EMERGENCY STOP: {n} running session(s) stopped; the episode in progress is recorded "
+        "as failed and repeated later. Release the e-stop before starting again.",
+        "error",
+    )
 
 
 def _release_estop() -> None:
@@ -121,9 +124,14 @@ def sidebar(ctx: AppContext) -> None:
     """The emergency stop (always first, on every page), the latch, and what runs."""
     with st.sidebar:
         st.html(ESTOP_CSS)
-        st.button("EMERGENCY STOP", key="estop", on_click=_estop, width="stretch",
-                  help="Stops every running episode now (force off, arm stopped) and pauses the "
-                       "sessions. Latched until released.")
+        st.button(
+            "EMERGENCY STOP",
+            key="estop",
+            on_click=_estop,
+            width="stretch",
+            help="Stops every running episode now (force off, arm stopped) and pauses the "
+            "sessions. Latched until released.",
+        )
         latched = ctx.estop_at()
         if latched is not None:
             st.error(f"E-stop latched since {latched.astimezone():%H:%M:%S}.")
@@ -137,9 +145,11 @@ def sidebar(ctx: AppContext) -> None:
 
 def _first_start_pin(ctx: AppContext) -> None:
     st.subheader("First start: set the experimenter PIN")
-    st.write("The app asks for this PIN before destructive actions: aborting a session, "
-             "replacing policy-zero. It is stored salted and hashed (scrypt) in "
-             f"`{ctx.data_dir / 'app-pin.json'}`, never in clear.")
+    st.write(
+        "The app asks for this PIN before destructive actions: aborting a session, "
+        "replacing policy-zero. It is stored salted and hashed (scrypt) in "
+        f"`{ctx.data_dir / 'app-pin.json'}`, never in clear."
+    )
     with st.form("first-pin"):
         a = st.text_input("New PIN (at least 4 characters)", type="password", key="first-pin-a")
         b = st.text_input("The same PIN again", type="password", key="first-pin-b")
@@ -175,8 +185,10 @@ def frame(*, needs_study: bool = True, needs_store: bool = True) -> Frame:
         return Frame(ctx, runner, _pick_study(ctx, runner))
     if not ctx.data_dir.is_dir():
         what = "is a file, not a directory" if ctx.data_dir.exists() else "does not exist"
-        st.error(f"The data directory `{ctx.data_dir}` {what}. Choose another one, or create "
-                 "it, in Settings (or start the app with TAHSC_DATA=/path/to/data).")
+        st.error(
+            f"The data directory `{ctx.data_dir}` {what}. Choose another one, or create "
+            "it, in Settings (or start the app with TAHSC_DATA=/path/to/data)."
+        )
         st.page_link(SETTINGS_PAGE, label="Go to Settings", icon=":material/settings:")
         st.stop()
     try:
@@ -191,8 +203,7 @@ def frame(*, needs_study: bool = True, needs_store: bool = True) -> Frame:
         st.stop()
     study = _pick_study(ctx, runner)
     if needs_study and study is None:
-        st.info("This data directory holds no study yet: create one from a protocol file in "
-                "Settings.")
+        st.info("This data directory holds no study yet: create one from a protocol file in Settings.")
         st.page_link(SETTINGS_PAGE, label="Go to Settings", icon=":material/settings:")
         st.stop()
     return Frame(ctx, runner, study)
@@ -247,6 +258,18 @@ def utc_stamp(when: datetime | None = None) -> str:
     return (when or datetime.now(UTC)).astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
-__all__ = ["Frame", "context", "describe_error", "flash", "frame", "job_status",
-           "land_unknown_addresses_on_the_start_page", "pin_field",
-           "pin_ok", "show_error", "show_flash", "tab_id", "utc_stamp"]
+__all__ = [
+    "Frame",
+    "context",
+    "describe_error",
+    "flash",
+    "frame",
+    "job_status",
+    "land_unknown_addresses_on_the_start_page",
+    "pin_field",
+    "pin_ok",
+    "show_error",
+    "show_flash",
+    "tab_id",
+    "utc_stamp",
+]

@@ -22,9 +22,12 @@ def command_group(sub: argparse._SubParsersAction, name: str) -> argparse._SubPa
 def db_option(parser: argparse.ArgumentParser) -> None:
     """`--db URL`: where a study's rows are (docs/store.md, "Where the rows live")."""
     parser.add_argument(
-        "--db", default=None, metavar="URL",
+        "--db",
+        default=None,
+        metavar="URL",
         help="the study database, e.g. postgresql://lab@db.local/tahsc (default: $TAHSC_DB_URL, "
-             "else the SQLite file study.sqlite in --data); the files stay in --data")
+        "else the SQLite file study.sqlite in --data); the files stay in --data",
+    )
 
 
 def protocol_path(value: str) -> Path:

@@ -14,21 +14,27 @@ if TYPE_CHECKING:
 
 def register(sub: argparse._SubParsersAction) -> None:
     fit = command_group(sub, "subject").add_parser(
-        "fit", help="fit a simulated twin to a subject's recorded unassisted episodes",
+        "fit",
+        help="fit a simulated twin to a subject's recorded unassisted episodes",
         description="Estimates the simulated user's traits of one subject (vigour k_u, compliance "
-                    "k_s, stiffening, tremor, practice, demonstration style and route) from "
-                    "their recorded demonstrations and unassisted episodes (familiarization and "
-                    "the no-assistance test blocks; k_s and stiffening from the episodes with "
-                    "assistance, where the force is a known input), checks "
-                    "that the twin's unassisted epoch times match the recorded ones, and writes "
-                    "the fit to DATA/fits/STUDY/CODE.json. The store is only read. A population "
-                    "can then be drawn around the fitted subjects (--population-from DATA).")
+        "k_s, stiffening, tremor, practice, demonstration style and route) from "
+        "their recorded demonstrations and unassisted episodes (familiarization and "
+        "the no-assistance test blocks; k_s and stiffening from the episodes with "
+        "assistance, where the force is a known input), checks "
+        "that the twin's unassisted epoch times match the recorded ones, and writes "
+        "the fit to DATA/fits/STUDY/CODE.json. The store is only read. A population "
+        "can then be drawn around the fitted subjects (--population-from DATA).",
+    )
     fit.add_argument("--data", required=True, help="data dir of the study store")
     fit.add_argument("--study", required=True, help="the study")
     fit.add_argument("--code", required=True, help="the subject's code, e.g. S03")
     fit.add_argument("--seed", type=int, default=0, help="seed of the twin check's simulations (default 0)")
-    fit.add_argument("--replicates", type=int, default=None,
-                     help="twin check: times the twin runs the recorded unassisted schedule (default 10)")
+    fit.add_argument(
+        "--replicates",
+        type=int,
+        default=None,
+        help="twin check: times the twin runs the recorded unassisted schedule (default 10)",
+    )
     db_option(fit)
     fit.set_defaults(func=_cmd_subject_fit)
 
@@ -42,10 +48,12 @@ def describe(fit: SubjectFit) -> str:
     from tahsc.protocol.fit import FITTED_TRAITS  # deferred: scipy and pandas stay out of --help
 
     d = fit.traits.to_dict()
-    lines = [f"subject {fit.subject} of study {fit.study}: fitted from "
-             f"{len(fit.unassisted_episodes)} unassisted episodes ({fit.steps} steps)"
-             f" and {len(fit.assisted_episodes)} assisted ones (k_s, stiffening)",
-             f"  {'trait':<22} {'fitted':>9} {'std. error':>11}"]
+    lines = [
+        f"subject {fit.subject} of study {fit.study}: fitted from "
+        f"{len(fit.unassisted_episodes)} unassisted episodes ({fit.steps} steps)"
+        f" and {len(fit.assisted_episodes)} assisted ones (k_s, stiffening)",
+        f"  {'trait':<22} {'fitted':>9} {'std. error':>11}",
+    ]
     for name in FITTED_TRAITS:
         value = d["style"][name[6:]] if name.startswith("style.") else d[name]
         lines.append(f"  {name:<22} {value:>9.3g} {_fmt(fit.standard_errors.get(name)):>11}")
@@ -67,8 +75,9 @@ def _cmd_subject_fit(args: argparse.Namespace) -> int:
     replicates = TWIN_REPLICATES if args.replicates is None else args.replicates
     if replicates < 1:
         raise ValueError(f"--replicates must be >= 1, got {replicates}")
-    fit = fit_subject(args.data, args.study, args.code, seed=args.seed, replicates=replicates,
-                      db_url=database_url(args.db))
+    fit = fit_subject(
+        args.data, args.study, args.code, seed=args.seed, replicates=replicates, db_url=database_url(args.db)
+    )
     print(describe(fit))
     print(f"wrote {save_fit(fit, args.data)}")
     return 0

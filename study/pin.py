@@ -39,14 +39,12 @@ def pin_is_set(data_dir: str | os.PathLike[str]) -> bool:
 
 
 def _derive(pin: str, salt: bytes, n: int, r: int, p: int, dklen: int) -> bytes:
-    return hashlib.scrypt(pin.encode("utf-8"), salt=salt, n=n, r=r, p=p, dklen=dklen,
-                          maxmem=128 * r * n * p + 2**20)
+    return hashlib.scrypt(pin.encode("utf-8"), salt=salt, n=n, r=r, p=p, dklen=dklen, maxmem=128 * r * n * p + 2**20)
 
 
 def validate_pin(pin: object) -> str:
     if not isinstance(pin, str) or not (MIN_LENGTH <= len(pin) <= MAX_LENGTH) or pin != pin.strip():
-        raise PinError(f"the PIN must be {MIN_LENGTH} to {MAX_LENGTH} characters, without leading "
-                       "or trailing spaces")
+        raise PinError(f"the PIN must be {MIN_LENGTH} to {MAX_LENGTH} characters, without leading or trailing spaces")
     return pin
 
 
@@ -56,12 +54,16 @@ def set_pin(data_dir: str | os.PathLike[str], pin: str, *, old_pin: str | None =
     validate_pin(pin)
     path = pin_path(data_dir)
     if path.exists() and not check_pin(data_dir, old_pin or ""):
-        raise PinError("a PIN is already set for this data directory; give the current PIN to "
-                       "change it")
+        raise PinError("a PIN is already set for this data directory; give the current PIN to change it")
     salt = secrets.token_bytes(16)
     record = {
-        "format": FORMAT, "kdf": "scrypt", "n": SCRYPT_N, "r": SCRYPT_R, "p": SCRYPT_P,
-        "salt": salt.hex(), "hash": _derive(pin, salt, SCRYPT_N, SCRYPT_R, SCRYPT_P, DKLEN).hex(),
+        "format": FORMAT,
+        "kdf": "scrypt",
+        "n": SCRYPT_N,
+        "r": SCRYPT_R,
+        "p": SCRYPT_P,
+        "salt": salt.hex(),
+        "hash": _derive(pin, salt, SCRYPT_N, SCRYPT_R, SCRYPT_P, DKLEN).hex(),
         "set_at": datetime.now(UTC).isoformat(),
     }
     atomic_write(path, json.dumps(record, indent=2).encode(), mode=0o600)
@@ -79,11 +81,14 @@ def check_pin(data_dir: str | os.PathLike[str], pin: str | None) -> bool:
         if record.get("format") != FORMAT or record.get("kdf") != "scrypt":
             raise PinError(f"{path} is not a {FORMAT} file")
         expected = bytes.fromhex(record["hash"])
-        actual = _derive(pin, bytes.fromhex(record["salt"]), int(record["n"]), int(record["r"]),
-                         int(record["p"]), len(expected))
+        actual = _derive(
+            pin, bytes.fromhex(record["salt"]), int(record["n"]), int(record["r"]), int(record["p"]), len(expected)
+        )
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise PinError(f"the PIN file {path} is unreadable ({e}); restore it from a backup, or "
-                       "delete it to set a new PIN at the next start") from None
+        raise PinError(
+            f"the PIN file {path} is unreadable ({e}); restore it from a backup, or "
+            "delete it to set a new PIN at the next start"
+        ) from None
     return hmac.compare_digest(actual, expected)
 
 

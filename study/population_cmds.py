@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from tahsc.study.cli_groups import protocol_path
 
@@ -16,23 +15,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     ce = popsub.add_parser(
         "ceiling",
         help="per simulated subject, the epoch time with no assistance, an ideal field along Subject 0's "
-             "path and one along their own path: the most a personal policy could gain")
-    ce.add_argument("--protocol", default="personalization",
-                    help="protocol file, or a shipped one by name (default: personalization); its episode "
-                         "settings, population seed and spread are used")
+        "path and one along their own path: the most a personal policy could gain",
+    )
+    ce.add_argument(
+        "--protocol",
+        default="personalization",
+        help="protocol file, or a shipped one by name (default: personalization); its episode "
+        "settings, population seed and spread are used",
+    )
     ce.add_argument("--subjects", type=int, default=8, help="subjects S01..SN (default 8)")
-    ce.add_argument("--spread", type=float, default=None,
-                    help="population spread: 0 = every subject is Subject 0's twin, 1 = the documented "
-                         "population (default: the protocol's [simulation] spread)")
+    ce.add_argument(
+        "--spread",
+        type=float,
+        default=None,
+        help="population spread: 0 = every subject is Subject 0's twin, 1 = the documented "
+        "population (default: the protocol's [simulation] spread)",
+    )
     ce.add_argument("--seed", type=int, default=None, help="population seed (default: the protocol's seed)")
-    ce.add_argument("--epochs", type=int, default=None,
-                    help="epochs per assistance and subject (default 10)")
-    ce.add_argument("--population-from", default=None,
-                    help="draw the subjects around the fitted subjects in this directory (tahsc subject fit)")
+    ce.add_argument("--epochs", type=int, default=None, help="epochs per assistance and subject (default 10)")
+    ce.add_argument(
+        "--population-from",
+        default=None,
+        help="draw the subjects around the fitted subjects in this directory (tahsc subject fit)",
+    )
     ce.add_argument("--out", default=None, help="write DIR/ceiling.csv and DIR/ceiling.png")
     ce.set_defaults(func=_cmd_ceiling)
-
-
 
 
 def _fitted(directory: str | None) -> tuple:
@@ -43,8 +50,10 @@ def _fitted(directory: str | None) -> tuple:
     except ModuleNotFoundError as e:
         if e.name != "tahsc.protocol.fit":
             raise
-        raise RuntimeError("--population-from needs fitted subjects (tahsc subject fit), which this "
-                           "installation cannot read yet; leave --population-from out") from None
+        raise RuntimeError(
+            "--population-from needs fitted subjects (tahsc subject fit), which this "
+            "installation cannot read yet; leave --population-from out"
+        ) from None
     return tuple(load_fitted(directory))
 
 
@@ -55,8 +64,10 @@ def _cmd_ceiling(args: argparse.Namespace) -> int:
     if args.subjects < 1:
         raise ValueError(f"--subjects must be at least 1, got {args.subjects}")
     if args.spread is not None and not args.spread >= 0:
-        raise ValueError(f"--spread must be 0 or more (0 = every subject is Subject 0's twin, "
-                         f"1 = the documented population), got {args.spread:g}")
+        raise ValueError(
+            f"--spread must be 0 or more (0 = every subject is Subject 0's twin, "
+            f"1 = the documented population), got {args.spread:g}"
+        )
     epochs = DEFAULT_EPOCHS if args.epochs is None else args.epochs
     if epochs < 1:
         raise ValueError(f"--epochs must be at least 1, got {epochs}")
@@ -67,15 +78,20 @@ def _cmd_ceiling(args: argparse.Namespace) -> int:
     def progress(done: int, total: int) -> None:
         print(f"\r  subject {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    table = ceiling_table(protocol, args.subjects, args.spread, seed=seed, epochs=epochs,
-                          around=around, progress=progress)
+    table = ceiling_table(
+        protocol, args.subjects, args.spread, seed=seed, epochs=epochs, around=around, progress=progress
+    )
     spread = float(table["spread"].iloc[0])
-    print(f"personalization ceiling: protocol {protocol.name}, population seed {seed}, spread {spread:g}, "
-          f"{epochs} epochs per assistance (mean epoch time, s)")
+    print(
+        f"personalization ceiling: protocol {protocol.name}, population seed {seed}, spread {spread:g}, "
+        f"{epochs} epochs per assistance (mean epoch time, s)"
+    )
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     gain = table["personal_gain_s"]
-    print(f"personal gain (Subject 0's field minus own field): median {gain.median():+.3f} s per epoch, "
-          f"{int((gain >= 0.2).sum())} of {len(gain)} subjects at 0.2 s or more")
+    print(
+        f"personal gain (Subject 0's field minus own field): median {gain.median():+.3f} s per epoch, "
+        f"{int((gain >= 0.2).sum())} of {len(gain)} subjects at 0.2 s or more"
+    )
     if args.out:
         csv, png = write_ceiling(table, args.out)
         print(f"wrote {csv} and {png}")

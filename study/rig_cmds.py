@@ -35,9 +35,11 @@ def _print_report(kind: str, report: RigCheck, seconds: float, rate_hz: float) -
             print(f"            {key}: {_fmt(value)}")
     loop = report.loop
     devices = ", ".join(loop["loop_devices"]) or "no device"
-    print(f"  loop    {seconds:g} s at {rate_hz:g} Hz ({devices}; zero force, zero velocity): "
-          f"jitter p50 {loop['p50_ms']:.3f} ms, p99 {loop['p99_ms']:.3f} ms, max {loop['max_ms']:.3f} ms, "
-          f"overruns {loop['overruns']} of {loop['ticks']} ticks")
+    print(
+        f"  loop    {seconds:g} s at {rate_hz:g} Hz ({devices}; zero force, zero velocity): "
+        f"jitter p50 {loop['p50_ms']:.3f} ms, p99 {loop['p99_ms']:.3f} ms, max {loop['max_ms']:.3f} ms, "
+        f"overruns {loop['overruns']} of {loop['ticks']} ticks"
+    )
     if loop["loop_error"]:
         print(f"  loop    ended early by a fault: {loop['loop_error']}")
     if report.ok:
@@ -67,8 +69,13 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
     if kind is RigKind.REAL and camera is None and not args.no_camera:
         camera = 0
     task = task_of(args.demos, args.arm_xi, None if args.arm_offset is None else tuple(args.arm_offset))
-    common = dict(camera=None if camera is None else parse_camera(str(camera)), seconds=seconds,
-                  period_s=1.0 / rate_hz, require_camera=camera is not None, task=task)
+    common = dict(
+        camera=None if camera is None else parse_camera(str(camera)),
+        seconds=seconds,
+        period_s=1.0 / rate_hz,
+        require_camera=camera is not None,
+        task=task,
+    )
     if kind is RigKind.EMULATED:
         report = check_emulated_rig(libhd=args.libhd, **common)
     else:
@@ -95,36 +102,49 @@ def register(sub: argparse._SubParsersAction) -> None:
         "check",
         help="find each device, report its limits, time a short loop (moves nothing)",
         description="Find the Touch, the Dobot and the webcam; report their limits and state; run a "
-                    "short loop (zero force, zero velocity) and report its jitter. Exit code 0 when "
-                    "every required device is there and the loop ran, 1 otherwise.",
+        "short loop (zero force, zero velocity) and report its jitter. Exit code 0 when "
+        "every required device is there and the loop ran, 1 otherwise.",
     )
-    ck.add_argument("--rig", choices=[RigKind.EMULATED.value, RigKind.REAL.value],
-                    default=RigKind.REAL.value,
-                    help="real devices (default), or the emulated ones: a Dobot emulator on a pty and "
-                         "the Touch stub libHD (built here if a C compiler exists)")
+    ck.add_argument(
+        "--rig",
+        choices=[RigKind.EMULATED.value, RigKind.REAL.value],
+        default=RigKind.REAL.value,
+        help="real devices (default), or the emulated ones: a Dobot emulator on a pty and "
+        "the Touch stub libHD (built here if a C compiler exists)",
+    )
     ck.add_argument("--port", default="/dev/ttyUSB0", help="the Dobot's serial port (default /dev/ttyUSB0)")
-    ck.add_argument("--libhd", default=None,
-                    help="path of libHD.so (default: $TAHSC_LIBHD, else the system's)")
-    ck.add_argument("--camera", default=None,
-                    help="camera index, /dev/videoN or a video file (default: 0 on the real rig, "
-                         "none on the emulated one)")
+    ck.add_argument("--libhd", default=None, help="path of libHD.so (default: $TAHSC_LIBHD, else the system's)")
+    ck.add_argument(
+        "--camera",
+        default=None,
+        help="camera index, /dev/videoN or a video file (default: 0 on the real rig, none on the emulated one)",
+    )
     ck.add_argument("--no-camera", action="store_true", help="do not check a camera")
     ck.add_argument("--seconds", type=float, default=2.0, help="length of the timing loop (default 2 s)")
     ck.add_argument("--rate-hz", type=float, default=100.0, help="loop rate (default 100 Hz)")
     ck.add_argument("--json", action="store_true", help="print the report as JSON")
-    ck.add_argument("--demos", default=None,
-                    help="the task's demonstrations (.npz) to check against the arm's reach "
-                         "(default: the shipped demos)")
-    ck.add_argument("--arm-xi", type=float, default=None,
-                    help="the arm map's scale, haptic -> arm (default 1.0, docs/rig.md)")
-    ck.add_argument("--arm-offset", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                    help="the arm map's offset, mm, arm base frame (default 250 0 -20)")
+    ck.add_argument(
+        "--demos",
+        default=None,
+        help="the task's demonstrations (.npz) to check against the arm's reach (default: the shipped demos)",
+    )
+    ck.add_argument(
+        "--arm-xi", type=float, default=None, help="the arm map's scale, haptic -> arm (default 1.0, docs/rig.md)"
+    )
+    ck.add_argument(
+        "--arm-offset",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="the arm map's offset, mm, arm base frame (default 250 0 -20)",
+    )
     ck.set_defaults(func=_cmd_rig_check)
     em = rs.add_parser(
         "emulate",
         help="an emulated Dobot Magician on a new pty, for any Dobot client",
         description="Start an emulated Dobot Magician (the real arm's joint limits and reach) on a "
-                    "new pseudo-terminal. The first line printed is `dobot: <pty path>`; open that "
-                    "path with any Dobot client at 115200 baud. Serves until Ctrl-C or SIGTERM.",
+        "new pseudo-terminal. The first line printed is `dobot: <pty path>`; open that "
+        "path with any Dobot client at 115200 baud. Serves until Ctrl-C or SIGTERM.",
     )
     em.set_defaults(func=_cmd_rig_emulate)

@@ -74,11 +74,12 @@ def operator_message(e: BaseException) -> str:
     wrong and what to do), a damaged store without command-line advice, anything else as an
     unexpected problem. Never a class name; the traceback goes to the app's log."""
     if isinstance(e, StoreDamagedError):
-        return (f"The study store {e.path} is damaged: {e.problem}. Nothing more was written to "
-                "it. Stop the session here; whoever looks after the study's data restores the "
-                "latest backup (docs/store.md), then the session continues from it.")
-    if isinstance(e, (RunnerError, StoreError, EngineError, ProtocolError, PinError, ValueError,
-                      FileNotFoundError)):
+        return (
+            f"The study store {e.path} is damaged: {e.problem}. Nothing more was written to "
+            "it. Stop the session here; whoever looks after the study's data restores the "
+            "latest backup (docs/store.md), then the session continues from it."
+        )
+    if isinstance(e, (RunnerError, StoreError, EngineError, ProtocolError, PinError, ValueError, FileNotFoundError)):
         return str(e)
     return f"An unexpected problem: {e}" if str(e) else "An unexpected problem"
 
@@ -105,18 +106,30 @@ def rig_options() -> list[RigOption]:
     real_config = RigConfig.real_from_env()
     real = real_config.problems()
     return [
-        RigOption("simulated", "Simulated subject (simulator)", True,
-                  "a simulated subject with their own traits drives the simulator"),
-        RigOption("emulated", "Emulated rig (Dobot emulator + simulated user, real time)",
-                  not emulated,
-                  "the real rig's code on the Dobot emulator, the simulated subject at the master "
-                  "side, at 100 Hz in wall time" if not emulated else
-                  "not available here: " + "; ".join(emulated)),
-        RigOption("real", "Real rig (Touch + Dobot + webcam)", not real,
-                  f"the Touch, the Dobot on {real_config.dobot_port}"
-                  + (f", camera {real_config.camera}" if real_config.camera is not None
-                     else ", no camera") if not real else
-                  "not available yet on this computer: " + "; ".join(real)),
+        RigOption(
+            "simulated",
+            "Simulated subject (simulator)",
+            True,
+            "a simulated subject with their own traits drives the simulator",
+        ),
+        RigOption(
+            "emulated",
+            "Emulated rig (Dobot emulator + simulated user, real time)",
+            not emulated,
+            "the real rig's code on the Dobot emulator, the simulated subject at the master "
+            "side, at 100 Hz in wall time"
+            if not emulated
+            else "not available here: " + "; ".join(emulated),
+        ),
+        RigOption(
+            "real",
+            "Real rig (Touch + Dobot + webcam)",
+            not real,
+            f"the Touch, the Dobot on {real_config.dobot_port}"
+            + (f", camera {real_config.camera}" if real_config.camera is not None else ", no camera")
+            if not real
+            else "not available yet on this computer: " + "; ".join(real),
+        ),
     ]
 
 
@@ -166,8 +179,7 @@ class Job:
         self.error: str | None = None
         self.started_at = datetime.now(UTC)
         self.finished_at: datetime | None = None
-        self._thread = threading.Thread(target=self._main, args=(fn,), name=f"job-{name}",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._main, args=(fn,), name=f"job-{name}", daemon=True)
         self._thread.start()
 
     def _main(self, fn: Callable[[], Any]) -> None:
@@ -184,7 +196,7 @@ class Job:
     def running(self) -> bool:
         return self.status == "running"
 
-    def wait(self, timeout: float | None = None) -> "Job":
+    def wait(self, timeout: float | None = None) -> Job:
         self._thread.join(timeout)
         return self
 
@@ -239,7 +251,7 @@ class SubjectRun:
         """Make `tab` the driver if nobody drives, the driver's lease ran out, or `force`."""
         with self._lock:
             now = time.monotonic()
-            if (force or self.driver in (None, tab) or now - self._driver_seen > LEASE_S):
+            if force or self.driver in (None, tab) or now - self._driver_seen > LEASE_S:
                 self.driver, self._driver_seen = tab, now
                 return True
             return False
@@ -257,7 +269,8 @@ class SubjectRun:
         if not self.claim(tab):
             raise NotDriverError(
                 f"{self.subject}'s session is driven from another tab (seen "
-                f"{time.monotonic() - self._driver_seen:.0f} s ago); take over there or here first")
+                f"{time.monotonic() - self._driver_seen:.0f} s ago); take over there or here first"
+            )
 
     # ---- what pages read -------------------------------------------------------------------
     @property
@@ -269,16 +282,23 @@ class SubjectRun:
         with self._lock:
             live = np.array(self.live) if self.live else None
             return {
-                "study": self.study, "subject": self.subject, "rig": self.rig,
-                "phase": self.phase, "active": self.active, "message": self.message,
-                "error": self.error, "snapshot": dict(self.snapshot),
+                "study": self.study,
+                "subject": self.subject,
+                "rig": self.rig,
+                "phase": self.phase,
+                "active": self.active,
+                "message": self.message,
+                "error": self.error,
+                "snapshot": dict(self.snapshot),
                 "block": None if self.block is None else dict(self.block),
                 "awaiting": None if self.awaiting is None else dict(self.awaiting),
-                "history": list(self.history), "live": live,
+                "history": list(self.history),
+                "live": live,
                 "last_samples": self.last_samples,
-                "episode_wall_s": (None if self.episode_started is None
-                                   else time.monotonic() - self.episode_started),
-                "auto_label": self.auto_label, "pace": self.pace, "driver": self.driver,
+                "episode_wall_s": (None if self.episode_started is None else time.monotonic() - self.episode_started),
+                "auto_label": self.auto_label,
+                "pace": self.pace,
+                "driver": self.driver,
                 "driver_age_s": time.monotonic() - self._driver_seen,
                 "torch_threads": self.torch_threads,
                 "backup": None if self.backup is None else dict(self.backup),
@@ -297,8 +317,7 @@ class SubjectRun:
         """Start (or continue) the block the subject is at, on the worker thread."""
         self._require_driver(tab)
         if estopped:
-            raise RunnerError("the emergency stop is latched: release it (sidebar) before "
-                              "starting a block")
+            raise RunnerError("the emergency stop is latched: release it (sidebar) before starting a block")
         self._check_ready_for_a_block()
         with self._lock:
             if self.active:
@@ -310,8 +329,7 @@ class SubjectRun:
             self._label = None
             self.error, self.message = None, ""
             self.phase = "opening"
-            self._thread = threading.Thread(target=self._work, name=f"run-{self.subject}",
-                                            daemon=True)
+            self._thread = threading.Thread(target=self._work, name=f"run-{self.subject}", daemon=True)
             self._thread.start()
 
     def _check_ready_for_a_block(self) -> None:
@@ -329,8 +347,9 @@ class SubjectRun:
             raise RunnerError(f"outcome must be one of {', '.join(OUTCOMES)}, got {outcome!r}")
         with self._cv:
             if self.awaiting is None or self.awaiting["token"] != token:
-                raise RunnerError("that episode is no longer waiting for its outcome (it was "
-                                  "labelled already, or stopped)")
+                raise RunnerError(
+                    "that episode is no longer waiting for its outcome (it was labelled already, or stopped)"
+                )
             self._label = outcome
             self._cv.notify_all()
 
@@ -411,7 +430,8 @@ class SubjectRun:
             if active is not None and active["rig"] != engine.participant.rig_name:
                 raise RunnerError(
                     f"session {active['number']} of {self.subject} was started on the "
-                    f"{active['rig']!r} rig; continue it there, or abort it to start over here")
+                    f"{active['rig']!r} rig; continue it there, or abort it to start over here"
+                )
             # The runner keeps one engine per subject, so a fresh engine here means no engine of
             # this process drives the subject's session: if the store says this process runs
             # it, an engine of ours died, and this one takes it over (the engine decides who
@@ -430,9 +450,15 @@ class SubjectRun:
             return None
         blocks = engine.state.plan[slot.stage_index]["blocks"]
         block, n_blocks = blocks[slot.block], len(blocks)
-        return {"stage": slot.stage, "stage_index": slot.stage_index, "block": slot.block,
-                "n_blocks": n_blocks, "condition": slot.condition, "epochs": block["epochs"],
-                "train": bool(block["train"])}
+        return {
+            "stage": slot.stage,
+            "stage_index": slot.stage_index,
+            "block": slot.block,
+            "n_blocks": n_blocks,
+            "condition": slot.condition,
+            "epochs": block["epochs"],
+            "train": bool(block["train"]),
+        }
 
     def _should_stop(self) -> bool | str:
         if self._stop.is_set():  # the episode in flight records why: "pause", "e-stop", "abort"
@@ -465,8 +491,11 @@ class SubjectRun:
         with self._cv:
             self.last_samples = result.samples.copy()
             self.awaiting = {
-                "token": token, "rig_outcome": result.outcome, "timeout": bool(result.timeout),
-                "duration_s": float(result.duration_s), "steps": int(result.steps),
+                "token": token,
+                "rig_outcome": result.outcome,
+                "timeout": bool(result.timeout),
+                "duration_s": float(result.duration_s),
+                "steps": int(result.steps),
                 "reward": float(result.episode_return),
                 "mean_speed_mm_s": float(result.mean_speed_mm_s),
                 "mean_force_n": float(result.mean_force_n),
@@ -501,13 +530,21 @@ class SubjectRun:
     def _on_episode(self, record: Any) -> None:
         with self._lock:
             s = record.slot
-            self.history.append({
-                "episode_id": record.episode_id, "stage": s.stage, "block": s.block + 1,
-                "condition": s.condition, "epoch": s.epoch, "phase": s.phase,
-                "episode": s.episode + 1, "outcome": record.outcome,
-                "duration_s": round(record.duration_s, 3), "reward": round(record.reward, 2),
-                "repeated": record.repeated,
-            })
+            self.history.append(
+                {
+                    "episode_id": record.episode_id,
+                    "stage": s.stage,
+                    "block": s.block + 1,
+                    "condition": s.condition,
+                    "epoch": s.epoch,
+                    "phase": s.phase,
+                    "episode": s.episode + 1,
+                    "outcome": record.outcome,
+                    "duration_s": round(record.duration_s, 3),
+                    "reward": round(record.reward, 2),
+                    "repeated": record.repeated,
+                }
+            )
             del self.history[:-HISTORY]
         self._publish(self._engine)
 
@@ -528,11 +565,11 @@ class SubjectRun:
                 with self._lock:
                     if self.phase == "opening":
                         self.phase = "running"
-                engine.run(self._labeller, should_stop=self._should_stop,
-                           on_episode=self._on_episode, on_step=self._on_step)
+                engine.run(
+                    self._labeller, should_stop=self._should_stop, on_episode=self._on_episode, on_step=self._on_step
+                )
             self._after_run(engine)
         except Exception as e:
-
             stopped = isinstance(e, RecordingStopped)
             if not stopped:
                 log.error("run of %s failed:\n%s", self.subject, traceback.format_exc())
@@ -552,12 +589,10 @@ class SubjectRun:
             if engine is not None:
                 self._publish(engine)
             with self._lock:
-                paused = engine is not None and (
-                    engine.status == "paused" or self._session_status(engine) == "paused")
+                paused = engine is not None and (engine.status == "paused" or self._session_status(engine) == "paused")
                 if stopped and paused:
                     self.phase = "paused"
-                    self.message = (f"{e}: nothing of it was kept; it starts over when the "
-                                    "session continues")
+                    self.message = f"{e}: nothing of it was kept; it starts over when the session continues"
                 elif paused and self.phase == "error":
                     self.message = "the session is paused; fix the problem, then continue it"
         finally:
@@ -594,27 +629,29 @@ class SubjectRun:
         with self._lock:
             self.phase = {"finished": "finished", "aborted": "aborted"}.get(engine.status, "paused")
             if reason == "estop":
-                self.message = (f"Emergency stop at {now}: the episode in progress was stopped and "
-                                "recorded as failed; it is repeated when the session continues")
+                self.message = (
+                    f"Emergency stop at {now}: the episode in progress was stopped and "
+                    "recorded as failed; it is repeated when the session continues"
+                )
             elif reason == "pause":
-                self.message = (f"Paused at {now}: the episode in progress was recorded as failed "
-                                "and is repeated when the session continues")
+                self.message = (
+                    f"Paused at {now}: the episode in progress was recorded as failed "
+                    "and is repeated when the session continues"
+                )
             elif reason == "abort":
                 self.message = f"Session aborted at {now}: {self._abort_reason}"
             elif engine.status == "finished":
                 self.message = "The subject has finished the protocol"
             else:
                 done = self.block
-                self.message = ("Block done" if done is None else
-                                f"Block done: {done['stage']} · {done['condition']}")
+                self.message = "Block done" if done is None else f"Block done: {done['stage']} · {done['condition']}"
             self.block = self._block_info(engine) if engine.status == "paused" else None
         if reason is None:  # the block (or the protocol) ended: the store is backed up
             self._backup_thread = back_up_in_background(self.store, self._backed_up)
 
     def _backed_up(self, info: Any, error: str | None) -> None:
         with self._lock:
-            self.backup = {"path": None if info is None else str(info.path),
-                           "at": datetime.now(UTC), "error": error}
+            self.backup = {"path": None if info is None else str(info.path), "at": datetime.now(UTC), "error": error}
 
     def _abort_now(self) -> None:
         """Abort without a worker: the engine if this process has one, else the store's
@@ -694,8 +731,7 @@ class Runner:
         """db_url: the database of the study's rows (None: the SQLite file in `data_dir`)."""
         self.data_dir = Path(data_dir)
         # an archived study on a read-only medium opens read-only: its Analysis page works
-        self.store = open_store(self.data_dir, db_url,
-                                read_only=db_url is None and medium_read_only(self.data_dir))
+        self.store = open_store(self.data_dir, db_url, read_only=db_url is None and medium_read_only(self.data_dir))
         self._lock = threading.Lock()
         self._runs: dict[tuple[str, str], SubjectRun] = {}
         self._jobs: dict[str, Job] = {}
@@ -710,8 +746,7 @@ class Runner:
         with self._lock:
             return list(self._runs.values())
 
-    def ensure_run(self, study: str, subject: str, rig: str, *,
-                   check_rig: bool = True) -> SubjectRun:
+    def ensure_run(self, study: str, subject: str, rig: str, *, check_rig: bool = True) -> SubjectRun:
         """The subject's run (made if this process has none, or the last one was aborted).
         check_rig=False: do not refuse a rig that cannot run now (to abort a stored session)."""
         with self._lock:
@@ -754,8 +789,7 @@ class Runner:
         with self._lock:
             job = self._jobs.get(name)
             if job is not None and job.running:
-                raise RunnerError(f"{name} is already running (since "
-                                  f"{job.started_at:%H:%M:%S} UTC)")
+                raise RunnerError(f"{name} is already running (since {job.started_at:%H:%M:%S} UTC)")
             job = Job(name, fn)
             self._jobs[name] = job
             return job
@@ -772,8 +806,7 @@ class Runner:
             run.join(timeout)
         for run in self.runs():
             if run.active:
-                log.error("the worker of %s did not stop within %.0f s; closing its rig anyway",
-                          run.subject, timeout)
+                log.error("the worker of %s did not stop within %.0f s; closing its rig anyway", run.subject, timeout)
             _close_rig(run._engine)
         self.store.close()
 
@@ -822,6 +855,18 @@ class AppContext:
         return min(times) if times else None
 
 
-__all__ = ["STOP_REASONS", "STORE_RIGS", "AppContext", "Job", "NotDriverError", "RigOption",
-           "Runner", "RunnerError", "SubjectRun", "back_up_in_background", "make_participant_for",
-           "operator_message", "rig_options"]
+__all__ = [
+    "STOP_REASONS",
+    "STORE_RIGS",
+    "AppContext",
+    "Job",
+    "NotDriverError",
+    "RigOption",
+    "Runner",
+    "RunnerError",
+    "SubjectRun",
+    "back_up_in_background",
+    "make_participant_for",
+    "operator_message",
+    "rig_options",
+]

@@ -26,15 +26,20 @@ from typing import Any
 
 import pandas as pd
 
-from tahsc.files import atomic_write
 from tahsc.analysis.bids import write_bids
+from tahsc.files import atomic_write
 from tahsc.protocol.engine_state import EngineState
-from tahsc.protocol.plan import (ROLE_POLICY_ZERO, TEST_STAGES, Slot, block_progress, plan_for,
-                                 plan_slots, role_of)
+from tahsc.protocol.plan import ROLE_POLICY_ZERO, TEST_STAGES, Slot, block_progress, plan_for, plan_slots, role_of
 from tahsc.protocol.schema import Protocol, parse_protocol
-from tahsc.protocol.study import (Progress, StudySummary, check_simulated_study,
-                                  create_simulated_study, plan_file,
-                                  run_simulated_study, simulated_studies)
+from tahsc.protocol.study import (
+    Progress,
+    StudySummary,
+    check_simulated_study,
+    create_simulated_study,
+    plan_file,
+    run_simulated_study,
+    simulated_studies,
+)
 from tahsc.subjects import Store, WithdrawalRefusedError
 from tahsc.subjects.backup import BlockBackups
 from tahsc.subjects.opening import database_url, open_store, shown_url
@@ -43,8 +48,9 @@ from tahsc.vocabulary import Outcome, RigKind
 
 
 # ---- where the store is -----------------------------------------------------------------------
-def open_study_store(data_dir: str | Path, db: str | None = None, *, read_only: bool = False,
-                     must_exist: bool = False) -> Store:
+def open_study_store(
+    data_dir: str | Path, db: str | None = None, *, read_only: bool = False, must_exist: bool = False
+) -> Store:
     """The store a face (a command, the app) works on: the data directory `data_dir` and the
     database `db` (a `--db` value; None: `$TAHSC_DB_URL`, else the SQLite file in `data_dir`),
     opened by `subjects.open_store` (`read_only` / `must_exist` as there). The caller closes it
@@ -68,8 +74,7 @@ def pick_study(store: Store, study: str | None) -> str:
         raise ValueError(f"{where} holds a study store with no study in it; nothing to read")
     if study is None:
         if len(studies) > 1:
-            raise ValueError(f"{where} holds several studies ({', '.join(studies)}): choose one "
-                             "with --study")
+            raise ValueError(f"{where} holds several studies ({', '.join(studies)}): choose one with --study")
         return studies[0]
     if study not in studies:
         raise ValueError(f"{where} has no study {study!r} (it has {', '.join(studies)})")
@@ -83,38 +88,83 @@ def study_protocol(store: Store, study: str) -> tuple[Protocol, int]:
 
 
 # ---- a simulated study: create, run, resume -----------------------------------------------------
-def check_new_study(data_dir: str | Path, protocol_file: str | Path, n_subjects: int = 0, *,
-                    seed: int | None = None, study: str | None = None,
-                    rig: str | RigKind = RigKind.SIMULATOR, spread: float | None = None,
-                    population_from: str | Path | None = None) -> None:
+def check_new_study(
+    data_dir: str | Path,
+    protocol_file: str | Path,
+    n_subjects: int = 0,
+    *,
+    seed: int | None = None,
+    study: str | None = None,
+    rig: str | RigKind = RigKind.SIMULATOR,
+    spread: float | None = None,
+    population_from: str | Path | None = None,
+) -> None:
     """Refuse a new study's bad request (protocol file, subjects, seed, rig, spread, fitted
     population) before anything is written: a face calls it before it opens the store, which
     creates the data directory (`protocol.study.check_simulated_study`)."""
     if spread is not None and not spread >= 0:
         raise ValueError(f"--spread must be a number >= 0, got {spread}")
     if population_from is not None and not Path(population_from).is_dir():
-        raise FileNotFoundError(f"--population-from {population_from}: no such directory "
-                                "(it should hold the subjects `tahsc subject fit` wrote)")
-    check_simulated_study(data_dir, protocol_file, n_subjects, seed=seed, study=study,
-                          rig=RigKind.parse(rig), spread=spread, population_from=population_from)
+        raise FileNotFoundError(
+            f"--population-from {population_from}: no such directory "
+            "(it should hold the subjects `tahsc subject fit` wrote)"
+        )
+    check_simulated_study(
+        data_dir,
+        protocol_file,
+        n_subjects,
+        seed=seed,
+        study=study,
+        rig=RigKind.parse(rig),
+        spread=spread,
+        population_from=population_from,
+    )
 
 
-def create_study(store: Store, protocol_file: str | Path, n_subjects: int = 0, *,
-                 seed: int | None = None, study: str | None = None,
-                 rig: str | RigKind = RigKind.SIMULATOR, spread: float | None = None,
-                 population_from: str | Path | None = None) -> dict[str, Any]:
+def create_study(
+    store: Store,
+    protocol_file: str | Path,
+    n_subjects: int = 0,
+    *,
+    seed: int | None = None,
+    study: str | None = None,
+    rig: str | RigKind = RigKind.SIMULATOR,
+    spread: float | None = None,
+    population_from: str | Path | None = None,
+) -> dict[str, Any]:
     """Register a study from a protocol file in `store` with Subject 0 and `n_subjects`
     simulated subjects (the app creates one with 0: its people are registered by hand); returns
     the plan (`protocol.study.create_simulated_study`, saved next to the store's files)."""
-    check_new_study(store.data_dir, protocol_file, n_subjects, seed=seed, study=study, rig=rig,
-                    spread=spread, population_from=population_from)
-    return create_simulated_study(store.data_dir, protocol_file, n_subjects, seed=seed,
-                                  study=study, rig=RigKind.parse(rig), spread=spread,
-                                  population_from=population_from, store=store)
+    check_new_study(
+        store.data_dir,
+        protocol_file,
+        n_subjects,
+        seed=seed,
+        study=study,
+        rig=rig,
+        spread=spread,
+        population_from=population_from,
+    )
+    return create_simulated_study(
+        store.data_dir,
+        protocol_file,
+        n_subjects,
+        seed=seed,
+        study=study,
+        rig=RigKind.parse(rig),
+        spread=spread,
+        population_from=population_from,
+        store=store,
+    )
 
 
-def run_studies(store: Store, study: str | None = None, *, progress: Progress | None = None,
-                warn: Callable[[str], None] | None = None) -> list[StudySummary]:
+def run_studies(
+    store: Store,
+    study: str | None = None,
+    *,
+    progress: Progress | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> list[StudySummary]:
     """Run (or continue) the simulated studies of the store's data directory (or the one
     named) to their end, with an automatic backup at the end of every block and of the run
     (`subjects.backup.BlockBackups`, read through `store`; a SQLite store only: PostgreSQL is
@@ -123,8 +173,7 @@ def run_studies(store: Store, study: str | None = None, *, progress: Progress | 
     episode in flight is not recorded. Returns one summary per study."""
     if not simulated_studies(store.data_dir):
         return run_simulated_study(store.data_dir, study=study, store=store)  # refuses, says what to do
-    backups = (BlockBackups(store.data_dir, store=store, warn=warn)
-               if store.db_file is not None else None)
+    backups = BlockBackups(store.data_dir, store=store, warn=warn) if store.db_file is not None else None
 
     def each(code: str, record: Any, done: int, total: int) -> None:
         if progress is not None:
@@ -156,7 +205,8 @@ def withdraw_subject(store: Store, study: str, code: str, reason: str | None = N
             raise WithdrawalRefusedError(
                 f"{code} is Subject 0 of study {study!r} (their policy becomes policy-zero) and "
                 f"subjects {', '.join(others)} have sessions waiting for it. Withdraw them first "
-                "(or the whole study), or mark another policy as policy-zero. Nothing was deleted.")
+                "(or the whole study), or mark another policy as policy-zero. Nothing was deleted."
+            )
     report = store.withdraw_subject(study, code, reason=reason)
     path = plan_file(store.data_dir, study)
     if path.exists():
@@ -169,8 +219,7 @@ def withdraw_subject(store: Store, study: str, code: str, reason: str | None = N
 
 
 # ---- exports and reports ------------------------------------------------------------------------
-def export_tables(store: Store, out: str | Path, fmt: str = "csv",
-                  study: str | None = None) -> dict[str, Any]:
+def export_tables(store: Store, out: str | Path, fmt: str = "csv", study: str | None = None) -> dict[str, Any]:
     """Write the store's tidy tables to `out` as CSV (episodes.csv, samples.csv and their JSON
     sidecars), or as a BIDS dataset (`analysis.bids`). A named study must be there; a store with
     no study is an error."""
@@ -185,9 +234,14 @@ def export_tables(store: Store, out: str | Path, fmt: str = "csv",
     return write_bids(episodes, samples, out, policies=_policies_frame(store, study))
 
 
-def write_study_report(store: Store, out: str | Path, study: str | None = None, *,
-                       subject: str | None = None,
-                       require_episodes: bool = False) -> dict[str, Any]:
+def write_study_report(
+    store: Store,
+    out: str | Path,
+    study: str | None = None,
+    *,
+    subject: str | None = None,
+    require_episodes: bool = False,
+) -> dict[str, Any]:
     """Build `out/report.html`, `report.pdf`, `figures/*.png`, `stats.csv` for one study of the
     store (`analysis.report.build_report`), or for one subject's rows (`subject`: an error when
     they have no episode yet; `require_episodes`: the same for the whole study)."""
@@ -201,17 +255,22 @@ def write_study_report(store: Store, out: str | Path, study: str | None = None, 
     if subject is not None:
         episodes = episodes[episodes["subject"] == subject].reset_index(drop=True)
     if (subject is not None or require_episodes) and episodes.empty:
-        raise ValueError(f"no episodes{' of ' + subject if subject else ''} in study {study!r} "
-                         "yet: run a block first")
+        raise ValueError(f"no episodes{' of ' + subject if subject else ''} in study {study!r} yet: run a block first")
     if subject is not None:
         tlx = tlx[tlx["subject"] == subject].reset_index(drop=True)
         title, withdrawn = f"{title}, subject {subject}", None
     samples = samples_table(store, episodes["episode_id"].tolist())
     extra = {} if withdrawn is None else {"withdrawn": withdrawn}
-    return build_report(episodes, samples, Path(out),
-                        protocol_text=store.get_study(study)["protocol_toml"],
-                        policies=_policies_frame(store, study),
-                        questionnaires=tlx if len(tlx) else None, title=title, **extra)
+    return build_report(
+        episodes,
+        samples,
+        Path(out),
+        protocol_text=store.get_study(study)["protocol_toml"],
+        policies=_policies_frame(store, study),
+        questionnaires=tlx if len(tlx) else None,
+        title=title,
+        **extra,
+    )
 
 
 def condition_table(episodes_csv: str | Path) -> pd.Series | None:
@@ -273,25 +332,34 @@ def subject_position(store: Store, study: str, code: str) -> Position:
     protocol, seed = study_protocol(store, study)
     session = current_session(store, study, code)
     if session is not None and session["engine_state"].get("plan"):
-        state = EngineState.from_dict(session["engine_state"],
-                                      f"session {session['id']} of {code}")
+        state = EngineState.from_dict(session["engine_state"], f"session {session['id']} of {code}")
         plan, cursor, status, x = state.plan, state.cursor, session["status"], state.x_mm_s
     else:
         plan, cursor, status, x = plan_for(protocol, code, seed), 0, "not started", None
     slots = plan_slots(plan)
-    return Position(subject=code, role=role_of(protocol, code), status=status,
-                    session=None if session is None else session["number"],
-                    session_id=None if session is None else session["id"],
-                    rig=None if session is None else session["rig"],
-                    done=min(cursor, len(slots)), total=len(slots),
-                    next=slots[cursor] if cursor < len(slots) else None,
-                    plan=plan, slots=slots, x_mm_s=x)
+    return Position(
+        subject=code,
+        role=role_of(protocol, code),
+        status=status,
+        session=None if session is None else session["number"],
+        session_id=None if session is None else session["id"],
+        rig=None if session is None else session["rig"],
+        done=min(cursor, len(slots)),
+        total=len(slots),
+        next=slots[cursor] if cursor < len(slots) else None,
+        plan=plan,
+        slots=slots,
+        x_mm_s=x,
+    )
 
 
 def done_test_blocks(position: Position) -> list[tuple[str, str]]:
     """(stage, condition) of the pre/post blocks the subject has completed, in run order."""
-    cells = [(b.stage, b.condition) for b in block_progress(position.plan, position.done)
-             if b.stage in TEST_STAGES and b.complete]
+    cells = [
+        (b.stage, b.condition)
+        for b in block_progress(position.plan, position.done)
+        if b.stage in TEST_STAGES and b.complete
+    ]
     return list(dict.fromkeys(cells))
 
 
@@ -302,10 +370,9 @@ def tlx_due(store: Store, study: str, code: str) -> list[tuple[str, str]]:
     q = questionnaires_table(store, study)
     q = q[q["subject"] == code]
     have = set(zip(q["stage"], q["condition"])) | {
-        (d["stage"], d["condition"]) for d in store.list_declined_questionnaires(study)
-        if d["subject"] == code}
-    return [cell for cell in done_test_blocks(subject_position(store, study, code))
-            if cell not in have]
+        (d["stage"], d["condition"]) for d in store.list_declined_questionnaires(study) if d["subject"] == code
+    }
+    return [cell for cell in done_test_blocks(subject_position(store, study, code)) if cell not in have]
 
 
 def block_refusal(store: Store, study: str, code: str, rig: str | RigKind) -> str | None:
@@ -315,11 +382,14 @@ def block_refusal(store: Store, study: str, code: str, rig: str | RigKind) -> st
     due = tlx_due(store, study, code)
     if due:
         cells = ", ".join(f"{stage} · {condition}" for stage, condition in due)
-        return (f"The NASA-TLX of {cells} is still to be filled in: {code} rates that block "
-                "before the next one starts (or mark the questionnaire declined).")
+        return (
+            f"The NASA-TLX of {cells} is still to be filled in: {code} rates that block "
+            "before the next one starts (or mark the questionnaire declined)."
+        )
     if RigKind.parse(rig) == RigKind.REAL and store.get_subject(code, study=study)["consent_at"] is None:
-        return (f"{code} has no consent recorded: record it on the Subjects page before their "
-                "first block at the real rig.")
+        return (
+            f"{code} has no consent recorded: record it on the Subjects page before their first block at the real rig."
+        )
     return None
 
 
@@ -342,7 +412,23 @@ def import_policy_bytes(store: Store, data: bytes, filename: str, subject: str, 
         return store.import_policy(path, subject, study=study)
 
 
-__all__ = ["Position", "block_refusal", "condition_table", "create_study", "open_study_store", "current_session", "done_test_blocks",
-           "export_policy_bytes", "export_tables", "import_policy_bytes", "pick_study",
-           "run_studies", "store_label", "study_protocol", "subject_position", "tlx_due",
-           "withdraw_subject", "write_study_report"]
+__all__ = [
+    "Position",
+    "block_refusal",
+    "condition_table",
+    "create_study",
+    "open_study_store",
+    "current_session",
+    "done_test_blocks",
+    "export_policy_bytes",
+    "export_tables",
+    "import_policy_bytes",
+    "pick_study",
+    "run_studies",
+    "store_label",
+    "study_protocol",
+    "subject_position",
+    "tlx_due",
+    "withdraw_subject",
+    "write_study_report",
+]

@@ -32,9 +32,19 @@ def reproduction_figures(curves: pd.DataFrame, unassisted_time_s: float) -> dict
     return out
 
 
-def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None = None, demos: str | None = None,
-              paper_lr: bool = False, task_source: str = "given", first_seed: int = 0, quiet: bool = False,
-              user_model: str = "effort", task_aux_weight: float | None = None) -> dict:
+def sim_train(
+    out: Path,
+    seeds: int = 5,
+    epochs: int = 25,
+    processes: int | None = None,
+    demos: str | None = None,
+    paper_lr: bool = False,
+    task_source: str = "given",
+    first_seed: int = 0,
+    quiet: bool = False,
+    user_model: str = "effort",
+    task_aux_weight: float | None = None,
+) -> dict:
     if seeds < 1 or epochs < 1:
         raise ValueError("--seeds and --epochs must be at least 1")
     if demos is not None and not Path(demos).exists():
@@ -63,11 +73,18 @@ def sim_train(out: Path, seeds: int = 5, epochs: int = 25, processes: int | None
         from tqdm import tqdm
 
         bar = tqdm(total=seeds * epochs, unit="epoch", desc=f"training {seeds} seed(s)")
-    results = run_seeds(config, seed_list, setup=SimSetup(
-        demos_path=demos, sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0},
-        camera=task_source == TaskSource.CAMERA,
-        frames_dir=str(out / "frames") if task_source == TaskSource.CAMERA else None), processes=processes,
-                        on_progress=(lambda s, k, n: bar.update(1)) if bar else None)
+    results = run_seeds(
+        config,
+        seed_list,
+        setup=SimSetup(
+            demos_path=demos,
+            sim_overrides={} if user_model == "effort" else {"effort_gain": 0.0},
+            camera=task_source == TaskSource.CAMERA,
+            frames_dir=str(out / "frames") if task_source == TaskSource.CAMERA else None,
+        ),
+        processes=processes,
+        on_progress=(lambda s, k, n: bar.update(1)) if bar else None,
+    )
     if bar:
         bar.close()
     wall = time.perf_counter() - t0

@@ -27,21 +27,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     ssub = study.add_subparsers(dest="study_command", required=True)
 
     run = ssub.add_parser(
-        "run", help="create a study and run Subject 0 and N simulated subjects through it",
+        "run",
+        help="create a study and run Subject 0 and N simulated subjects through it",
         description="Simulated subjects on the simulator (--simulated), or on the emulated real-time "
-                    "rig (--rig emulated: the real rig's code on the Dobot emulator, 100 Hz in wall "
-                    "time, so a block takes real seconds). People at the real rig run from the app "
-                    "(make app), which records consent and asks the operator for each outcome.")
-    run.add_argument("--simulated", action="store_true",
-                     help="simulated subjects on the simulator (the same as --rig sim)")
-    run.add_argument("--rig", choices=["sim", "emulated", "real"], default=None,
-                     help="where the simulated subjects run: sim (the simulator, as --simulated) or "
-                          "emulated (the Dobot emulator + the simulated user, in wall time); real is "
-                          "refused here: a person at the real rig runs from the app")
+        "rig (--rig emulated: the real rig's code on the Dobot emulator, 100 Hz in wall "
+        "time, so a block takes real seconds). People at the real rig run from the app "
+        "(make app), which records consent and asks the operator for each outcome.",
+    )
+    run.add_argument(
+        "--simulated", action="store_true", help="simulated subjects on the simulator (the same as --rig sim)"
+    )
+    run.add_argument(
+        "--rig",
+        choices=["sim", "emulated", "real"],
+        default=None,
+        help="where the simulated subjects run: sim (the simulator, as --simulated) or "
+        "emulated (the Dobot emulator + the simulated user, in wall time); real is "
+        "refused here: a person at the real rig runs from the app",
+    )
     run.add_argument("--subjects", type=int, default=2, help="subjects besides Subject 0 (default 2)")
     run.add_argument("--data", required=True, help="data dir of the study store (created)")
-    run.add_argument("--protocol", default="paper",
-                     help="protocol file, or a shipped one by name: paper (default), quick, quick-camera")
+    run.add_argument(
+        "--protocol",
+        default="paper",
+        help="protocol file, or a shipped one by name: paper (default), quick, quick-camera",
+    )
     run.add_argument("--seed", type=int, default=None, help="study seed (default: the protocol's)")
     run.add_argument("--study", default=None, help="study name (default: the protocol's name)")
     _population_options(run)
@@ -57,22 +67,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     export = sub.add_parser("export", help="export the tidy tables (episodes, samples) of a store")
     export.add_argument("--data", required=True, help="data dir of the study store")
     export.add_argument("--out", required=True, help="output directory")
-    export.add_argument("--format", choices=["csv", "bids"], default="csv",
-                        help="csv (episodes.csv, samples.csv + JSON sidecars; default) or bids")
+    export.add_argument(
+        "--format",
+        choices=["csv", "bids"],
+        default="csv",
+        help="csv (episodes.csv, samples.csv + JSON sidecars; default) or bids",
+    )
     export.add_argument("--study", default=None, help="only this study")
     export.set_defaults(func=_cmd_export)
 
     subject = sub.add_parser("subject", help="subjects of a study: withdraw consent, fit a simulated twin")
     subsub = subject.add_subparsers(dest="subject_command", required=True)
     withdraw = subsub.add_parser(
-        "withdraw", help="a subject withdraws consent: delete all their data, keep a tombstone",
+        "withdraw",
+        help="a subject withdraws consent: delete all their data, keep a tombstone",
         description="Deletes, in one database transaction, every row of the subject (sessions, "
-                    "episodes, samples, NASA-TLX, policies, checkpoints), then their files under "
-                    "the data dir (policies, checkpoints, demonstrations, task images) and their "
-                    "entry in the simulated study's plan. Keeps only a tombstone (code, time, "
-                    "reason), so the code is never reused. Refused while a session of theirs is "
-                    "running, or while other subjects' data depend on their policies (e.g. Subject "
-                    "0's policy-zero). Running it again finishes an interrupted withdrawal.")
+        "episodes, samples, NASA-TLX, policies, checkpoints), then their files under "
+        "the data dir (policies, checkpoints, demonstrations, task images) and their "
+        "entry in the simulated study's plan. Keeps only a tombstone (code, time, "
+        "reason), so the code is never reused. Refused while a session of theirs is "
+        "running, or while other subjects' data depend on their policies (e.g. Subject "
+        "0's policy-zero). Running it again finishes an interrupted withdrawal.",
+    )
     withdraw.add_argument("--data", required=True, help="data dir of the study store")
     withdraw.add_argument("--study", required=True, help="the study")
     withdraw.add_argument("--code", required=True, help="the subject's code, e.g. S03")
@@ -83,8 +99,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo = sub.add_parser("demo", help="a quick simulated study end to end: data, CSV export, report")
     demo.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
     demo.add_argument("--protocol", default="quick", help="protocol (default: the shipped quick.toml)")
-    demo.add_argument("--subjects", type=int, default=DEMO_SUBJECTS,
-                      help=f"subjects besides Subject 0 (default {DEMO_SUBJECTS})")
+    demo.add_argument(
+        "--subjects", type=int, default=DEMO_SUBJECTS, help=f"subjects besides Subject 0 (default {DEMO_SUBJECTS})"
+    )
     demo.add_argument("--seed", type=int, default=None, help="study seed (default: the protocol's)")
     _population_options(demo)
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -96,18 +113,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _population_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--spread", type=float, default=None,
-                   help="how far the simulated subjects differ from Subject 0 (0: Subject 0's "
-                        "twins; default: the protocol's [simulation] spread)")
-    p.add_argument("--population-from", default=None, metavar="DIR",
-                   help="draw the simulated subjects around the fitted subjects in DIR "
-                        "(`tahsc subject fit`) instead of around Subject 0")
+    p.add_argument(
+        "--spread",
+        type=float,
+        default=None,
+        help="how far the simulated subjects differ from Subject 0 (0: Subject 0's "
+        "twins; default: the protocol's [simulation] spread)",
+    )
+    p.add_argument(
+        "--population-from",
+        default=None,
+        metavar="DIR",
+        help="draw the simulated subjects around the fitted subjects in DIR "
+        "(`tahsc subject fit`) instead of around Subject 0",
+    )
 
 
 def _population_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     """`--spread` / `--population-from`, only the ones given (checked by the service)."""
-    return {k: v for k, v in (("spread", args.spread), ("population_from", args.population_from))
-            if v is not None}
+    return {k: v for k, v in (("spread", args.spread), ("population_from", args.population_from)) if v is not None}
 
 
 # ---- helpers ---------------------------------------------------------------------------------
@@ -153,8 +177,8 @@ def _run(store: Any, study: str | None, quiet: bool) -> list[StudySummary]:
     bar = _Bar(quiet)
     try:
         return services.run_studies(
-            store, study, progress=bar,
-            warn=lambda m: print(f"tahsc: warning: {m}", file=sys.stderr))
+            store, study, progress=bar, warn=lambda m: print(f"tahsc: warning: {m}", file=sys.stderr)
+        )
     except KeyboardInterrupt:
         raise Interrupted() from None
     finally:
@@ -162,50 +186,74 @@ def _run(store: Any, study: str | None, quiet: bool) -> list[StudySummary]:
 
 
 def _interrupted(data: str) -> int:
-    print(f"\ntahsc: interrupted: the episode in progress was discarded and the session paused; "
-          f"every episode before it is kept. Continue with: tahsc study resume --data {data}",
-          file=sys.stderr)
+    print(
+        f"\ntahsc: interrupted: the episode in progress was discarded and the session paused; "
+        f"every episode before it is kept. Continue with: tahsc study resume --data {data}",
+        file=sys.stderr,
+    )
     return 130
 
 
 def _print_summaries(summaries: list[StudySummary], data: str) -> None:
     """One line per `protocol.study.StudySummary`."""
     for s in summaries:
-        state = "complete" if s.complete else "NOT complete: " + ", ".join(
-            f"{c} {st}" for c, st in s.statuses.items() if st != "finished")
+        state = (
+            "complete"
+            if s.complete
+            else "NOT complete: " + ", ".join(f"{c} {st}" for c, st in s.statuses.items() if st != "finished")
+        )
         where = "the simulator" if s.rig == RigKind.SIMULATOR else f"the {s.rig} rig"
         zero, *others = s.subjects
-        print(f"study {s.study} in {data} on {where}: Subject 0 ({zero}) and {len(others)} "
-              f"simulated subject{'s' if len(others) != 1 else ''}"
-              + (f" ({', '.join(others)})" if others else "")
-              + f", {state}; policy-zero {s.policy_zero}; {s.wall_s:.1f} s")
+        print(
+            f"study {s.study} in {data} on {where}: Subject 0 ({zero}) and {len(others)} "
+            f"simulated subject{'s' if len(others) != 1 else ''}"
+            + (f" ({', '.join(others)})" if others else "")
+            + f", {state}; policy-zero {s.policy_zero}; {s.wall_s:.1f} s"
+        )
 
 
 # ---- commands --------------------------------------------------------------------------------
 def _cmd_study_run(args: argparse.Namespace) -> int:
     rig = args.rig or ("sim" if args.simulated else None)
     if rig is None:
-        raise ValueError("only simulated studies can run for now from the command line: pass "
-                         "--simulated (the simulator) or --rig emulated (the emulated real-time "
-                         "rig). People at the real rig (Touch + Dobot) run from the app (make app).")
+        raise ValueError(
+            "only simulated studies can run for now from the command line: pass "
+            "--simulated (the simulator) or --rig emulated (the emulated real-time "
+            "rig). People at the real rig (Touch + Dobot) run from the app (make app)."
+        )
     if args.simulated and rig != "sim":
         raise ValueError(f"--simulated runs on the simulator; it cannot go with --rig {rig}")
     if rig == "real":
-        raise ValueError("the CLI runs simulated subjects only; a person at the real rig runs "
-                         "from the app (make app): it records their consent, shows the live "
-                         "view and the e-stop, and asks the operator for each outcome")
+        raise ValueError(
+            "the CLI runs simulated subjects only; a person at the real rig runs "
+            "from the app (make app): it records their consent, shows the live "
+            "view and the e-stop, and asks the operator for each outcome"
+        )
     if args.subjects < 0:
         raise ValueError(f"--subjects must be >= 0, got {args.subjects}")
     _one_thread()
     from tahsc.study import services  # deferred: the engine imports torch
 
     # checked before the store is opened, which creates the data directory: bad input writes nothing
-    services.check_new_study(args.data, protocol_path(args.protocol), args.subjects,
-                             seed=args.seed, study=args.study, rig=rig, **_population_kwargs(args))
+    services.check_new_study(
+        args.data,
+        protocol_path(args.protocol),
+        args.subjects,
+        seed=args.seed,
+        study=args.study,
+        rig=rig,
+        **_population_kwargs(args),
+    )
     with services.open_study_store(args.data, args.db) as store:
-        plan = services.create_study(store, protocol_path(args.protocol), args.subjects,
-                                     seed=args.seed, study=args.study, rig=rig,
-                                     **_population_kwargs(args))
+        plan = services.create_study(
+            store,
+            protocol_path(args.protocol),
+            args.subjects,
+            seed=args.seed,
+            study=args.study,
+            rig=rig,
+            **_population_kwargs(args),
+        )
         try:
             _print_summaries(_run(store, plan["study"], args.quiet), args.data)
         except Interrupted:
@@ -242,9 +290,11 @@ def _cmd_subject_withdraw(args: argparse.Namespace) -> int:
 
     with services.open_study_store(args.data, args.db, must_exist=True) as store:
         if not args.yes:
-            print(f"Withdraw subject {args.code} of study {args.study}: ALL their data (sessions, "
-                  "episodes, samples, questionnaires, policies, checkpoints, files) will be "
-                  "deleted for good; only the code, the time and the reason are kept.")
+            print(
+                f"Withdraw subject {args.code} of study {args.study}: ALL their data (sessions, "
+                "episodes, samples, questionnaires, policies, checkpoints, files) will be "
+                "deleted for good; only the code, the time and the reason are kept."
+            )
             try:
                 answer = input(f"Type the code ({args.code}) to confirm: ").strip()
             except EOFError:
@@ -258,8 +308,10 @@ def _cmd_subject_withdraw(args: argparse.Namespace) -> int:
     if report["already_withdrawn"]:
         print(f"subject {args.code} had already withdrawn; finished: {len(report['files'])} file(s) deleted")
     else:
-        print(f"subject {args.code} withdrew from study {args.study}: deleted {rows or 'no rows'}; "
-              f"{len(report['files'])} file(s) deleted; tombstone kept")
+        print(
+            f"subject {args.code} withdrew from study {args.study}: deleted {rows or 'no rows'}; "
+            f"{len(report['files'])} file(s) deleted; tombstone kept"
+        )
     if report["policy_zero_deleted"]:
         print(f"the study's policy-zero was theirs and is deleted: study {args.study} has none now")
     print(f"study {args.study}: {n} subject{'s' if n != 1 else ''} withdrew")
@@ -301,18 +353,25 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     backups = sorted((data / "backups").glob("*.sqlite"))
     dirs = [d for d in ("policies", "checkpoints", "demos", "frames") if (data / d).is_dir()]
     tables = [p for k, p in written.items() if not k.endswith("sidecar")]
-    files = [p for k, p in paths.items() if isinstance(p, Path) and p.is_file()
-             and p.parent == report_dir]
+    files = [p for k, p in paths.items() if isinstance(p, Path) and p.is_file() and p.parent == report_dir]
     figures = sorted((report_dir / "figures").glob("*.png"))
-    print(f"demo done in {time.perf_counter() - t0:.1f} s (this computer): protocol {name} "
-          f"({protocol_file}), seed {seed}; Subject 0 ({zero}) and {len(others)} simulated "
-          f"subject{'s' if len(others) != 1 else ''} ({', '.join(others)}) on the simulator, "
-          "exported and reported. It wrote:")
-    print(f"  study data  {data}: study.sqlite (the store), "
-          + ", ".join(f"{d}/" for d in dirs)
-          + f", backups/ ({len(backups)} automatic backups of the store)")
-    print(f"  export      {export_dir}: " + ", ".join(p.name for p in tables)
-          + " (each with a JSON sidecar of its columns)")
-    print(f"  report      {report_dir}: " + ", ".join(sorted(p.name for p in files))
-          + f"; figures/ ({len(figures)} PNG)")
+    print(
+        f"demo done in {time.perf_counter() - t0:.1f} s (this computer): protocol {name} "
+        f"({protocol_file}), seed {seed}; Subject 0 ({zero}) and {len(others)} simulated "
+        f"subject{'s' if len(others) != 1 else ''} ({', '.join(others)}) on the simulator, "
+        "exported and reported. It wrote:"
+    )
+    print(
+        f"  study data  {data}: study.sqlite (the store), "
+        + ", ".join(f"{d}/" for d in dirs)
+        + f", backups/ ({len(backups)} automatic backups of the store)"
+    )
+    print(
+        f"  export      {export_dir}: "
+        + ", ".join(p.name for p in tables)
+        + " (each with a JSON sidecar of its columns)"
+    )
+    print(
+        f"  report      {report_dir}: " + ", ".join(sorted(p.name for p in files)) + f"; figures/ ({len(figures)} PNG)"
+    )
     return 0

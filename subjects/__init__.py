@@ -13,9 +13,9 @@ from .errors import (
     SessionNotOwnedError,
     StoreError,
 )
+from .opening import DB_URL_ENV, database_url, open_store
 from .policies import read_policy_export
 from .samples import SAMPLE_COLUMNS, SAMPLE_VALUE_COLUMNS
-from .opening import DB_URL_ENV, database_url, open_store
 from .schema import SCHEMA_VERSION
 from .store import Store
 from .withdraw import WithdrawalIncompleteError, WithdrawalRefusedError

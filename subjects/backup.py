@@ -43,8 +43,7 @@ FILES_TABLE = "backup_files"
 """The table of a backup that holds the policy and checkpoint files its rows name."""
 PLAN_GLOB = "simulated-study-*.json"
 """The plan files of simulated studies (`protocol.study.plan_file`), copied into a backup too."""
-COUNTED = ("studies", "subjects", "sessions", "episodes", "samples", "questionnaires", "policies",
-           "checkpoints")
+COUNTED = ("studies", "subjects", "sessions", "episodes", "samples", "questionnaires", "policies", "checkpoints")
 
 
 @dataclass(frozen=True)
@@ -98,8 +97,10 @@ def _stamp(now: datetime) -> str:
 def _db_of(data_dir: Path) -> Path:
     db = Path(data_dir) / DB_FILENAME
     if not db.is_file():
-        raise StoreMissingError(f"{data_dir} holds no study store ({DB_FILENAME}); nothing was "
-                                "backed up. Point --data at a study's data directory.")
+        raise StoreMissingError(
+            f"{data_dir} holds no study store ({DB_FILENAME}); nothing was "
+            "backed up. Point --data at a study's data directory."
+        )
     return db
 
 
@@ -115,8 +116,10 @@ def _referenced_files(conn: sqlite3.Connection) -> list[tuple[str, str | None]]:
     """(path relative to the data dir, recorded sha256 or None) of every file the rows name:
     policies, checkpoints, the demonstrations a session's engine state names (with their
     sha256), and the episodes' first camera frames (no sha256 recorded: their bytes as read)."""
-    rows = {(str(p), str(h)) for p, h in conn.execute(
-        "SELECT path, sha256 FROM policies UNION SELECT path, sha256 FROM checkpoints")}
+    rows = {
+        (str(p), str(h))
+        for p, h in conn.execute("SELECT path, sha256 FROM policies UNION SELECT path, sha256 FROM checkpoints")
+    }
     for (state,) in conn.execute("SELECT engine_state FROM sessions"):
         try:
             demos = json.loads(state).get("demos") if state else None
@@ -124,8 +127,10 @@ def _referenced_files(conn: sqlite3.Connection) -> list[tuple[str, str | None]]:
             demos = None
         if isinstance(demos, dict) and demos.get("path") and demos.get("sha256"):
             rows.add((str(demos["path"]), str(demos["sha256"])))
-    frames = {(str(p), None) for (p,) in conn.execute(
-        "SELECT DISTINCT first_frame_path FROM episodes WHERE first_frame_path IS NOT NULL")}
+    frames = {
+        (str(p), None)
+        for (p,) in conn.execute("SELECT DISTINCT first_frame_path FROM episodes WHERE first_frame_path IS NOT NULL")
+    }
     return sorted(rows | frames, key=lambda r: r[0])
 
 
@@ -186,24 +191,29 @@ def backup_store(
     _fsync(part)
     os.replace(part, target)
     removed = rotate_backups(data_dir, keep) if automatic and to is None else []
-    return BackupInfo(path=target, taken_at=now, size_bytes=target.stat().st_size,
-                      episodes=episodes, files=copied, missing=tuple(missing),
-                      seconds=time.perf_counter() - t0, removed=tuple(removed))
+    return BackupInfo(
+        path=target,
+        taken_at=now,
+        size_bytes=target.stat().st_size,
+        episodes=episodes,
+        files=copied,
+        missing=tuple(missing),
+        seconds=time.perf_counter() - t0,
+        removed=tuple(removed),
+    )
 
 
 def _snapshot(db: Path, data_dir: Path, part: Path, store: Any = None) -> tuple[int, int, list[str]]:
     """Write the backup to `part`: the snapshot, then the files it names. Returns (episodes,
     files copied, files missing or changed since the snapshot)."""
     pooled = None if store is None else store.engine.raw_connection()
-    src = sqlite3.connect(sqlite_uri(db), uri=True, timeout=30.0) if pooled is None \
-        else pooled.driver_connection
+    src = sqlite3.connect(sqlite_uri(db), uri=True, timeout=30.0) if pooled is None else pooled.driver_connection
     try:
         if pooled is not None:  # the check on open, on the store's own connection
             result = [r[0] for r in src.execute("PRAGMA quick_check(5)").fetchall()]
             if result != ["ok"]:
                 problem = f"SQLite's consistency check found damaged pages ({result[0]})"
-                raise StoreDamagedError(damaged_message(db, problem), path=str(db),
-                                        problem=problem)
+                raise StoreDamagedError(damaged_message(db, problem), path=str(db), problem=problem)
         dst = sqlite3.connect(part)
         try:
             src.backup(dst)  # one step: one read transaction, a consistent snapshot
@@ -218,13 +228,18 @@ def _snapshot(db: Path, data_dir: Path, part: Path, store: Any = None) -> tuple[
             have = {r[0] for r in dst.execute("SELECT name FROM sqlite_master WHERE type='table'")}
             lacking = sorted((set(COUNTED) | {"schema_version"}) - have)
             if lacking:
-                raise StoreError(f"{db} is not a complete study store (it lacks the tables "
-                                 f"{', '.join(lacking)}); nothing was backed up")
+                raise StoreError(
+                    f"{db} is not a complete study store (it lacks the tables "
+                    f"{', '.join(lacking)}); nothing was backed up"
+                )
             files = _referenced_files(dst) + [
-                (p.name, None) for p in sorted(data_dir.glob(PLAN_GLOB))]  # simulated studies' plans
+                (p.name, None) for p in sorted(data_dir.glob(PLAN_GLOB))
+            ]  # simulated studies' plans
             episodes = int(dst.execute("SELECT count(*) FROM episodes").fetchone()[0])
-            dst.execute(f"CREATE TABLE {FILES_TABLE} (path TEXT PRIMARY KEY, sha256 TEXT NOT NULL, "
-                        "size_bytes INTEGER NOT NULL, data BLOB NOT NULL)")
+            dst.execute(
+                f"CREATE TABLE {FILES_TABLE} (path TEXT PRIMARY KEY, sha256 TEXT NOT NULL, "
+                "size_bytes INTEGER NOT NULL, data BLOB NOT NULL)"
+            )
             missing, copied = [], 0
             dst.execute("BEGIN")
             for rel, digest in files:
@@ -237,14 +252,15 @@ def _snapshot(db: Path, data_dir: Path, part: Path, store: Any = None) -> tuple[
                 if digest is not None and actual != digest:
                     missing.append(rel)
                     continue
-                dst.execute(f"INSERT INTO {FILES_TABLE} VALUES (?, ?, ?, ?)",
-                            (rel, actual, len(data), data))
+                dst.execute(f"INSERT INTO {FILES_TABLE} VALUES (?, ?, ?, ?)", (rel, actual, len(data), data))
                 copied += 1
             dst.execute("COMMIT")
             result = dst.execute("PRAGMA integrity_check").fetchone()[0]
             if result != "ok":
-                raise StoreError(f"the backup written to {part} failed SQLite's integrity check "
-                                 f"({result}); it was not kept. Check the disk it is on.")
+                raise StoreError(
+                    f"the backup written to {part} failed SQLite's integrity check "
+                    f"({result}); it was not kept. Check the disk it is on."
+                )
         finally:
             dst.close()
     except sqlite3.DatabaseError as e:
@@ -269,8 +285,14 @@ class BlockBackups:
     takes one more when the run stops. A failed backup is reported with `warn` and never stops
     the run (the next block end tries again)."""
 
-    def __init__(self, data_dir: str | os.PathLike[str], *, keep: int = AUTO_KEEP,
-                 warn: Callable[[str], None] | None = None, store: Any = None) -> None:
+    def __init__(
+        self,
+        data_dir: str | os.PathLike[str],
+        *,
+        keep: int = AUTO_KEEP,
+        warn: Callable[[str], None] | None = None,
+        store: Any = None,
+    ) -> None:
         """store: the store of `data_dir` this process writes through (`backup_store(store=)`):
         the snapshots are read on its own connection, not on a second, read-only one."""
         self.data_dir, self.keep, self.store = Path(data_dir), keep, store
@@ -293,20 +315,25 @@ class BlockBackups:
         try:
             info = backup_store(self.data_dir, automatic=True, keep=self.keep, store=self.store)
         except (StoreError, OSError, sqlite3.Error) as e:
-            self.warn(f"the automatic backup of {self.data_dir} failed ({e}); the study goes on, "
-                      "and the next block's end tries again")
+            self.warn(
+                f"the automatic backup of {self.data_dir} failed ({e}); the study goes on, "
+                "and the next block's end tries again"
+            )
             return None
         self._since = 0
         self.taken.append(info)
         if info.missing:
-            self.warn(f"the automatic backup {info.path} lacks files that changed while it ran: "
-                      f"{', '.join(info.missing)}")
+            self.warn(
+                f"the automatic backup {info.path} lacks files that changed while it ran: {', '.join(info.missing)}"
+            )
         return info
 
 
 def _is_backup(conn: sqlite3.Connection) -> bool:
-    return conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?",
-                        (FILES_TABLE,)).fetchone() is not None
+    return (
+        conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (FILES_TABLE,)).fetchone()
+        is not None
+    )
 
 
 def verify(path: str | os.PathLike[str]) -> VerifyReport:
@@ -327,8 +354,9 @@ def verify(path: str | os.PathLike[str]) -> VerifyReport:
             problems += [f"SQLite's integrity check: {line}" for line in integrity]
         fk = conn.execute("PRAGMA foreign_key_check").fetchall()
         if fk:
-            problems.append(f"{len(fk)} row(s) point at rows that do not exist (the first in "
-                            f"table {fk[0][0]}, row {fk[0][1]})")
+            problems.append(
+                f"{len(fk)} row(s) point at rows that do not exist (the first in table {fk[0][0]}, row {fk[0][1]})"
+            )
         tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         version = None
         if "schema_version" not in tables:
@@ -336,17 +364,18 @@ def verify(path: str | os.PathLike[str]) -> VerifyReport:
         else:
             version = conn.execute("SELECT max(version) FROM schema_version").fetchone()[0]
             if version is None or version > SCHEMA_VERSION:
-                problems.append(f"its schema version {version} is not one this tahsc "
-                                f"(schema {SCHEMA_VERSION}) can read")
-        counts = {name: int(conn.execute(f"SELECT count(*) FROM {name}").fetchone()[0])
-                  for name in COUNTED if name in tables}
+                problems.append(
+                    f"its schema version {version} is not one this tahsc (schema {SCHEMA_VERSION}) can read"
+                )
+        counts = {
+            name: int(conn.execute(f"SELECT count(*) FROM {name}").fetchone()[0]) for name in COUNTED if name in tables
+        }
         backup = _is_backup(conn)
         checked = 0
         if {"policies", "checkpoints"} <= tables:
             for rel, digest in _referenced_files(conn):
                 if backup:
-                    row = conn.execute(f"SELECT data, sha256 FROM {FILES_TABLE} WHERE path = ?",
-                                       (rel,)).fetchone()
+                    row = conn.execute(f"SELECT data, sha256 FROM {FILES_TABLE} WHERE path = ?", (rel,)).fetchone()
                     data = None if row is None else bytes(row[0])
                     digest = digest or (None if row is None else row[1])
                     where = "in the backup"
@@ -359,20 +388,26 @@ def verify(path: str | os.PathLike[str]) -> VerifyReport:
                 if data is None:
                     problems.append(f"file {rel} is missing {where}")
                 elif digest is not None and hashlib.sha256(data).hexdigest() != digest:
-                    problems.append(f"file {rel} {where} does not match its recorded sha256 "
-                                    "(modified or corrupted)")
+                    problems.append(f"file {rel} {where} does not match its recorded sha256 (modified or corrupted)")
                 checked += 1
     except sqlite3.DatabaseError as e:
         problems.append(f"SQLite could not read it ({e})")
         counts, version, backup, checked = {}, None, False, 0
     finally:
         conn.close()
-    return VerifyReport(path=db, is_backup=backup, schema_version=version, counts=counts,
-                        files_checked=checked, problems=tuple(problems))
+    return VerifyReport(
+        path=db,
+        is_backup=backup,
+        schema_version=version,
+        counts=counts,
+        files_checked=checked,
+        problems=tuple(problems),
+    )
 
 
-def restore_backup(backup: str | os.PathLike[str], data_dir: str | os.PathLike[str],
-                   *, now: datetime | None = None) -> dict[str, object]:
+def restore_backup(
+    backup: str | os.PathLike[str], data_dir: str | os.PathLike[str], *, now: datetime | None = None
+) -> dict[str, object]:
     """Restore `backup` into `data_dir`: verified first (a backup with problems is refused), the
     store there (if any) moved aside into `<data_dir>/replaced-<UTC time>/` (never deleted),
     then the database written and the backup's policy and checkpoint files put back where a file
@@ -381,11 +416,15 @@ def restore_backup(backup: str | os.PathLike[str], data_dir: str | os.PathLike[s
     backup, data_dir = Path(backup), Path(data_dir)
     report = verify(backup)
     if not report.is_backup:
-        raise ValueError(f"{backup} is not a backup made by `tahsc store backup` (it carries no "
-                         "policy and checkpoint files); nothing was changed")
+        raise ValueError(
+            f"{backup} is not a backup made by `tahsc store backup` (it carries no "
+            "policy and checkpoint files); nothing was changed"
+        )
     if not report.ok:
-        raise StoreError(f"the backup {backup} has problems, so it was not restored (nothing was "
-                         "changed): " + "; ".join(report.problems) + ". Try an older backup.")
+        raise StoreError(
+            f"the backup {backup} has problems, so it was not restored (nothing was "
+            "changed): " + "; ".join(report.problems) + ". Try an older backup."
+        )
     data_dir.mkdir(parents=True, exist_ok=True)
     db = data_dir / DB_FILENAME
     moved = None
@@ -426,5 +465,14 @@ def restore_backup(backup: str | os.PathLike[str], data_dir: str | os.PathLike[s
     return {"db": db, "moved_aside": moved, "files_written": written}
 
 
-__all__ = ["AUTO_KEEP", "BackupInfo", "BlockBackups", "VerifyReport", "backup_store", "list_backups",
-           "restore_backup", "rotate_backups", "verify"]
+__all__ = [
+    "AUTO_KEEP",
+    "BackupInfo",
+    "BlockBackups",
+    "VerifyReport",
+    "backup_store",
+    "list_backups",
+    "restore_backup",
+    "rotate_backups",
+    "verify",
+]

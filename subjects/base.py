@@ -21,15 +21,16 @@ from . import schema as t
 from .check import check_sqlite_file, damaged_message, is_corruption, sqlite_uri
 from .codes import validate_subject_code
 from .db import make_engine
-from .errors import (NotFoundError, SchemaVersionError, StoreDamagedError, StoreError,
-                     StoreMissingError)
+from .errors import NotFoundError, SchemaVersionError, StoreDamagedError, StoreError, StoreMissingError
 from .records import study_name, utc_now
 
 DB_FILENAME = "study.sqlite"
 
 
 def _resolve(
-    url_or_path: str | os.PathLike[str] | None, url: str | None, data_dir: str | os.PathLike[str] | None,
+    url_or_path: str | os.PathLike[str] | None,
+    url: str | None,
+    data_dir: str | os.PathLike[str] | None,
     read_only: bool = False,
 ) -> tuple[str, Path]:
     if url_or_path is not None and url is not None:
@@ -69,12 +70,16 @@ def sqlite_file(url: str) -> Path | None:
 
 def missing_store_message(data_dir: Path) -> str:
     if not data_dir.exists():
-        return (f"the data directory {data_dir} does not exist; nothing was created. Point --data "
-                "at a study's data directory.")
+        return (
+            f"the data directory {data_dir} does not exist; nothing was created. Point --data "
+            "at a study's data directory."
+        )
     if not data_dir.is_dir():
         return f"{data_dir} is a file, not a data directory; nothing was changed."
-    return (f"{data_dir} holds no study store ({DB_FILENAME}); nothing was created. Point --data "
-            "at a study's data directory (the one `tahsc study run --data` made).")
+    return (
+        f"{data_dir} holds no study store ({DB_FILENAME}); nothing was created. Point --data "
+        "at a study's data directory (the one `tahsc study run --data` made)."
+    )
 
 
 class StoreBase:
@@ -123,8 +128,9 @@ class StoreBase:
                 engine_url = f"sqlite:///{sqlite_uri(self.db_file)}&uri=true"
         if not read_only:
             self.data_dir.mkdir(parents=True, exist_ok=True)
-        self.engine = make_engine(engine_url, busy_timeout_s=busy_timeout_s,
-                                  synchronous=synchronous, read_only=read_only)
+        self.engine = make_engine(
+            engine_url, busy_timeout_s=busy_timeout_s, synchronous=synchronous, read_only=read_only
+        )
         self._writer = self.engine.execution_options(sqlite_begin="IMMEDIATE")
         try:
             self._check_schema()
@@ -142,8 +148,7 @@ class StoreBase:
                 raise StoreMissingError(missing_store_message(root))
         else:
             root.mkdir(parents=True, exist_ok=True)
-        return cls(url=f"sqlite:///{(root / DB_FILENAME).resolve()}", data_dir=root,
-                   read_only=read_only, **kwargs)
+        return cls(url=f"sqlite:///{(root / DB_FILENAME).resolve()}", data_dir=root, read_only=read_only, **kwargs)
 
     def close(self) -> None:
         self.engine.dispose()
@@ -162,8 +167,10 @@ class StoreBase:
     def _write(self) -> Iterator[Connection]:
         """One write transaction (SQLite: BEGIN IMMEDIATE); commits on exit, rolls back on error."""
         if self.read_only:
-            raise StoreError(f"the study store {self.db_file or self.data_dir} was opened "
-                             "read-only, for a command that only reads; nothing was written")
+            raise StoreError(
+                f"the study store {self.db_file or self.data_dir} was opened "
+                "read-only, for a command that only reads; nothing was written"
+            )
         with self._plain_errors():
             with self._writer.begin() as conn:
                 yield conn
@@ -185,48 +192,55 @@ class StoreBase:
             # check on open passed), the value is not
             if self.db_file is None:
                 raise
-            problem = (f"a value stored in it cannot be read ({e}): bytes inside the file were "
-                       "changed")
-            raise StoreDamagedError(damaged_message(self.db_file, problem),
-                                    path=str(self.db_file), problem=problem) from None
+            problem = f"a value stored in it cannot be read ({e}): bytes inside the file were changed"
+            raise StoreDamagedError(
+                damaged_message(self.db_file, problem), path=str(self.db_file), problem=problem
+            ) from None
         except DBAPIError as e:
             if self.db_file is None:
                 raise
             message = " ".join(str(e.orig).split())  # one line, whatever SQLite quoted
             column = re.search(r"decode to UTF-8 column '(\w+)'", message)
             if column is not None:
-                problem = (f"a text stored in its column {column.group(1)!r} is no longer text: "
-                           "bytes inside the file were changed")
-                raise StoreDamagedError(damaged_message(self.db_file, problem),
-                                        path=str(self.db_file), problem=problem) from None
+                problem = (
+                    f"a text stored in its column {column.group(1)!r} is no longer text: "
+                    "bytes inside the file were changed"
+                )
+                raise StoreDamagedError(
+                    damaged_message(self.db_file, problem), path=str(self.db_file), problem=problem
+                ) from None
             message = message if len(message) <= 200 else message[:200] + "..."
             if is_corruption(message):
                 problem = f"SQLite could not read it ({message})"
-                raise StoreDamagedError(damaged_message(self.db_file, problem),
-                                        path=str(self.db_file), problem=problem) from None
+                raise StoreDamagedError(
+                    damaged_message(self.db_file, problem), path=str(self.db_file), problem=problem
+                ) from None
             if "unable to open" in message or "readonly database" in message:
                 raise StoreError(
                     f"the study store {self.db_file} cannot be opened ({message}): check that "
                     f"{self.data_dir} is readable (and writable, for a command that records) and "
-                    "that the disk is mounted") from None
+                    "that the disk is mounted"
+                ) from None
             if isinstance(e, OperationalError):  # a lock held too long, a full disk, I/O
                 raise StoreError(
                     f"the study store {self.db_file} could not be read or written ({message}); "
                     "nothing of this operation was kept. If another program holds it, wait for "
                     "it or stop it; if the disk is full or failing, free space or move the data "
-                    "directory, then run `tahsc store verify`") from None
+                    "directory, then run `tahsc store verify`"
+                ) from None
             raise
 
     def _check_schema(self) -> None:
         shown = make_url(self.url).render_as_string(hide_password=True)
         if self.db_file is not None:
             shown = str(self.db_file)
-        with (self._read() if self.read_only else self._write()) as conn:
+        with self._read() if self.read_only else self._write() as conn:
             names = set(inspect(conn).get_table_names())
             if not names and self.read_only:
                 raise StoreMissingError(
                     f"{shown} is an empty database, not a study store; nothing was changed. "
-                    "Point --data at a study's data directory.")
+                    "Point --data at a study's data directory."
+                )
             if not names:
                 t.metadata.create_all(conn)
                 conn.execute(
@@ -287,16 +301,16 @@ class StoreBase:
         steps = range(found + 1, t.SCHEMA_VERSION + 1)
         if found < 1 or any(v not in t.ADDED_IN for v in steps):
             return False
-        missing_before = sorted(set(t.metadata.tables) - names
-                                - {n for v in steps for n in t.ADDED_IN[v]})
+        missing_before = sorted(set(t.metadata.tables) - names - {n for v in steps for n in t.ADDED_IN[v]})
         if missing_before:
             return False
         with self._write() as conn:
             for v in steps:
                 for name in t.ADDED_IN[v]:
                     t.metadata.tables[name].create(conn, checkfirst=True)
-                conn.execute(insert(t.schema_version).values(
-                    version=v, applied_at=utc_now(), code_version=code_version()))
+                conn.execute(
+                    insert(t.schema_version).values(version=v, applied_at=utc_now(), code_version=code_version())
+                )
         return True
 
     def _study_row(self, conn: Connection, name: str) -> Row[Any]:
@@ -323,7 +337,6 @@ class StoreBase:
             raise NotFoundError(f"no subject {code!r}{where}; register them first")
         if len(rows) > 1:
             raise ValueError(
-                f"subject code {code!r} exists in studies {sorted(r.study for r in rows)}; "
-                "pass study= to say which"
+                f"subject code {code!r} exists in studies {sorted(r.study for r in rows)}; pass study= to say which"
             )
         return rows[0]

@@ -66,15 +66,20 @@ def damaged_message(db: Path, problem: str) -> str:
     """The one paragraph a damaged store is refused with: the file, the problem, what to do."""
     data_dir = db.parent
     backups = list_backups(data_dir)
-    restore = (f"restore the newest backup, {backups[-1]} (copy it over {db.name} after moving "
-               "the damaged file aside; keep the damaged file, do not delete it)" if backups else
-               f"restore the newest backup you have of {db.name} (there is none in "
-               f"{data_dir / BACKUP_DIR}); move the damaged file aside first and keep it")
-    return (f"The study store {db} is damaged: {problem}. Nothing was read from it or written to "
-            f"it. To go on: {restore}, then check it with `tahsc store verify --data {data_dir}`. "
-            f"To salvage what is still readable, SQLite's own shell copies it into a new file: "
-            f"`sqlite3 {db} .recover | sqlite3 salvaged.sqlite` (then verify the new file the same "
-            "way). docs/store.md says more.")
+    restore = (
+        f"restore the newest backup, {backups[-1]} (copy it over {db.name} after moving "
+        "the damaged file aside; keep the damaged file, do not delete it)"
+        if backups
+        else f"restore the newest backup you have of {db.name} (there is none in "
+        f"{data_dir / BACKUP_DIR}); move the damaged file aside first and keep it"
+    )
+    return (
+        f"The study store {db} is damaged: {problem}. Nothing was read from it or written to "
+        f"it. To go on: {restore}, then check it with `tahsc store verify --data {data_dir}`. "
+        f"To salvage what is still readable, SQLite's own shell copies it into a new file: "
+        f"`sqlite3 {db} .recover | sqlite3 salvaged.sqlite` (then verify the new file the same "
+        "way). docs/store.md says more."
+    )
 
 
 def _header_problem(db: Path) -> str | None:
@@ -84,8 +89,10 @@ def _header_problem(db: Path) -> str | None:
     with open(db, "rb") as f:
         head = f.read(100)
     if len(head) < 100 or head[:16] != SQLITE_MAGIC:
-        return ("its first bytes are not a SQLite database header (the file was overwritten, "
-                "zeroed, or is another kind of file)")
+        return (
+            "its first bytes are not a SQLite database header (the file was overwritten, "
+            "zeroed, or is another kind of file)"
+        )
     page_size = int.from_bytes(head[16:18], "big")
     page_size = 65536 if page_size == 1 else page_size
     if page_size < 512 or page_size & (page_size - 1):
@@ -95,8 +102,10 @@ def _header_problem(db: Path) -> str | None:
     wal = wal_file(db)
     live_wal = wal.exists() and wal.stat().st_size > 0  # a checkpoint may be extending the file
     if header_valid and pages and size < pages * page_size and not live_wal:
-        return (f"it is shorter than its header says ({size} of {pages * page_size} bytes): the "
-                "file was cut off (a full disk, an interrupted copy)")
+        return (
+            f"it is shorter than its header says ({size} of {pages * page_size} bytes): the "
+            "file was cut off (a full disk, an interrupted copy)"
+        )
     return None
 
 
@@ -119,10 +128,8 @@ def _quick_check(uri: str) -> tuple[str | None, str | None]:
     finally:
         conn.close()
     if rows != ["ok"]:
-        lines = [ln.strip() for r in rows for ln in str(r).splitlines()
-                 if ln.strip() and not ln.startswith("***")]
-        return ("SQLite's consistency check found damaged pages (the first: "
-                f"{lines[0] if lines else rows[0]})"), None
+        lines = [ln.strip() for r in rows for ln in str(r).splitlines() if ln.strip() and not ln.startswith("***")]
+        return (f"SQLite's consistency check found damaged pages (the first: {lines[0] if lines else rows[0]})"), None
     return None, None
 
 
@@ -152,13 +159,13 @@ def check_sqlite_file(db: Path) -> None:
             raise StoreError(
                 f"The study store {db} could not be read just now ({transient}); nothing was read "
                 "from it or written to it. This happens while a session writes to it heavily: try "
-                f"again, and if it persists, check it with `tahsc store verify --data {db.parent}`.")
+                f"again, and if it persists, check it with `tahsc store verify --data {db.parent}`."
+            )
     if problem is not None:
         raise StoreDamagedError(damaged_message(db, problem), path=str(db), problem=problem)
 
 
-CORRUPTION_SIGNS = ("malformed", "not a database", "file is encrypted", "database corrupt",
-                    "could not decode")
+CORRUPTION_SIGNS = ("malformed", "not a database", "file is encrypted", "database corrupt", "could not decode")
 """Words of SQLite's errors that mean the file is damaged (not a constraint or a lock)."""
 
 
@@ -166,5 +173,14 @@ def is_corruption(message: str) -> bool:
     return any(sign in message.lower() for sign in CORRUPTION_SIGNS)
 
 
-__all__ = ["BACKUP_DIR", "check_sqlite_file", "damaged_message", "is_corruption", "list_backups",
-           "medium_read_only", "shm_file", "sqlite_uri", "wal_file"]
+__all__ = [
+    "BACKUP_DIR",
+    "check_sqlite_file",
+    "damaged_message",
+    "is_corruption",
+    "list_backups",
+    "medium_read_only",
+    "shm_file",
+    "sqlite_uri",
+    "wal_file",
+]

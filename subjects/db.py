@@ -78,8 +78,9 @@ def dumps_json(obj: Any) -> str:
     return json.dumps(jsonable(obj), allow_nan=False, separators=(",", ":"))
 
 
-def make_engine(url: str, *, busy_timeout_s: float = 10.0, synchronous: str = "FULL",
-                read_only: bool = False) -> Engine:
+def make_engine(
+    url: str, *, busy_timeout_s: float = 10.0, synchronous: str = "FULL", read_only: bool = False
+) -> Engine:
     """An engine for `url`. On SQLite: WAL journal, foreign keys on, `busy_timeout_s` wait for a
     lock, `synchronous` (FULL: a committed episode survives a power cut, not only a crash).
     `read_only` (a `mode=ro` URI, `subjects.check.sqlite_uri`): the journal mode is left as the

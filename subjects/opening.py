@@ -55,7 +55,8 @@ def parse_database_url(url: str) -> URL:
         raise ValueError(
             f"the database URL {shown_url(url)!r} (--db or ${DB_URL_ENV}) is not a URL: write "
             "postgresql://USER[:PASSWORD]@HOST[:PORT]/DATABASE, or leave it out for the SQLite "
-            "file in the data directory") from None
+            "file in the data directory"
+        ) from None
     backend = parsed.get_backend_name()
     if backend == "postgresql" and parsed.drivername == "postgresql":
         parsed = parsed.set(drivername="postgresql+psycopg")
@@ -63,16 +64,24 @@ def parse_database_url(url: str) -> URL:
         raise ValueError(
             f"the database URL {shown_url(url)!r} (--db or ${DB_URL_ENV}) names a {backend} "
             "database; the study store runs on SQLite (the default, a file in the data "
-            "directory) or PostgreSQL (postgresql://USER@HOST/DATABASE)")
+            "directory) or PostgreSQL (postgresql://USER@HOST/DATABASE)"
+        )
     if backend == "postgresql" and not parsed.database:
         raise ValueError(
             f"the database URL {shown_url(url)!r} (--db or ${DB_URL_ENV}) names no database: "
-            "end it with /DATABASE, e.g. postgresql://lab@localhost/tahsc")
+            "end it with /DATABASE, e.g. postgresql://lab@localhost/tahsc"
+        )
     return parsed
 
 
-def open_store(data_dir: str | os.PathLike[str], url: str | None = None, *,
-               read_only: bool = False, must_exist: bool = False, **kwargs: Any) -> Store:
+def open_store(
+    data_dir: str | os.PathLike[str],
+    url: str | None = None,
+    *,
+    read_only: bool = False,
+    must_exist: bool = False,
+    **kwargs: Any,
+) -> Store:
     """The study store of `data_dir`: the rows in the database `url` (None: the SQLite file
     `<data_dir>/study.sqlite`; `database_url` resolves `--db` / `$TAHSC_DB_URL`), the files in
     `data_dir`.
@@ -93,8 +102,10 @@ def open_store(data_dir: str | os.PathLike[str], url: str | None = None, *,
     if parsed.get_backend_name() == "sqlite":
         db = Path(parsed.database or "")
         if (read_only or must_exist) and not db.is_file():
-            raise StoreMissingError(f"the database {shown} (--db or ${DB_URL_ENV}) does not "
-                                    "exist; nothing was created. Point --db at a study's store.")
+            raise StoreMissingError(
+                f"the database {shown} (--db or ${DB_URL_ENV}) does not "
+                "exist; nothing was created. Point --db at a study's store."
+            )
         if not read_only:
             db.parent.mkdir(parents=True, exist_ok=True)
     full = parsed.render_as_string(hide_password=False)
@@ -109,7 +120,8 @@ def _connect(url: str, shown: str, root: Path, **kwargs: Any) -> Store:
     except ModuleNotFoundError as e:
         raise StoreError(
             f"the database URL {shown} needs the PostgreSQL driver psycopg ({e.name} is not "
-            "installed): pip install 'tahsc[postgres]' (make install does)") from None
+            "installed): pip install 'tahsc[postgres]' (make install does)"
+        ) from None
     except DBAPIError as e:
         reason = " ".join(str(e.orig).split())
         reason = reason if len(reason) <= 300 else reason[:300] + "..."
@@ -117,7 +129,8 @@ def _connect(url: str, shown: str, root: Path, **kwargs: Any) -> Store:
             f"cannot open the study database {shown} (--db or ${DB_URL_ENV}): {reason}. Check "
             "that the server is running and reachable from here, that the database exists and "
             "that the user may use it (or leave the URL out for the SQLite file in "
-            f"{root})") from None
+            f"{root})"
+        ) from None
 
 
 def _reader_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:

@@ -50,8 +50,7 @@ def _policy_query() -> Any:
 def _as_bytes(data: object) -> bytes:
     if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) == 0:
         raise ValueError(
-            f"policy data must be non-empty bytes (e.g. the bytes torch.save wrote), got "
-            f"{type(data).__name__}"
+            f"policy data must be non-empty bytes (e.g. the bytes torch.save wrote), got {type(data).__name__}"
         )
     return bytes(data)
 
@@ -66,10 +65,12 @@ class PolicyMethods(StoreBase):
         return row
 
     def _next_version(self, conn: Connection, subject_id: int) -> int:
-        return conn.execute(
-            select(func.coalesce(func.max(t.policies.c.version), 0))
-            .where(t.policies.c.subject_id == subject_id)
-        ).scalar_one() + 1
+        return (
+            conn.execute(
+                select(func.coalesce(func.max(t.policies.c.version), 0)).where(t.policies.c.subject_id == subject_id)
+            ).scalar_one()
+            + 1
+        )
 
     def _insert_policy(self, conn: Connection, data: bytes, row: dict[str, Any]) -> None:
         """Insert the row and write the file (before the commit, so a row never lacks its file;
@@ -114,23 +115,35 @@ class PolicyMethods(StoreBase):
                 if parent_id is not None:
                     self._policy_row(conn, parent_id)
                 if episode_ids:
-                    found = set(conn.execute(
-                        select(t.episodes.c.id).where(t.episodes.c.id.in_(set(episode_ids)))
-                    ).scalars())
+                    found = set(
+                        conn.execute(select(t.episodes.c.id).where(t.episodes.c.id.in_(set(episode_ids)))).scalars()
+                    )
                     missing = sorted(set(episode_ids) - found)
                     if missing:
-                        raise NotFoundError(
-                            f"trained_on_episode_ids name episodes not in the store: {missing}")
+                        raise NotFoundError(f"trained_on_episode_ids name episodes not in the store: {missing}")
                 rel = f"policies/{subj.code}/{policy_id}.pt"
                 path = self.data_dir / rel
-                self._insert_policy(conn, data, dict(
-                    id=policy_id, subject_id=subj.id, study_id=subj.study_id,
-                    version=self._next_version(conn, subj.id), parent_id=parent_id,
-                    trained_on_episode_ids=episode_ids, hyperparameters=hyper,
-                    code_version=version_str, meta=meta, sha256=sha256_hex(data),
-                    size_bytes=len(data), path=rel, is_policy_zero=False, imported_from=None,
-                    created_at=utc_now(),
-                ))
+                self._insert_policy(
+                    conn,
+                    data,
+                    dict(
+                        id=policy_id,
+                        subject_id=subj.id,
+                        study_id=subj.study_id,
+                        version=self._next_version(conn, subj.id),
+                        parent_id=parent_id,
+                        trained_on_episode_ids=episode_ids,
+                        hyperparameters=hyper,
+                        code_version=version_str,
+                        meta=meta,
+                        sha256=sha256_hex(data),
+                        size_bytes=len(data),
+                        path=rel,
+                        is_policy_zero=False,
+                        imported_from=None,
+                        created_at=utc_now(),
+                    ),
+                )
         except BaseException:
             if path is not None:
                 path.unlink(missing_ok=True)
@@ -144,8 +157,7 @@ class PolicyMethods(StoreBase):
 
     def list_policies(self, subject: str | None = None, *, study: str | None = None) -> list[dict[str, Any]]:
         with self._read() as conn:
-            query = _policy_query().order_by(t.policies.c.study_id, t.policies.c.subject_id,
-                                             t.policies.c.version)
+            query = _policy_query().order_by(t.policies.c.study_id, t.policies.c.subject_id, t.policies.c.version)
             if subject is not None:
                 query = query.where(t.policies.c.subject_id == self._subject_row(conn, subject, study).id)
             elif study is not None:
@@ -190,18 +202,20 @@ class PolicyMethods(StoreBase):
         self.load_policy_bytes(policy_id)
         with self._write() as conn:
             row = self._policy_row(conn, policy_id)
-            conn.execute(update(t.policies).where(t.policies.c.study_id == row.study_id,
-                                                  t.policies.c.is_policy_zero.is_(True))
-                         .values(is_policy_zero=False))
-            conn.execute(update(t.policies).where(t.policies.c.id == policy_id)
-                         .values(is_policy_zero=True))
+            conn.execute(
+                update(t.policies)
+                .where(t.policies.c.study_id == row.study_id, t.policies.c.is_policy_zero.is_(True))
+                .values(is_policy_zero=False)
+            )
+            conn.execute(update(t.policies).where(t.policies.c.id == policy_id).values(is_policy_zero=True))
 
     def policy_zero(self, study: str) -> str | None:
         """The id of the study's policy-zero, or None if none is marked yet."""
         with self._read() as conn:
             study_id = self._study_row(conn, study).id
-            return conn.execute(select(t.policies.c.id).where(
-                t.policies.c.study_id == study_id, t.policies.c.is_policy_zero.is_(True))).scalar()
+            return conn.execute(
+                select(t.policies.c.id).where(t.policies.c.study_id == study_id, t.policies.c.is_policy_zero.is_(True))
+            ).scalar()
 
     # ---- export / import ---------------------------------------------------------------------
     def export_policy(self, policy_id: str, path: str | os.PathLike[str]) -> Path:
@@ -213,8 +227,11 @@ class PolicyMethods(StoreBase):
             "format": EXPORT_FORMAT,
             "format_version": EXPORT_FORMAT_VERSION,
             "exported_at": iso_utc(utc_now()),
-            **{k: (iso_utc(v) if k == "created_at" else v) for k, v in row.items()
-               if k not in ("subject_id", "study_id", "path")},
+            **{
+                k: (iso_utc(v) if k == "created_at" else v)
+                for k, v in row.items()
+                if k not in ("subject_id", "study_id", "path")
+            },
         }
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
@@ -224,9 +241,7 @@ class PolicyMethods(StoreBase):
         atomic_write(out, buf.getvalue())
         return out
 
-    def import_policy(
-        self, path: str | os.PathLike[str], subject: str, *, study: str | None = None
-    ) -> str:
+    def import_policy(self, path: str | os.PathLike[str], subject: str, *, study: str | None = None) -> str:
         """Import an `export_policy` file as a policy of `subject`; returns its id.
 
         Everything is verified before anything is written: a malformed file, or bytes whose
@@ -253,19 +268,33 @@ class PolicyMethods(StoreBase):
             with self._write() as conn:
                 subj = self._subject_row(conn, subject, study)
                 parent = meta.get("parent_id")
-                if parent is not None and conn.execute(
-                        select(t.policies.c.id).where(t.policies.c.id == parent)).first() is None:
+                if (
+                    parent is not None
+                    and conn.execute(select(t.policies.c.id).where(t.policies.c.id == parent)).first() is None
+                ):
                     parent = None
                 rel = f"policies/{subj.code}/{meta['id']}.pt"
-                self._insert_policy(conn, data, dict(
-                    id=meta["id"], subject_id=subj.id, study_id=subj.study_id,
-                    version=self._next_version(conn, subj.id), parent_id=parent,
-                    trained_on_episode_ids=[], hyperparameters=meta["hyperparameters"],
-                    code_version=meta["code_version"], meta=meta["meta"], sha256=meta["sha256"],
-                    size_bytes=len(data), path=rel, is_policy_zero=False,
-                    imported_from={"file": src.name, "imported_at": iso_utc(utc_now()), **meta},
-                    created_at=utc_now(),
-                ))
+                self._insert_policy(
+                    conn,
+                    data,
+                    dict(
+                        id=meta["id"],
+                        subject_id=subj.id,
+                        study_id=subj.study_id,
+                        version=self._next_version(conn, subj.id),
+                        parent_id=parent,
+                        trained_on_episode_ids=[],
+                        hyperparameters=meta["hyperparameters"],
+                        code_version=meta["code_version"],
+                        meta=meta["meta"],
+                        sha256=meta["sha256"],
+                        size_bytes=len(data),
+                        path=rel,
+                        is_policy_zero=False,
+                        imported_from={"file": src.name, "imported_at": iso_utc(utc_now()), **meta},
+                        created_at=utc_now(),
+                    ),
+                )
         except BaseException:
             if rel is not None:
                 (self.data_dir / rel).unlink(missing_ok=True)
@@ -287,12 +316,18 @@ def read_policy_export(src: Path) -> tuple[bytes, dict[str, Any]]:
                 )
             for info in zf.infolist():
                 if info.file_size > _MAX_EXPORT_BYTES:
-                    raise PolicyImportError(
-                        f"{src}: member {info.filename} is {info.file_size} bytes; refused")
+                    raise PolicyImportError(f"{src}: member {info.filename} is {info.file_size} bytes; refused")
             meta = json.loads(zf.read("metadata.json"))
             data = zf.read("policy.pt")
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, NotImplementedError,
-            json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        zlib.error,
+        EOFError,
+        NotImplementedError,
+        json.JSONDecodeError,
+        UnicodeDecodeError,
+    ) as exc:
         raise PolicyImportError(f"{src} is not a readable TAHSC policy export: {exc}") from exc
     if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT:
         raise PolicyImportError(f"{src}: metadata.json is not a {EXPORT_FORMAT} export")
@@ -307,8 +342,8 @@ def read_policy_export(src: Path) -> tuple[bytes, dict[str, Any]]:
         "hyperparameters": isinstance(meta.get("hyperparameters"), dict),
         "meta": isinstance(meta.get("meta"), dict),
         "code_version": isinstance(meta.get("code_version"), str),
-        "parent_id": meta.get("parent_id") is None or (
-            isinstance(meta["parent_id"], str) and bool(_POLICY_ID.fullmatch(meta["parent_id"]))),
+        "parent_id": meta.get("parent_id") is None
+        or (isinstance(meta["parent_id"], str) and bool(_POLICY_ID.fullmatch(meta["parent_id"]))),
     }
     bad = [k for k, ok in checks.items() if not ok]
     if bad:

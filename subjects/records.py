@@ -30,8 +30,21 @@ _STUDY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 # Keys of the `meta` dict Store.add_episode takes. The session is named either by `session_id` or
 # by `subject` + `session` (number) [+ `study`].
 EPISODE_REQUIRED = (
-    "stage", "block", "condition", "epoch", "phase", "episode", "direction", "outcome", "timeout",
-    "duration_s", "reward", "mean_speed_mm_s", "mean_force_n", "x_mm_s", "started_at",
+    "stage",
+    "block",
+    "condition",
+    "epoch",
+    "phase",
+    "episode",
+    "direction",
+    "outcome",
+    "timeout",
+    "duration_s",
+    "reward",
+    "mean_speed_mm_s",
+    "mean_force_n",
+    "x_mm_s",
+    "started_at",
 )
 EPISODE_OPTIONAL = ("policy_id", "info", "first_frame_path")
 EPISODE_SESSION_KEYS = ("session_id", "study", "subject", "session")
@@ -105,8 +118,7 @@ def finite(value: object, what: str, *, minimum: float | None = None, maximum: f
 def study_name(name: object) -> str:
     if not isinstance(name, str) or not _STUDY_NAME.fullmatch(name):
         raise ValueError(
-            f"study name {name!r} refused: use 1-64 letters, digits, '_', '-' or '.', "
-            "starting with a letter or digit"
+            f"study name {name!r} refused: use 1-64 letters, digits, '_', '-' or '.', starting with a letter or digit"
         )
     return name
 
@@ -176,7 +188,5 @@ def tlx_scores(scores: Mapping[str, Any]) -> dict[str, float]:
     missing = [k for k in TLX_SUBSCALES if k not in scores]
     extra = sorted(set(scores) - set(TLX_SUBSCALES))
     if missing or extra:
-        raise ValueError(
-            f"NASA-TLX scores need exactly {list(TLX_SUBSCALES)}; missing {missing}, unknown {extra}"
-        )
+        raise ValueError(f"NASA-TLX scores need exactly {list(TLX_SUBSCALES)}; missing {missing}, unknown {extra}")
     return {k: finite(scores[k], f"NASA-TLX {k}", minimum=0.0, maximum=100.0) for k in TLX_SUBSCALES}

@@ -14,10 +14,18 @@ import pandas as pd
 
 SAMPLE_VALUE_COLUMNS: tuple[str, ...] = (
     "time_s",
-    "haptic_x_mm", "haptic_y_mm", "haptic_z_mm",
-    "haptic_vx_mm_s", "haptic_vy_mm_s", "haptic_vz_mm_s",
-    "force_x_n", "force_y_n", "force_z_n",
-    "manip_x_mm", "manip_y_mm", "manip_z_mm",
+    "haptic_x_mm",
+    "haptic_y_mm",
+    "haptic_z_mm",
+    "haptic_vx_mm_s",
+    "haptic_vy_mm_s",
+    "haptic_vz_mm_s",
+    "force_x_n",
+    "force_y_n",
+    "force_z_n",
+    "manip_x_mm",
+    "manip_y_mm",
+    "manip_z_mm",
     "reward",
 )
 """Column order of a samples array: one row per control step, `step` is the row index."""
@@ -43,7 +51,8 @@ def sample_rows(episode_id: int, samples: np.ndarray | pd.DataFrame) -> list[tup
             )
         values = samples.loc[:, list(SAMPLE_VALUE_COLUMNS)].to_numpy(dtype=np.float64)
         steps = (
-            samples["step"].to_numpy(dtype=np.int64) if "step" in samples.columns
+            samples["step"].to_numpy(dtype=np.int64)
+            if "step" in samples.columns
             else np.arange(len(samples), dtype=np.int64)
         )
     else:
@@ -76,5 +85,4 @@ def insert_samples_sql(paramstyle: str) -> str | None:
     marker = {"qmark": "?", "format": "%s", "pyformat": "%s"}.get(paramstyle)
     if marker is None:
         return None
-    return (f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) "
-            f"VALUES ({', '.join([marker] * len(SAMPLE_COLUMNS))})")
+    return f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({', '.join([marker] * len(SAMPLE_COLUMNS))})"

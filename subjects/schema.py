@@ -46,14 +46,16 @@ def _one_of(column: str, values: tuple) -> CheckConstraint:
 
 
 schema_version = Table(
-    "schema_version", metadata,
+    "schema_version",
+    metadata,
     Column("version", Integer, primary_key=True, autoincrement=False),
     Column("applied_at", UTCDateTime, nullable=False),
     Column("code_version", String(64), nullable=False),
 )
 
 studies = Table(
-    "studies", metadata,
+    "studies",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("name", String(64), nullable=False, unique=True),
     Column("protocol_toml", Text, nullable=False),
@@ -64,7 +66,8 @@ studies = Table(
 
 # Pseudonymous by construction: a code and coarse demographics, no name fields.
 subjects = Table(
-    "subjects", metadata,
+    "subjects",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("code", String(16), nullable=False),
     Column("study_id", Integer, ForeignKey("studies.id"), nullable=False),
@@ -77,7 +80,8 @@ subjects = Table(
 )
 
 sessions = Table(
-    "sessions", metadata,
+    "sessions",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("subject_id", Integer, ForeignKey("subjects.id"), nullable=False),
     Column("number", Integer, nullable=False),
@@ -98,12 +102,16 @@ sessions = Table(
 )
 # The DB-level guard: at most one running session per subject, whatever the processes do.
 Index(
-    "uq_one_running_session_per_subject", sessions.c.subject_id, unique=True,
-    sqlite_where=text("status = 'running'"), postgresql_where=text("status = 'running'"),
+    "uq_one_running_session_per_subject",
+    sessions.c.subject_id,
+    unique=True,
+    sqlite_where=text("status = 'running'"),
+    postgresql_where=text("status = 'running'"),
 )
 
 policies = Table(
-    "policies", metadata,
+    "policies",
+    metadata,
     Column("id", String(32), primary_key=True),
     Column("subject_id", Integer, ForeignKey("subjects.id"), nullable=False),
     Column("study_id", Integer, ForeignKey("studies.id"), nullable=False),
@@ -122,12 +130,16 @@ policies = Table(
     UniqueConstraint("subject_id", "version", name="uq_policy_version_per_subject"),
 )
 Index(
-    "uq_one_policy_zero_per_study", policies.c.study_id, unique=True,
-    sqlite_where=text("is_policy_zero = 1"), postgresql_where=text("is_policy_zero"),
+    "uq_one_policy_zero_per_study",
+    policies.c.study_id,
+    unique=True,
+    sqlite_where=text("is_policy_zero = 1"),
+    postgresql_where=text("is_policy_zero"),
 )
 
 episodes = Table(
-    "episodes", metadata,
+    "episodes",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("session_id", Integer, ForeignKey("sessions.id"), nullable=False, index=True),
     Column("stage", String(16), nullable=False),
@@ -159,21 +171,22 @@ episodes = Table(
 )
 
 samples = Table(
-    "samples", metadata,
+    "samples",
+    metadata,
     Column("episode_id", Integer, ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True),
     Column("step", Integer, primary_key=True, autoincrement=False),
     *(Column(name, Double, nullable=False) for name in SAMPLE_VALUE_COLUMNS),
 )
 
 questionnaires = Table(
-    "questionnaires", metadata,
+    "questionnaires",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("subject_id", Integer, ForeignKey("subjects.id"), nullable=False),
     Column("stage", String(16), nullable=False),
     Column("condition", String(16), nullable=False),
     *(
-        Column(name, Double, CheckConstraint(f"{name} BETWEEN 0 AND 100", name=f"ck_tlx_{name}"),
-               nullable=False)
+        Column(name, Double, CheckConstraint(f"{name} BETWEEN 0 AND 100", name=f"ck_tlx_{name}"), nullable=False)
         for name in ("mental", "physical", "temporal", "performance", "effort", "frustration")
     ),
     Column("created_at", UTCDateTime, nullable=False),
@@ -185,7 +198,8 @@ questionnaires = Table(
 # A NASA-TLX the subject declined to fill in (the operator marks it so): recorded as declined,
 # never as scores. At most one of this and a `questionnaires` row per (subject, stage, condition).
 questionnaire_declines = Table(
-    "questionnaire_declines", metadata,
+    "questionnaire_declines",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("subject_id", Integer, ForeignKey("subjects.id"), nullable=False),
     Column("stage", String(16), nullable=False),
@@ -198,7 +212,8 @@ questionnaire_declines = Table(
 )
 
 checkpoints = Table(
-    "checkpoints", metadata,
+    "checkpoints",
+    metadata,
     Column("session_id", Integer, ForeignKey("sessions.id"), primary_key=True, autoincrement=False),
     Column("path", String(255), nullable=False),  # relative to the data dir
     Column("sha256", String(64), nullable=False),
@@ -210,7 +225,8 @@ checkpoints = Table(
 # this tombstone keeps only the code (never reused), when and why, and the files still to delete
 # if the deletion of files was interrupted (relative to the data dir; a rerun finishes them).
 withdrawals = Table(
-    "withdrawals", metadata,
+    "withdrawals",
+    metadata,
     Column("id", Integer, primary_key=True),
     Column("study_id", Integer, ForeignKey("studies.id"), nullable=False),
     Column("code", String(16), nullable=False),

@@ -58,11 +58,15 @@ class SessionMethods(StoreBase):
         if row.status != "running":
             raise SessionNotOwnedError(
                 f"session {session_id} of subject {row.subject} is {row.status}, not running; "
-                + ("continue (resume) it first" if row.status == "paused"
-                   else "a new session starts the subject's plan over")
+                + (
+                    "continue (resume) it first"
+                    if row.status == "paused"
+                    else "a new session starts the subject's plan over"
+                )
             )
-        state = owner_state(row.owner_host, row.owner_pid, row.owner_pid_start,
-                            row.heartbeat_at, utc_now(), STALE_AFTER_S)
+        state = owner_state(
+            row.owner_host, row.owner_pid, row.owner_pid_start, row.heartbeat_at, utc_now(), STALE_AFTER_S
+        )
         if state != "self":
             raise SessionNotOwnedError(
                 f"session {session_id} of subject {row.subject} is owned by pid {row.owner_pid} on "
@@ -72,8 +76,9 @@ class SessionMethods(StoreBase):
         return row
 
     def _describe_owner(self, row: Row[Any], stale_after_s: float) -> tuple[str, str]:
-        state = owner_state(row.owner_host, row.owner_pid, row.owner_pid_start,
-                            row.heartbeat_at, utc_now(), stale_after_s)
+        state = owner_state(
+            row.owner_host, row.owner_pid, row.owner_pid_start, row.heartbeat_at, utc_now(), stale_after_s
+        )
         age = (utc_now() - row.heartbeat_at).total_seconds() if row.heartbeat_at else float("nan")
         who = f"owner pid {row.owner_pid} on {row.owner_host}, last heartbeat {age:.0f} s ago"
         return state, who
@@ -98,8 +103,7 @@ class SessionMethods(StoreBase):
             subject_id = self._subject_row(conn, subject, study).id
             row = conn.execute(
                 _session_query()
-                .where(t.sessions.c.subject_id == subject_id,
-                       t.sessions.c.status.in_(("running", "paused")))
+                .where(t.sessions.c.subject_id == subject_id, t.sessions.c.status.in_(("running", "paused")))
                 .order_by(t.sessions.c.number.desc())
             ).first()
         return None if row is None else dict(row._mapping)
@@ -131,22 +135,30 @@ class SessionMethods(StoreBase):
         with self._write() as conn:
             subj = self._subject_row(conn, subject, study)
             running = conn.execute(
-                _session_query().where(t.sessions.c.subject_id == subj.id,
-                                       t.sessions.c.status == "running")
+                _session_query().where(t.sessions.c.subject_id == subj.id, t.sessions.c.status == "running")
             ).first()
             if running is not None:
                 raise SessionConflictError(self._conflict_message(running))
-            number = conn.execute(
-                select(func.coalesce(func.max(t.sessions.c.number), 0))
-                .where(t.sessions.c.subject_id == subj.id)
-            ).scalar_one() + 1
+            number = (
+                conn.execute(
+                    select(func.coalesce(func.max(t.sessions.c.number), 0)).where(t.sessions.c.subject_id == subj.id)
+                ).scalar_one()
+                + 1
+            )
             try:
                 return conn.execute(
                     insert(t.sessions).values(
-                        subject_id=subj.id, number=number, status="running", rig=rig,
-                        condition_order=order, engine_state=state,
-                        started_at=now, owner_host=me.host, owner_pid=me.pid,
-                        owner_pid_start=me.start, heartbeat_at=now,
+                        subject_id=subj.id,
+                        number=number,
+                        status="running",
+                        rig=rig,
+                        condition_order=order,
+                        engine_state=state,
+                        started_at=now,
+                        owner_host=me.host,
+                        owner_pid=me.pid,
+                        owner_pid_start=me.start,
+                        heartbeat_at=now,
                     )
                 ).inserted_primary_key[0]
             except IntegrityError as exc:  # another process won the race (PostgreSQL)
@@ -157,16 +169,20 @@ class SessionMethods(StoreBase):
 
     def _conflict_message(self, row: Row[Any]) -> str:
         state, who = self._describe_owner(row, STALE_AFTER_S)
-        head = (f"subject {row.subject} already has running session {row.id} "
-                f"(number {row.number}, started {row.started_at:%Y-%m-%d %H:%M:%S} UTC, {who}). ")
+        head = (
+            f"subject {row.subject} already has running session {row.id} "
+            f"(number {row.number}, started {row.started_at:%Y-%m-%d %H:%M:%S} UTC, {who}). "
+        )
         if state == "self":
             return head + "This process owns it: pause, finish or abort it here first."
         if state == "alive":
             return head + "Its owner process is alive: finish or pause it there first."
         if state == "remote":
-            return head + (f"It is owned from another host; if that process is gone, continuing "
-                           f"the session takes it over once its last heartbeat is older than "
-                           f"{STALE_AFTER_S:.0f} s.")
+            return head + (
+                f"It is owned from another host; if that process is gone, continuing "
+                f"the session takes it over once its last heartbeat is older than "
+                f"{STALE_AFTER_S:.0f} s."
+            )
         return head + "Its owner process is gone: continuing the session takes it over."
 
     def resume_session(
@@ -193,8 +209,9 @@ class SessionMethods(StoreBase):
                     )
             if row.status == "paused":
                 other = conn.execute(
-                    select(t.sessions.c.id).where(t.sessions.c.subject_id == row.subject_id,
-                                                  t.sessions.c.status == "running")
+                    select(t.sessions.c.id).where(
+                        t.sessions.c.subject_id == row.subject_id, t.sessions.c.status == "running"
+                    )
                 ).scalar()
                 if other is not None:
                     raise SessionConflictError(
@@ -202,18 +219,23 @@ class SessionMethods(StoreBase):
                         f"session {other}; finish or pause that one first"
                     )
             conn.execute(
-                update(t.sessions).where(t.sessions.c.id == session_id).values(
-                    status="running", owner_host=me.host, owner_pid=me.pid,
-                    owner_pid_start=me.start, heartbeat_at=now,
+                update(t.sessions)
+                .where(t.sessions.c.id == session_id)
+                .values(
+                    status="running",
+                    owner_host=me.host,
+                    owner_pid=me.pid,
+                    owner_pid_start=me.start,
+                    heartbeat_at=now,
                 )
             )
             return dict(self._session_row(conn, session_id)._mapping)
 
     def _end(self, conn: Connection, session_id: int, status: str, **values: Any) -> None:
         conn.execute(
-            update(t.sessions).where(t.sessions.c.id == session_id).values(
-                status=status, owner_host=None, owner_pid=None, owner_pid_start=None, **values
-            )
+            update(t.sessions)
+            .where(t.sessions.c.id == session_id)
+            .values(status=status, owner_host=None, owner_pid=None, owner_pid_start=None, **values)
         )
 
     def pause_session(self, session_id: int) -> None:
@@ -229,7 +251,11 @@ class SessionMethods(StoreBase):
             self._end(conn, session_id, "finished", ended_at=utc_now())
 
     def abort_session(
-        self, session_id: int, reason: str | None = None, *, force: bool = False,
+        self,
+        session_id: int,
+        reason: str | None = None,
+        *,
+        force: bool = False,
         stale_after_s: float = STALE_AFTER_S,
     ) -> None:
         """-> aborted, with `ended_at` and `reason`. Allowed for the owner, for a paused session,
@@ -242,8 +268,7 @@ class SessionMethods(StoreBase):
                 state, who = self._describe_owner(row, stale_after_s)
                 if state in ("alive", "remote"):
                     raise SessionConflictError(
-                        f"session {session_id} is running in another live process ({who}); abort "
-                        "it there"
+                        f"session {session_id} is running in another live process ({who}); abort it there"
                     )
             self._end(conn, session_id, "aborted", ended_at=utc_now(), abort_reason=reason)
 
@@ -254,10 +279,7 @@ class SessionMethods(StoreBase):
             self._touch(conn, session_id)
 
     def _touch(self, conn: Connection, session_id: int, **values: Any) -> None:
-        conn.execute(
-            update(t.sessions).where(t.sessions.c.id == session_id)
-            .values(heartbeat_at=utc_now(), **values)
-        )
+        conn.execute(update(t.sessions).where(t.sessions.c.id == session_id).values(heartbeat_at=utc_now(), **values))
 
     # ---- engine state ------------------------------------------------------------------------
     def get_engine_state(self, session_id: int) -> dict[str, Any]:
@@ -272,9 +294,7 @@ class SessionMethods(StoreBase):
             self._touch(conn, session_id, engine_state=value)
 
     # ---- checkpoints -------------------------------------------------------------------------
-    def save_checkpoint(
-        self, session_id: int, data: bytes, *, engine_state: Mapping[str, Any] | None = None
-    ) -> str:
+    def save_checkpoint(self, session_id: int, data: bytes, *, engine_state: Mapping[str, Any] | None = None) -> str:
         """Save the session's checkpoint (opaque bytes, e.g. networks + replay buffer) and, if
         given, the engine state with it in the same transaction. Returns the sha256.
 
@@ -287,19 +307,22 @@ class SessionMethods(StoreBase):
         extra = {} if engine_state is None else {"engine_state": json_dict(engine_state, "engine state")}
         with self._read() as conn:
             row = self._owned_session(conn, session_id)
-            old = conn.execute(
-                select(t.checkpoints.c.path).where(t.checkpoints.c.session_id == session_id)
-            ).scalar()
+            old = conn.execute(select(t.checkpoints.c.path).where(t.checkpoints.c.session_id == session_id)).scalar()
         rel = f"checkpoints/{row.subject}/session-{session_id:05d}-{digest[:16]}.ckpt"
         atomic_write(self.data_dir / rel, data)
         try:
             with self._write() as conn:
                 self._owned_session(conn, session_id)
                 conn.execute(delete(t.checkpoints).where(t.checkpoints.c.session_id == session_id))
-                conn.execute(insert(t.checkpoints).values(
-                    session_id=session_id, path=rel, sha256=digest, size_bytes=len(data),
-                    saved_at=utc_now(),
-                ))
+                conn.execute(
+                    insert(t.checkpoints).values(
+                        session_id=session_id,
+                        path=rel,
+                        sha256=digest,
+                        size_bytes=len(data),
+                        saved_at=utc_now(),
+                    )
+                )
                 self._touch(conn, session_id, **extra)
         except BaseException:
             if rel != old:
@@ -313,9 +336,7 @@ class SessionMethods(StoreBase):
         """The session's last checkpoint, verified against its sha256; None if it has none."""
         with self._read() as conn:
             self._session_row(conn, session_id)
-            row = conn.execute(
-                select(t.checkpoints).where(t.checkpoints.c.session_id == session_id)
-            ).first()
+            row = conn.execute(select(t.checkpoints).where(t.checkpoints.c.session_id == session_id)).first()
         if row is None:
             return None
         path = self.data_dir / row.path

@@ -73,9 +73,11 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
                     f"study {name!r} already exists (protocol sha256 {row.protocol_sha256[:12]}..., "
                     f"seed {row.seed}); pick a new name for a changed protocol or seed"
                 )
-            conn.execute(insert(t.studies).values(
-                name=name, protocol_toml=protocol_toml, protocol_sha256=digest, seed=seed,
-                created_at=utc_now()))
+            conn.execute(
+                insert(t.studies).values(
+                    name=name, protocol_toml=protocol_toml, protocol_sha256=digest, seed=seed, created_at=utc_now()
+                )
+            )
         return name
 
     def get_study(self, name: str) -> dict[str, Any]:
@@ -110,8 +112,7 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
             validate_subject_code(code)
         with self._write() as conn:
             study_row = self._study_row(conn, study)
-            taken = set(conn.execute(
-                select(t.subjects.c.code).where(t.subjects.c.study_id == study_row.id)).scalars())
+            taken = set(conn.execute(select(t.subjects.c.code).where(t.subjects.c.study_id == study_row.id)).scalars())
             withdrawn = self._withdrawn(conn, study_row.id)
             if code is None:
                 code = next_subject_code(taken | withdrawn)
@@ -120,10 +121,19 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
             elif code in withdrawn:
                 raise ValueError(
                     f"subject code {code!r} belonged to a subject of study {study!r} who withdrew "
-                    "consent; a withdrawn code is never reused: pick another code")
-            conn.execute(insert(t.subjects).values(
-                code=code, study_id=study_row.id, age_band=band, handedness=hand, sex=sx,
-                consent_at=consent, created_at=utc_now()))
+                    "consent; a withdrawn code is never reused: pick another code"
+                )
+            conn.execute(
+                insert(t.subjects).values(
+                    code=code,
+                    study_id=study_row.id,
+                    age_band=band,
+                    handedness=hand,
+                    sex=sx,
+                    consent_at=consent,
+                    created_at=utc_now(),
+                )
+            )
         return code
 
     def get_subject(self, code: str, *, study: str | None = None) -> dict[str, Any]:
@@ -133,9 +143,11 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
 
     def list_subjects(self, study: str | None = None) -> list[dict[str, Any]]:
         with self._read() as conn:
-            query = (select(*t.subjects.c, t.studies.c.name.label("study"))
-                     .join(t.studies, t.subjects.c.study_id == t.studies.c.id)
-                     .order_by(t.subjects.c.study_id, t.subjects.c.code))
+            query = (
+                select(*t.subjects.c, t.studies.c.name.label("study"))
+                .join(t.studies, t.subjects.c.study_id == t.studies.c.id)
+                .order_by(t.subjects.c.study_id, t.subjects.c.code)
+            )
             if study is not None:
                 query = query.where(t.studies.c.name == study)
             return [dict(r._mapping) for r in conn.execute(query)]
@@ -149,16 +161,18 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
             if meta.get("subject") is None or meta.get("session") is None:
                 raise ValueError("episode meta must name its session: session_id, or subject + session")
             subj = self._subject_row(conn, meta["subject"], meta.get("study"))
-            sid = conn.execute(select(t.sessions.c.id).where(
-                t.sessions.c.subject_id == subj.id,
-                t.sessions.c.number == integer(meta["session"], "session", minimum=1))).scalar()
+            sid = conn.execute(
+                select(t.sessions.c.id).where(
+                    t.sessions.c.subject_id == subj.id,
+                    t.sessions.c.number == integer(meta["session"], "session", minimum=1),
+                )
+            ).scalar()
             if sid is None:
                 raise NotFoundError(f"subject {subj.code} has no session {meta['session']}")
             row = self._session_row(conn, sid)
         for key, have in (("study", row.study), ("subject", row.subject), ("session", row.number)):
             if meta.get(key) is not None and meta[key] != have:
-                raise ValueError(
-                    f"episode meta says {key}={meta[key]!r} but session {row.id} has {key}={have!r}")
+                raise ValueError(f"episode meta says {key}={meta[key]!r} but session {row.id} has {key}={have!r}")
         return self._owned_session(conn, row.id, row)
 
     def add_episode(
@@ -186,13 +200,19 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
         extra = {} if engine_state is None else {"engine_state": json_dict(engine_state, "engine state")}
         with self._write() as conn:
             session = self._episode_session(conn, meta)
-            if fields["policy_id"] is not None and conn.execute(
-                    select(t.policies.c.id).where(t.policies.c.id == fields["policy_id"])).first() is None:
-                raise NotFoundError(
-                    f"episode names policy {fields['policy_id']!r}, which is not in the store")
-            episode_id = conn.execute(insert(t.episodes).values(
-                session_id=session.id, n_samples=len(samples), created_at=utc_now(), **fields,
-            )).inserted_primary_key[0]
+            if (
+                fields["policy_id"] is not None
+                and conn.execute(select(t.policies.c.id).where(t.policies.c.id == fields["policy_id"])).first() is None
+            ):
+                raise NotFoundError(f"episode names policy {fields['policy_id']!r}, which is not in the store")
+            episode_id = conn.execute(
+                insert(t.episodes).values(
+                    session_id=session.id,
+                    n_samples=len(samples),
+                    created_at=utc_now(),
+                    **fields,
+                )
+            ).inserted_primary_key[0]
             rows = sample_rows(episode_id, samples)
             if rows:
                 sql = insert_samples_sql(conn.dialect.paramstyle)
@@ -207,8 +227,12 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
         """The episode's columns plus `study`, `subject` and `session` (number)."""
         with self._read() as conn:
             row = conn.execute(
-                select(*t.episodes.c, t.studies.c.name.label("study"),
-                       t.subjects.c.code.label("subject"), t.sessions.c.number.label("session"))
+                select(
+                    *t.episodes.c,
+                    t.studies.c.name.label("study"),
+                    t.subjects.c.code.label("subject"),
+                    t.sessions.c.number.label("session"),
+                )
                 .join(t.sessions, t.episodes.c.session_id == t.sessions.c.id)
                 .join(t.subjects, t.sessions.c.subject_id == t.subjects.c.id)
                 .join(t.studies, t.subjects.c.study_id == t.studies.c.id)
@@ -238,21 +262,33 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
         with self._write() as conn:
             subj = self._subject_row(conn, subject, study)
             if self._declined(conn, subj.id, stage, condition):
-                raise ValueError(f"subject {subj.code} declined the NASA-TLX for stage {stage!r}, "
-                                 f"condition {condition!r}; it is recorded as declined")
+                raise ValueError(
+                    f"subject {subj.code} declined the NASA-TLX for stage {stage!r}, "
+                    f"condition {condition!r}; it is recorded as declined"
+                )
             q = t.questionnaires
-            existing = conn.execute(select(q.c.id).where(
-                q.c.subject_id == subj.id, q.c.stage == stage, q.c.condition == condition)).scalar()
+            existing = conn.execute(
+                select(q.c.id).where(q.c.subject_id == subj.id, q.c.stage == stage, q.c.condition == condition)
+            ).scalar()
             if existing is not None:
                 if not replace:
                     raise ValueError(
                         f"subject {subj.code} already has a NASA-TLX for stage {stage!r}, condition "
-                        f"{condition!r}; it is kept as it is")
+                        f"{condition!r}; it is kept as it is"
+                    )
                 conn.execute(update(q).where(q.c.id == existing).values(**values, created_at=utc_now()))
                 return int(existing)
-            return int(conn.execute(insert(q).values(
-                subject_id=subj.id, stage=stage, condition=condition, created_at=utc_now(), **values,
-            )).inserted_primary_key[0])
+            return int(
+                conn.execute(
+                    insert(q).values(
+                        subject_id=subj.id,
+                        stage=stage,
+                        condition=condition,
+                        created_at=utc_now(),
+                        **values,
+                    )
+                ).inserted_primary_key[0]
+            )
 
     def decline_questionnaire(
         self,
@@ -272,35 +308,61 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
         with self._write() as conn:
             subj = self._subject_row(conn, subject, study)
             q = t.questionnaires
-            if conn.execute(select(q.c.id).where(
-                    q.c.subject_id == subj.id, q.c.stage == stage,
-                    q.c.condition == condition)).first() is not None:
-                raise ValueError(f"subject {subj.code} already filled in the NASA-TLX for stage "
-                                 f"{stage!r}, condition {condition!r}; it cannot be declined now")
+            if (
+                conn.execute(
+                    select(q.c.id).where(q.c.subject_id == subj.id, q.c.stage == stage, q.c.condition == condition)
+                ).first()
+                is not None
+            ):
+                raise ValueError(
+                    f"subject {subj.code} already filled in the NASA-TLX for stage "
+                    f"{stage!r}, condition {condition!r}; it cannot be declined now"
+                )
             if self._declined(conn, subj.id, stage, condition):
-                raise ValueError(f"subject {subj.code} already declined the NASA-TLX for stage "
-                                 f"{stage!r}, condition {condition!r}")
-            return int(conn.execute(insert(t.questionnaire_declines).values(
-                subject_id=subj.id, stage=stage, condition=condition, reason=reason or None,
-                created_at=utc_now())).inserted_primary_key[0])
+                raise ValueError(
+                    f"subject {subj.code} already declined the NASA-TLX for stage {stage!r}, condition {condition!r}"
+                )
+            return int(
+                conn.execute(
+                    insert(t.questionnaire_declines).values(
+                        subject_id=subj.id,
+                        stage=stage,
+                        condition=condition,
+                        reason=reason or None,
+                        created_at=utc_now(),
+                    )
+                ).inserted_primary_key[0]
+            )
 
     def _declined(self, conn: Connection, subject_id: int, stage: str, condition: str) -> bool:
         if not self._has_table("questionnaire_declines"):
             return False
         d = t.questionnaire_declines
-        return conn.execute(select(d.c.id).where(
-            d.c.subject_id == subject_id, d.c.stage == stage, d.c.condition == condition)).first() is not None
+        return (
+            conn.execute(
+                select(d.c.id).where(d.c.subject_id == subject_id, d.c.stage == stage, d.c.condition == condition)
+            ).first()
+            is not None
+        )
 
     def list_declined_questionnaires(self, study: str | None = None) -> list[dict[str, Any]]:
         """One dict per declined NASA-TLX: study, subject, stage, condition, reason, declined_at."""
         if not self._has_table("questionnaire_declines"):
             return []
         d = t.questionnaire_declines
-        query = (select(t.studies.c.name.label("study"), t.subjects.c.code.label("subject"),
-                        d.c.stage, d.c.condition, d.c.reason, d.c.created_at.label("declined_at"))
-                 .join(t.subjects, d.c.subject_id == t.subjects.c.id)
-                 .join(t.studies, t.subjects.c.study_id == t.studies.c.id)
-                 .order_by(t.studies.c.name, t.subjects.c.code, d.c.stage, d.c.condition))
+        query = (
+            select(
+                t.studies.c.name.label("study"),
+                t.subjects.c.code.label("subject"),
+                d.c.stage,
+                d.c.condition,
+                d.c.reason,
+                d.c.created_at.label("declined_at"),
+            )
+            .join(t.subjects, d.c.subject_id == t.subjects.c.id)
+            .join(t.studies, t.subjects.c.study_id == t.studies.c.id)
+            .order_by(t.studies.c.name, t.subjects.c.code, d.c.stage, d.c.condition)
+        )
         if study is not None:
             query = query.where(t.studies.c.name == study)
         with self._read() as conn:
@@ -313,7 +375,8 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
         with self._write() as conn:
             subj = self._subject_row(conn, code, study)
             if subj.consent_at is not None:
-                raise ValueError(f"subject {subj.code} already has consent recorded "
-                                 f"({subj.consent_at:%Y-%m-%d %H:%M} UTC); it is kept as it is")
-            conn.execute(update(t.subjects).where(t.subjects.c.id == subj.id)
-                         .values(consent_at=when))
+                raise ValueError(
+                    f"subject {subj.code} already has consent recorded "
+                    f"({subj.consent_at:%Y-%m-%d %H:%M} UTC); it is kept as it is"
+                )
+            conn.execute(update(t.subjects).where(t.subjects.c.id == subj.id).values(consent_at=when))

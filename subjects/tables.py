@@ -39,7 +39,7 @@ EPISODE_COLUMNS: dict[str, str] = {
     "x_mm_s": "the subject's calibrated reward threshold x, mm/s",
     "started_at": "ISO 8601 UTC timestamp",
     "task_image": "the episode's first camera frame (PNG, path relative to the data directory); "
-                  "empty for the given task source",
+    "empty for the given task source",
 }
 SAMPLE_COLUMN_DOCS: dict[str, str] = {
     "episode_id": "joins to episodes",
@@ -78,11 +78,26 @@ def episodes_table(store: Store, study: str | None = None) -> pd.DataFrame:
     e, s, sub, st = t.episodes, t.sessions, t.subjects, t.studies
     query = (
         select(
-            st.c.name.label("study"), sub.c.code.label("subject"), s.c.number.label("session"),
-            e.c.stage, e.c.block, e.c.condition, e.c.epoch, e.c.phase, e.c.episode,
-            e.c.id.label("episode_id"), e.c.direction, e.c.outcome, e.c.timeout, e.c.duration_s,
-            e.c.reward, e.c.mean_speed_mm_s.label("mean_speed"),
-            e.c.mean_force_n.label("mean_force"), e.c.policy_id, e.c.x_mm_s, e.c.started_at,
+            st.c.name.label("study"),
+            sub.c.code.label("subject"),
+            s.c.number.label("session"),
+            e.c.stage,
+            e.c.block,
+            e.c.condition,
+            e.c.epoch,
+            e.c.phase,
+            e.c.episode,
+            e.c.id.label("episode_id"),
+            e.c.direction,
+            e.c.outcome,
+            e.c.timeout,
+            e.c.duration_s,
+            e.c.reward,
+            e.c.mean_speed_mm_s.label("mean_speed"),
+            e.c.mean_force_n.label("mean_force"),
+            e.c.policy_id,
+            e.c.x_mm_s,
+            e.c.started_at,
             e.c.first_frame_path.label("task_image"),
         )
         .join(s, e.c.session_id == s.c.id)
@@ -124,14 +139,13 @@ def samples_table(store: Store, episode_ids: Iterable[int] | None = None) -> pd.
             batches: list[Any] = [select(*cols).order_by(*order)]
         else:
             ids = sorted({int(i) for i in episode_ids})
-            batches = [select(*cols).where(t.samples.c.episode_id.in_(c)).order_by(*order)
-                       for c in _chunks(ids)]
+            batches = [select(*cols).where(t.samples.c.episode_id.in_(c)).order_by(*order) for c in _chunks(ids)]
         for query in batches:
-            frames.append(pd.DataFrame.from_records([tuple(r) for r in conn.execute(query)],
-                                                    columns=list(SAMPLE_COLUMNS)))
+            frames.append(
+                pd.DataFrame.from_records([tuple(r) for r in conn.execute(query)], columns=list(SAMPLE_COLUMNS))
+            )
     df = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(SAMPLE_COLUMNS))
-    df = df.astype({"episode_id": "int64", "step": "int64",
-                    **{c: "float64" for c in SAMPLE_COLUMNS[2:]}})
+    df = df.astype({"episode_id": "int64", "step": "int64", **{c: "float64" for c in SAMPLE_COLUMNS[2:]}})
     return df
 
 
@@ -139,8 +153,7 @@ def questionnaires_table(store: Store, study: str | None = None) -> pd.DataFrame
     """One row per subject, stage and condition; the six raw NASA-TLX subscales and `raw_tlx`."""
     q, sub, st = t.questionnaires, t.subjects, t.studies
     query = (
-        select(sub.c.code.label("subject"), q.c.stage, q.c.condition,
-               *(q.c[k] for k in TLX_SUBSCALES))
+        select(sub.c.code.label("subject"), q.c.stage, q.c.condition, *(q.c[k] for k in TLX_SUBSCALES))
         .join(sub, q.c.subject_id == sub.c.id)
         .join(st, sub.c.study_id == st.c.id)
         .order_by(st.c.name, sub.c.code, q.c.stage, q.c.condition)
@@ -158,9 +171,16 @@ def questionnaires_table(store: Store, study: str | None = None) -> pd.DataFrame
 
 def declined_questionnaires_table(store: Store, study: str | None = None) -> pd.DataFrame:
     """One row per NASA-TLX a subject declined (recorded as declined, never as scores)."""
-    rows = [{"subject": d["subject"], "stage": d["stage"], "condition": d["condition"],
-             "reason": d["reason"] or "", "declined_at": iso_utc(d["declined_at"])}
-            for d in store.list_declined_questionnaires(study)]
+    rows = [
+        {
+            "subject": d["subject"],
+            "stage": d["stage"],
+            "condition": d["condition"],
+            "reason": d["reason"] or "",
+            "declined_at": iso_utc(d["declined_at"]),
+        }
+        for d in store.list_declined_questionnaires(study)
+    ]
     return pd.DataFrame(rows, columns=list(DECLINED_COLUMNS))
 
 
@@ -173,9 +193,12 @@ def export_csv(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     episodes = episodes_table(store, study)
-    written = {"episodes": out / "episodes.csv", "samples": out / "samples.csv",
-               "questionnaires": out / "questionnaires.csv",
-               "questionnaires_declined": out / "questionnaires_declined.csv"}
+    written = {
+        "episodes": out / "episodes.csv",
+        "samples": out / "samples.csv",
+        "questionnaires": out / "questionnaires.csv",
+        "questionnaires_declined": out / "questionnaires_declined.csv",
+    }
     episodes.to_csv(written["episodes"], index=False)
     questionnaires_table(store, study).to_csv(written["questionnaires"], index=False)
     declined_questionnaires_table(store, study).to_csv(written["questionnaires_declined"], index=False)
@@ -186,9 +209,12 @@ def export_csv(
     for chunk in _chunks(ids):
         samples_table(store, chunk).to_csv(samples_path, mode="a", header=False, index=False)
     if sidecars:
-        for name, docs in (("episodes", EPISODE_COLUMNS), ("samples", SAMPLE_COLUMN_DOCS),
-                           ("questionnaires", QUESTIONNAIRE_COLUMNS),
-                           ("questionnaires_declined", DECLINED_COLUMNS)):
+        for name, docs in (
+            ("episodes", EPISODE_COLUMNS),
+            ("samples", SAMPLE_COLUMN_DOCS),
+            ("questionnaires", QUESTIONNAIRE_COLUMNS),
+            ("questionnaires_declined", DECLINED_COLUMNS),
+        ):
             sidecar = out / f"{name}.json"
             sidecar.write_text(json.dumps({"columns": docs}, indent=2) + "\n")
             written[f"{name}_sidecar"] = sidecar

@@ -70,10 +70,11 @@ class WithdrawMethods(StoreBase):
         if not self._has_table("withdrawals"):
             return []
         w = t.withdrawals
-        query = (select(t.studies.c.name.label("study"), w.c.code, w.c.withdrawn_at, w.c.reason,
-                        w.c.pending_files)
-                 .join(t.studies, w.c.study_id == t.studies.c.id)
-                 .order_by(w.c.study_id, w.c.withdrawn_at, w.c.code))
+        query = (
+            select(t.studies.c.name.label("study"), w.c.code, w.c.withdrawn_at, w.c.reason, w.c.pending_files)
+            .join(t.studies, w.c.study_id == t.studies.c.id)
+            .order_by(w.c.study_id, w.c.withdrawn_at, w.c.code)
+        )
         with self._read() as conn:
             if study is not None:
                 query = query.where(w.c.study_id == self._study_row(conn, study).id)
@@ -91,12 +92,19 @@ class WithdrawMethods(StoreBase):
         if reason is not None and not isinstance(reason, str):
             raise ValueError(f"reason must be text or None, got {type(reason).__name__}")
         reason = (reason or "").strip() or None
-        report: dict[str, Any] = {"study": study, "code": code, "deleted": {}, "files": [],
-                                  "policy_zero_deleted": False, "already_withdrawn": False}
+        report: dict[str, Any] = {
+            "study": study,
+            "code": code,
+            "deleted": {},
+            "files": [],
+            "policy_zero_deleted": False,
+            "already_withdrawn": False,
+        }
         with self._write() as conn:
             study_row = self._study_row(conn, study)
-            subj = conn.execute(select(t.subjects).where(
-                t.subjects.c.study_id == study_row.id, t.subjects.c.code == code)).first()
+            subj = conn.execute(
+                select(t.subjects).where(t.subjects.c.study_id == study_row.id, t.subjects.c.code == code)
+            ).first()
             if subj is None:
                 if code not in self._withdrawn(conn, study_row.id):
                     raise NotFoundError(f"no subject {code!r} in study {study!r}; nothing to withdraw")
@@ -111,22 +119,33 @@ class WithdrawMethods(StoreBase):
     def _refuse_if_needed(self, conn: Connection, study_row: Any, subj: Any) -> None:
         s, p, e = t.sessions, t.policies, t.episodes
         code = subj.code
-        running = conn.execute(select(s.c.id, s.c.number, s.c.owner_pid, s.c.owner_host).where(
-            s.c.subject_id == subj.id, s.c.status == "running")).first()
+        running = conn.execute(
+            select(s.c.id, s.c.number, s.c.owner_pid, s.c.owner_host).where(
+                s.c.subject_id == subj.id, s.c.status == "running"
+            )
+        ).first()
         if running is not None:
             raise SessionConflictError(
                 f"subject {code} has a running session (session {running.id}, number "
                 f"{running.number}, pid {running.owner_pid} on {running.owner_host}); pause, "
                 "finish or abort it first (abort_session works for a session whose process "
-                "died), then withdraw the subject. Nothing was deleted.")
-        own = {r.id: r for r in conn.execute(select(p.c.id, p.c.version, p.c.is_policy_zero)
-                                             .where(p.c.subject_id == subj.id))}
+                "died), then withdraw the subject. Nothing was deleted."
+            )
+        own = {
+            r.id: r
+            for r in conn.execute(select(p.c.id, p.c.version, p.c.is_policy_zero).where(p.c.subject_id == subj.id))
+        }
         zero = next((r for r in own.values() if r.is_policy_zero), None)
         if zero is not None:
-            users = sorted(set(conn.execute(
-                select(t.subjects.c.code).join(s, s.c.subject_id == t.subjects.c.id)
-                .where(t.subjects.c.study_id == study_row.id, t.subjects.c.id != subj.id)
-            ).scalars()))
+            users = sorted(
+                set(
+                    conn.execute(
+                        select(t.subjects.c.code)
+                        .join(s, s.c.subject_id == t.subjects.c.id)
+                        .where(t.subjects.c.study_id == study_row.id, t.subjects.c.id != subj.id)
+                    ).scalars()
+                )
+            )
             if users:
                 raise WithdrawalRefusedError(
                     f"subject {code} owns policy-zero {zero.id} (v{zero.version}) of study "
@@ -134,12 +153,15 @@ class WithdrawMethods(StoreBase):
                     "depend on it. Mark another policy as policy-zero first (if none of their "
                     "episodes ran with this one yet), or withdraw the subjects who depend on it "
                     f"first ({', '.join(users)}), then {code}: that is withdrawing the whole "
-                    "study. Nothing was deleted.")
+                    "study. Nothing was deleted."
+                )
         if own:
             used = conn.execute(
                 select(t.subjects.c.code, e.c.policy_id)
-                .join(s, e.c.session_id == s.c.id).join(t.subjects, s.c.subject_id == t.subjects.c.id)
-                .where(e.c.policy_id.in_(list(own)), t.subjects.c.id != subj.id).distinct()
+                .join(s, e.c.session_id == s.c.id)
+                .join(t.subjects, s.c.subject_id == t.subjects.c.id)
+                .where(e.c.policy_id.in_(list(own)), t.subjects.c.id != subj.id)
+                .distinct()
             ).all()
             if used:
                 names = sorted({r.code for r in used})
@@ -147,9 +169,11 @@ class WithdrawMethods(StoreBase):
                 raise WithdrawalRefusedError(
                     f"episodes of subjects {', '.join(names)} were run with policies of {code} "
                     f"({', '.join(pids)}); deleting them would break those subjects' records. "
-                    f"Withdraw {', '.join(names)} first (or the whole study). Nothing was deleted.")
+                    f"Withdraw {', '.join(names)} first (or the whole study). Nothing was deleted."
+                )
             derived = conn.execute(
-                select(p.c.id, t.subjects.c.code).join(t.subjects, p.c.subject_id == t.subjects.c.id)
+                select(p.c.id, t.subjects.c.code)
+                .join(t.subjects, p.c.subject_id == t.subjects.c.id)
                 .where(p.c.parent_id.in_(list(own)), p.c.subject_id != subj.id)
             ).all()
             if derived:
@@ -157,40 +181,46 @@ class WithdrawMethods(StoreBase):
                 raise WithdrawalRefusedError(
                     f"policies of other subjects derive from policies of {code} (lineage: "
                     f"{listed}); their lineage would name a deleted policy. Withdraw those "
-                    "subjects first (or the whole study). Nothing was deleted.")
+                    "subjects first (or the whole study). Nothing was deleted."
+                )
         episode_ids = set(self._episode_ids(conn, subj.id))
         if episode_ids:
             trained = [
-                f"{r.code} {r.id[:8]}" for r in conn.execute(
+                f"{r.code} {r.id[:8]}"
+                for r in conn.execute(
                     select(p.c.id, p.c.trained_on_episode_ids, t.subjects.c.code)
                     .join(t.subjects, p.c.subject_id == t.subjects.c.id)
-                    .where(p.c.study_id == study_row.id, p.c.subject_id != subj.id))
+                    .where(p.c.study_id == study_row.id, p.c.subject_id != subj.id)
+                )
                 if episode_ids & set(r.trained_on_episode_ids or ())
             ]
             if trained:
                 raise WithdrawalRefusedError(
                     f"policies of other subjects were trained on episodes of {code} "
                     f"({', '.join(sorted(trained))}). Withdraw those subjects first (or the whole "
-                    "study). Nothing was deleted.")
+                    "study). Nothing was deleted."
+                )
 
     def _episode_ids(self, conn: Connection, subject_id: int) -> list[int]:
         s, e = t.sessions, t.episodes
-        return list(conn.execute(select(e.c.id).join(s, e.c.session_id == s.c.id)
-                                 .where(s.c.subject_id == subject_id)).scalars())
+        return list(
+            conn.execute(select(e.c.id).join(s, e.c.session_id == s.c.id).where(s.c.subject_id == subject_id)).scalars()
+        )
 
     # ---- the rows ----------------------------------------------------------------------------
-    def _delete_rows(self, conn: Connection, study_row: Any, subj: Any, reason: str | None,
-                     report: dict[str, Any]) -> None:
+    def _delete_rows(
+        self, conn: Connection, study_row: Any, subj: Any, reason: str | None, report: dict[str, Any]
+    ) -> None:
         s, e, p, c, q = t.sessions, t.episodes, t.policies, t.checkpoints, t.questionnaires
         sessions = conn.execute(select(s.c.id, s.c.engine_state).where(s.c.subject_id == subj.id)).all()
         session_ids = [r.id for r in sessions]
         # subqueries, not IN lists: no bound-parameter limit however many episodes there are
         their_sessions = select(s.c.id).where(s.c.subject_id == subj.id).scalar_subquery()
         their_episodes = select(e.c.id).where(e.c.session_id.in_(their_sessions)).scalar_subquery()
-        episodes = conn.execute(select(e.c.first_frame_path).where(
-            e.c.session_id.in_(their_sessions), e.c.first_frame_path.is_not(None))).all()
-        policies = conn.execute(select(p.c.id, p.c.path, p.c.is_policy_zero)
-                                .where(p.c.subject_id == subj.id)).all()
+        episodes = conn.execute(
+            select(e.c.first_frame_path).where(e.c.session_id.in_(their_sessions), e.c.first_frame_path.is_not(None))
+        ).all()
+        policies = conn.execute(select(p.c.id, p.c.path, p.c.is_policy_zero).where(p.c.subject_id == subj.id)).all()
         policy_ids = [r.id for r in policies]
         checkpoints = conn.execute(select(c.c.path).where(c.c.session_id.in_(their_sessions))).all()
 
@@ -227,16 +257,17 @@ class WithdrawMethods(StoreBase):
             deleted[name] = int(conn.execute(delete(table).where(where)).rowcount)
         if self._has_table("questionnaire_declines"):
             d = t.questionnaire_declines
-            deleted["questionnaires"] += int(conn.execute(
-                delete(d).where(d.c.subject_id == subj.id)).rowcount)
+            deleted["questionnaires"] += int(conn.execute(delete(d).where(d.c.subject_id == subj.id)).rowcount)
         # lineage inside the subject's own policies: unlink parents first, then delete
         conn.execute(update(p).where(p.c.subject_id == subj.id).values(parent_id=None))
         deleted["policies"] = conn.execute(delete(p).where(p.c.subject_id == subj.id)).rowcount
         deleted["sessions"] = conn.execute(delete(s).where(s.c.subject_id == subj.id)).rowcount
         deleted["subjects"] = conn.execute(delete(t.subjects).where(t.subjects.c.id == subj.id)).rowcount
-        conn.execute(insert(t.withdrawals).values(
-            study_id=study_row.id, code=subj.code, withdrawn_at=utc_now(), reason=reason,
-            pending_files=pending))
+        conn.execute(
+            insert(t.withdrawals).values(
+                study_id=study_row.id, code=subj.code, withdrawn_at=utc_now(), reason=reason, pending_files=pending
+            )
+        )
         report["deleted"] = deleted
         report["policy_zero_deleted"] = any(r.is_policy_zero for r in policies)
 
@@ -284,7 +315,8 @@ class WithdrawMethods(StoreBase):
             listed = "; ".join(f"{self.data_dir / r}: {exc}" for r, exc in failed)
             raise WithdrawalIncompleteError(
                 f"subject {code}'s rows are deleted (tombstone kept), but {len(failed)} file(s) "
-                f"could not be deleted: {listed}. Fix that and run the withdrawal again to finish.")
+                f"could not be deleted: {listed}. Fix that and run the withdrawal again to finish."
+            )
         return done
 
 

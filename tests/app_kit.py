@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from protocol_kit import PAPER_STAGES, protocol_toml
+
 from tahsc.protocol.engine import SubjectEngine
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study
@@ -24,9 +24,14 @@ PIN = "2468"
 
 # Subject 0: familiarization 2 + training 2 + testing 2 = 6 episodes; a subject: 2 + pre 4 +
 # training 4 + post 4 = 14. Small networks, so the training updates take milliseconds.
-APP_TINY = protocol_toml("apptiny", 1, stages=(PAPER_STAGES[0], ("training", None, (("own", 1, 1),)),
-                                              PAPER_STAGES[2]),
-                        demos_per_direction=2, calibration_episodes=1, small_networks=True)
+APP_TINY = protocol_toml(
+    "apptiny",
+    1,
+    stages=(PAPER_STAGES[0], ("training", None, (("own", 1, 1),)), PAPER_STAGES[2]),
+    demos_per_direction=2,
+    calibration_episodes=1,
+    small_networks=True,
+)
 
 
 def write_protocol(folder: Path, text: str = APP_TINY, name: str = "apptiny.toml") -> Path:
@@ -67,15 +72,18 @@ def study_done(s00_done: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     with Store.open(data) as store:
         row = store.get_study("apptiny")
         protocol = parse_protocol(row["protocol_toml"])
-        engine = SubjectEngine(store, "apptiny", "S01",
-                               make_participant(protocol, int(row["seed"]), "S01"))
+        engine = SubjectEngine(store, "apptiny", "S01", make_participant(protocol, int(row["seed"]), "S01"))
         assert engine.run() == "finished"
-        for k, (stage, condition) in enumerate([("pre", "none"), ("pre", "policy-zero"),
-                                                ("post", "none"), ("post", "own")]):
-            store.add_questionnaire("S01", stage, condition,
-                                    {s: 20.0 + 5 * k for s in ("mental", "physical", "temporal",
-                                                               "performance", "effort",
-                                                               "frustration")}, study="apptiny")
+        for k, (stage, condition) in enumerate(
+            [("pre", "none"), ("pre", "policy-zero"), ("post", "none"), ("post", "own")]
+        ):
+            store.add_questionnaire(
+                "S01",
+                stage,
+                condition,
+                {s: 20.0 + 5 * k for s in ("mental", "physical", "temporal", "performance", "effort", "frustration")},
+                study="apptiny",
+            )
     return data
 
 
@@ -156,14 +164,15 @@ def wait_until(at, pred: Callable[[object], bool], timeout: float = 60.0, what: 
         if pred(at):
             return
         if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"timed out waiting for {what or pred}: buttons {labels(at)}, "
-                                 f"errors {texts(at.error)}, info {texts(at.info)}")
+            raise AssertionError(
+                f"timed out waiting for {what or pred}: buttons {labels(at)}, "
+                f"errors {texts(at.error)}, info {texts(at.info)}"
+            )
         time.sleep(0.1)
 
 
 def start_label(at) -> str | None:
-    return next((lb for lb in labels(at) if lb.startswith(("Start the block", "Continue the block"))),
-                None)
+    return next((lb for lb in labels(at) if lb.startswith(("Start the block", "Continue the block"))), None)
 
 
 def awaiting(at) -> bool:
@@ -171,8 +180,7 @@ def awaiting(at) -> bool:
 
 
 def idle_or_awaiting(at) -> bool:
-    return awaiting(at) or start_label(at) is not None or any(
-        "finished the protocol" in s for s in texts(at.success))
+    return awaiting(at) or start_label(at) is not None or any("finished the protocol" in s for s in texts(at.success))
 
 
 def run_block(at, outcome: str = "Successful", *, max_episodes: int = 40) -> int:

@@ -14,32 +14,33 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from protocol_kit import PG_ADMIN_URL
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
-from protocol_kit import PG_ADMIN_URL
-
-SERIAL_FILES = frozenset({
-    "browser/test_browser.py",
-    "test_app_runner.py",
-    "test_app_settings.py",
-    "test_camera_webcam.py",
-    "test_dobot_emulator.py",
-    "test_dobot_independent_client.py",
-    "test_dobot_protocol.py",
-    "test_dobot_slave.py",
-    "test_realtime_clock.py",
-    "test_realtime_watchdog.py",
-    "test_rig_check.py",
-    "test_rig_emulated.py",
-    "test_rig_emulated_app.py",
-    "test_rig_participant_engine.py",
-    "test_rig_participant_runner.py",
-    "test_rig_real.py",
-    "test_subjects_wal.py",
-    "test_touch_device.py",
-    "test_touch_servo.py",
-})
+SERIAL_FILES = frozenset(
+    {
+        "browser/test_browser.py",
+        "test_app_runner.py",
+        "test_app_settings.py",
+        "test_camera_webcam.py",
+        "test_dobot_emulator.py",
+        "test_dobot_independent_client.py",
+        "test_dobot_protocol.py",
+        "test_dobot_slave.py",
+        "test_realtime_clock.py",
+        "test_realtime_watchdog.py",
+        "test_rig_check.py",
+        "test_rig_emulated.py",
+        "test_rig_emulated_app.py",
+        "test_rig_participant_engine.py",
+        "test_rig_participant_runner.py",
+        "test_rig_real.py",
+        "test_subjects_wal.py",
+        "test_touch_device.py",
+        "test_touch_servo.py",
+    }
+)
 """Test files (relative to tests/) whose tests are all `serial`."""
 
 _TESTS = Path(__file__).resolve().parent

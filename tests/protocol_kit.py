@@ -37,18 +37,32 @@ PERSONALIZATION_STAGES: tuple[Stage, ...] = (
 TRAINING_ONLY: tuple[Stage, ...] = (("training", None, (("own", 1, 1),)),)
 
 
-def protocol_toml(name: str, seed: int, *, stages: tuple[Stage, ...] = PAPER_STAGES,
-                  fam_epochs: int = 1, demos_per_direction: int = 3,
-                  calibration_episodes: int = 2, policy_zero_seeds: int | None = None,
-                  spread: float | None = None, primary: str | None = None,
-                  small_networks: bool = False, max_repeats: int | None = None,
-                  duration_scale: float = 0.5) -> str:
+def protocol_toml(
+    name: str,
+    seed: int,
+    *,
+    stages: tuple[Stage, ...] = PAPER_STAGES,
+    fam_epochs: int = 1,
+    demos_per_direction: int = 3,
+    calibration_episodes: int = 2,
+    policy_zero_seeds: int | None = None,
+    spread: float | None = None,
+    primary: str | None = None,
+    small_networks: bool = False,
+    max_repeats: int | None = None,
+    duration_scale: float = 0.5,
+) -> str:
     """The TOML text of a small test protocol (docs/protocol.md): the one builder of the tests'
     protocols. Episodes at `duration_scale` of the simulator's duration; `small_networks`: 32x32 networks and
     batches of 16 (fast training)."""
-    lines = [f'name = "{name}"', f"seed = {seed}", "[familiarization]", f"epochs = {fam_epochs}",
-             f"demos_per_direction = {demos_per_direction}",
-             f"calibration_episodes = {calibration_episodes}"]
+    lines = [
+        f'name = "{name}"',
+        f"seed = {seed}",
+        "[familiarization]",
+        f"epochs = {fam_epochs}",
+        f"demos_per_direction = {demos_per_direction}",
+        f"calibration_episodes = {calibration_episodes}",
+    ]
     if policy_zero_seeds is not None:
         lines += ["[policy_zero]", f"seeds = {policy_zero_seeds}"]
     lines += ["[simulation]", f"duration_scale = {duration_scale}"]
@@ -83,9 +97,16 @@ def tiny_protocol(seed: int) -> str:
 def rig_micro_protocol(name: str, seed: int, fam_epochs: int = 1, max_repeats: int | None = None) -> str:
     """The real-time rig tests' protocol: familiarization (1 demo per direction, 1 calibration
     episode), then one training epoch and its testing epoch, with small networks."""
-    return protocol_toml(name, seed, stages=TRAINING_ONLY, fam_epochs=fam_epochs,
-                         demos_per_direction=1, calibration_episodes=1, small_networks=True,
-                         max_repeats=max_repeats)
+    return protocol_toml(
+        name,
+        seed,
+        stages=TRAINING_ONLY,
+        fam_epochs=fam_epochs,
+        demos_per_direction=1,
+        calibration_episodes=1,
+        small_networks=True,
+        max_repeats=max_repeats,
+    )
 
 
 # ---- crash safety: a child process that runs the simulated study and dies on purpose ---------
@@ -129,6 +150,12 @@ def crash(data: Path, mode: str, n: int) -> None:
     """Run the study in `data` in a child process that dies (exit 9) at control step `n` (mode
     "step") or after the `n`-th training checkpoint, before its commit (mode "commit")."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-c", CHILD, str(data), mode, str(n)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD, str(data), mode, str(n)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 9, r.stderr[-3000:]

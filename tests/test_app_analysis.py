@@ -7,8 +7,7 @@ from __future__ import annotations
 import io
 import zipfile
 
-from app_kit import (app, button, copy_of, downloads, new_data_dir, no_exception, s00_done,
-                     study_done, texts, wait_until)
+from app_kit import app, button, copy_of, downloads, new_data_dir, no_exception, s00_done, study_done, texts, wait_until
 
 __all__ = ["downloads", "s00_done", "study_done"]
 
@@ -20,8 +19,7 @@ def test_report_and_downloads(study_done, tmp_path, monkeypatch, downloads):
     assert any("No report for this scope yet" in c for c in texts(at.caption))
 
     button(at, "Build the report").click().run()
-    wait_until(at, lambda a: "Report (HTML)" in [b.label for b in a.download_button],
-               timeout=90, what="the report")
+    wait_until(at, lambda a: "Report (HTML)" in [b.label for b in a.download_button], timeout=90, what="the report")
     assert not at.error
     html = downloads["report-apptiny-all.html"].decode()
     assert "<h1>TAHSC study &#x27;apptiny&#x27;</h1>" in html and "Learning curves" in html
@@ -35,8 +33,7 @@ def test_report_and_downloads(study_done, tmp_path, monkeypatch, downloads):
     at.radio(key="analysis-scope").set_value("S01").run()
     assert any("No report for this scope yet" in c for c in texts(at.caption))
     button(at, "Build the report").click().run()
-    wait_until(at, lambda a: "report-apptiny-S01.html" in downloads, timeout=90,
-               what="S01's report")
+    wait_until(at, lambda a: "report-apptiny-S01.html" in downloads, timeout=90, what="S01's report")
     assert "subject S01" in downloads["report-apptiny-S01.html"].decode()
 
     # exports, as `tahsc export` writes them
@@ -44,8 +41,7 @@ def test_report_and_downloads(study_done, tmp_path, monkeypatch, downloads):
     wait_until(at, lambda a: "apptiny-csv.zip" in downloads, what="the CSV export")
     with zipfile.ZipFile(io.BytesIO(downloads["apptiny-csv.zip"])) as zf:
         names = set(zf.namelist())
-        assert {"apptiny-csv/episodes.csv", "apptiny-csv/samples.csv",
-                "apptiny-csv/questionnaires.csv"} <= names
+        assert {"apptiny-csv/episodes.csv", "apptiny-csv/samples.csv", "apptiny-csv/questionnaires.csv"} <= names
         episodes = zf.read("apptiny-csv/episodes.csv").decode().splitlines()
     assert len(episodes) == 1 + 6 + 14
     button(at, "Prepare the BIDS export").click().run()

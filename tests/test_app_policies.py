@@ -76,13 +76,15 @@ def test_policies_page(study_done, tmp_path, monkeypatch, downloads):
     # import: a tampered file is refused and writes nothing; a good one (another store's policy,
     # here a new id over the same bytes) is imported
     at.file_uploader(key="import-file").set_value(
-        ("bad.zip", _rezip(exported, policy=b"not the policy"), "application/zip")).run()
+        ("bad.zip", _rezip(exported, policy=b"not the policy"), "application/zip")
+    ).run()
     at.selectbox(key="import-subject").set_value("S01")
     button(at, "Import").click().run()
     assert any("Not imported" in e and "sha256" in e for e in texts(at.error))
     new_id = uuid.uuid4().hex
     at.file_uploader(key="import-file").set_value(
-        ("other.zip", _rezip(exported, meta={"id": new_id, "parent_id": None}), "application/zip"))
+        ("other.zip", _rezip(exported, meta={"id": new_id, "parent_id": None}), "application/zip")
+    )
     at.run()
     button(at, "Import").click().run()
     no_exception(at)

@@ -23,8 +23,7 @@ from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table
 
 __all__ = ["s00_done"]
-COLUMNS = ["subject", "stage", "block", "condition", "epoch", "phase", "episode", "outcome",
-           "duration_s", "reward"]
+COLUMNS = ["subject", "stage", "block", "condition", "epoch", "phase", "episode", "outcome", "duration_s", "reward"]
 
 
 def _wait(pred, timeout=60.0, what=""):
@@ -86,8 +85,10 @@ def test_one_tab_drives_and_the_estop(tmp_path, monkeypatch):
     # next episode has at most a few steps by now)
     live = run.view()["live"]
     assert first_steps > 50 and (live is None or len(live) < first_steps // 2), (first_steps, live)
-    _wait(lambda: run.view()["phase"] == "running" and run.view()["live"] is not None
-          and len(run.view()["live"]) > 5, what="the second episode running")
+    _wait(
+        lambda: run.view()["phase"] == "running" and run.view()["live"] is not None and len(run.view()["live"]) > 5,
+        what="the second episode running",
+    )
 
     # the e-stop from anywhere: the episode stops now, is kept as failed, the session pauses
     assert runner.emergency_stop() == 1
@@ -126,8 +127,10 @@ def test_pause_is_stored_as_a_pause(tmp_path):
     run = runner.ensure_run("apptiny", "S00", "simulated")
     run.set_options(pace=True)
     run.start_block("tab")
-    _wait(lambda: run.view()["phase"] == "running" and run.view()["live"] is not None
-          and len(run.view()["live"]) > 5, what="the first episode running")
+    _wait(
+        lambda: run.view()["phase"] == "running" and run.view()["live"] is not None and len(run.view()["live"]) > 5,
+        what="the first episode running",
+    )
     run.pause("tab")
     run.join(10)
     view = run.view()
@@ -171,8 +174,7 @@ CRASH = textwrap.dedent("""
 def test_killed_mid_episode_resumes_exactly(s00_done, tmp_path):
     data = new_data_dir(tmp_path)
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-c", CRASH, str(data)], stdout=subprocess.PIPE,
-                            text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", CRASH, str(data)], stdout=subprocess.PIPE, text=True, env=env)
     try:
         line = proc.stdout.readline().strip()  # the child gives up after 120 s, so this returns
         assert line == "WAITING", line
@@ -215,8 +217,9 @@ def test_takes_over_a_session_its_process_left_running(s00_done, tmp_path):
     data = copy_of(s00_done, tmp_path)
     with Store.open(data) as store:
         row = store.get_study("apptiny")
-        engine = SubjectEngine(store, "apptiny", "S01", make_participant(
-            parse_protocol(row["protocol_toml"]), int(row["seed"]), "S01"))
+        engine = SubjectEngine(
+            store, "apptiny", "S01", make_participant(parse_protocol(row["protocol_toml"]), int(row["seed"]), "S01")
+        )
         engine.start()  # running, owned by this process; then this engine is dropped
     del engine
     runner = Runner(data)

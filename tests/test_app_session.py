@@ -6,9 +6,23 @@ block, the emergency stop and abort with the PIN."""
 from __future__ import annotations
 
 import pytest
-from app_kit import (PIN, app, awaiting, button, copy_of, idle_or_awaiting, labels,
-                     new_data_dir, no_exception, run_block, s00_done, session_page, start_label,
-                     texts, wait_until)
+from app_kit import (
+    PIN,
+    app,
+    awaiting,
+    button,
+    copy_of,
+    idle_or_awaiting,
+    labels,
+    new_data_dir,
+    no_exception,
+    run_block,
+    s00_done,
+    session_page,
+    start_label,
+    texts,
+    wait_until,
+)
 
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, questionnaires_table
@@ -64,8 +78,7 @@ def test_subject0_through_the_outcome_buttons(tmp_path, monkeypatch):
     button(tab2, "Successful").click().run()
     no_exception(tab2)
     at.run()
-    wait_until(at, lambda a: any("Another tab drives" in w for w in texts(a.warning)),
-               what="the first tab to watch")
+    wait_until(at, lambda a: any("Another tab drives" in w for w in texts(a.warning)), what="the first tab to watch")
 
     # the new tab finishes the block; Subject 0's policy becomes policy-zero
     while True:
@@ -93,8 +106,7 @@ def test_tlx_after_a_test_block_and_restart(s00_done, tmp_path, monkeypatch):
     at.toggle(key="auto-S01").set_value(True).run()  # the simulator labels
     for _ in range(2):  # familiarization, then the first pre block
         button(at, start_label(at)).click().run()
-        wait_until(at, lambda a: start_label(a) is not None and not awaiting(a),
-                   what="the block's end")
+        wait_until(at, lambda a: start_label(a) is not None and not awaiting(a), what="the block's end")
     no_exception(at)
     first = _episodes(data, "S01")
     assert list(first.stage) == ["familiarization"] * 2 + ["pre"] * 2
@@ -226,8 +238,16 @@ def test_emergency_stop_and_abort(s00_done, tmp_path, monkeypatch):
     assert start_label(at) == "Start the block: familiarization · none"
 
 
-@pytest.mark.parametrize("page", ["app_pages/session.py", "app_pages/subjects.py", "app_pages/policies.py",
-                                  "app_pages/analysis.py", "app_pages/settings.py"])
+@pytest.mark.parametrize(
+    "page",
+    [
+        "app_pages/session.py",
+        "app_pages/subjects.py",
+        "app_pages/policies.py",
+        "app_pages/analysis.py",
+        "app_pages/settings.py",
+    ],
+)
 def test_missing_data_directory(tmp_path, monkeypatch, page):
     at = app(tmp_path / "nowhere", monkeypatch, page)
     no_exception(at)

@@ -16,9 +16,13 @@ def test_protocol_files(tmp_path, monkeypatch):
     no_exception(at)
     at.radio(key="proto-src").set_value("path").run()
 
-    bad = write_protocol(tmp_path, APP_TINY.replace("epochs = 1\n  test_every = 1",
-                                                    "epochs = 0\n  test_every = 1")
-                         .replace('name = "pre"', 'name = "pree"'), "bad.toml")
+    bad = write_protocol(
+        tmp_path,
+        APP_TINY.replace("epochs = 1\n  test_every = 1", "epochs = 0\n  test_every = 1").replace(
+            'name = "pre"', 'name = "pree"'
+        ),
+        "bad.toml",
+    )
     at.text_input(key="proto-path").input(str(bad)).run()
     no_exception(at)
     errors = "\n".join(texts(at.error))
@@ -115,9 +119,8 @@ def test_emulated_rig_check(tmp_path, monkeypatch):
 
 
 def test_default_data_directory_is_created(tmp_path, monkeypatch):
-    from streamlit.testing.v1 import AppTest
-
     from app_kit import APP
+    from streamlit.testing.v1 import AppTest
 
     monkeypatch.delenv("TAHSC_DATA", raising=False)
     monkeypatch.chdir(tmp_path)

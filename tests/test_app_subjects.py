@@ -3,8 +3,16 @@ codes, consent, demographics), refusing bad codes, and the list with each subjec
 
 from __future__ import annotations
 
-from app_kit import (PIN, app, button, copy_of, new_data_dir, no_exception, s00_done,  # noqa: F401
-                     study_done, texts)
+from app_kit import (
+    PIN,
+    app,
+    button,
+    copy_of,
+    new_data_dir,
+    no_exception,
+    s00_done,  # noqa: F401
+    texts,
+)
 
 from tahsc.study.pin import check_pin, pin_is_set
 from tahsc.subjects import Store
@@ -109,8 +117,9 @@ def test_an_unexpected_error_is_said_not_shown_as_a_traceback(tmp_path, monkeypa
     at = app(new_data_dir(tmp_path), monkeypatch, "app_pages/subjects.py")
     assert not at.exception
     # in the operator's words: no class name, the details in the log
-    assert any("This page failed: An unexpected problem: the disk is on fire" in e
-               for e in texts(at.error)), texts(at.error)
+    assert any("This page failed: An unexpected problem: the disk is on fire" in e for e in texts(at.error)), texts(
+        at.error
+    )
     assert not any("RuntimeError" in e for e in texts(at.error))
     assert "EMERGENCY STOP" in [b.label for b in at.button]  # the sidebar is still there
 
@@ -166,14 +175,12 @@ def test_report_and_export_run_with_a_withdrawn_subject(study_done, tmp_path):
         store.add_subject("apptiny", "S02")
         sid = store.open_session("S02", rig="sim", study="apptiny")
         store.abort_session(sid, "withdrew")
-    assert main(["subject", "withdraw", "--data", str(data), "--study", "apptiny", "--code",
-                 "S02", "--yes"]) == 0
+    assert main(["subject", "withdraw", "--data", str(data), "--study", "apptiny", "--code", "S02", "--yes"]) == 0
     assert main(["report", "--data", str(data), "--out", str(tmp_path / "report")]) == 0
     html = (tmp_path / "report" / "report.html").read_text()
     assert "(1 more withdrew consent; their data are deleted)" in html  # the header says so
     assert main(["export", "--data", str(data), "--out", str(tmp_path / "csv")]) == 0
-    assert main(["export", "--data", str(data), "--out", str(tmp_path / "bids"),
-                 "--format", "bids"]) == 0
+    assert main(["export", "--data", str(data), "--out", str(tmp_path / "bids"), "--format", "bids"]) == 0
     episodes = (tmp_path / "csv" / "episodes.csv").read_text()
     assert ",S01," in episodes and ",S02," not in episodes
 

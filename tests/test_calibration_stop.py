@@ -11,11 +11,11 @@ from protocol_kit import rig_micro_protocol
 
 from tahsc.controller.training import CalibrationStopped, TrainConfig, calibrate_x
 from tahsc.protocol.engine import SubjectEngine
-from tahsc.rig.assembly import RigConfig
-from tahsc.rig.interface import RecordingStopped
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import make_rig_participant
+from tahsc.rig.assembly import RigConfig
 from tahsc.rig.demos import default_demos
+from tahsc.rig.interface import RecordingStopped
 from tahsc.rig.sim import SimRig
 from tahsc.subjects import Store
 
@@ -24,8 +24,9 @@ def test_calibrate_x_stops_when_asked_and_shows_every_step():
     rig = SimRig(default_demos(), seed=0)
     rows = []
     with pytest.raises(CalibrationStopped, match="episode 1"):
-        calibrate_x(rig, TrainConfig(), should_stop=lambda: len(rows) >= 30,
-                    on_step=lambda i, row: rows.append(row.copy()))
+        calibrate_x(
+            rig, TrainConfig(), should_stop=lambda: len(rows) >= 30, on_step=lambda i, row: rows.append(row.copy())
+        )
     assert len(rows) == 30  # the episode ended at the stop, not at the goal
     forces = np.array(rows)[:, 7:10]
     assert np.linalg.norm(forces, axis=1).max() > 0.1  # random forces were on: the calibration ran

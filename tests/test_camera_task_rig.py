@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from tahsc.controller.episode import EpisodeConfig, run_episode
 from tahsc.controller.camera_task import CameraTask
+from tahsc.controller.episode import EpisodeConfig, run_episode
 from tahsc.rig.emulated import EmulatedRig
 from tahsc.rig.synthetic_camera import SyntheticCamera
 

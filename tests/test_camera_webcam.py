@@ -32,7 +32,7 @@ def decode_counter(img: np.ndarray) -> int:
     value = 0
     for b in range(BITS):
         x0 = 10 + b * (BLOCK_W + 10)
-        if img[20:10 + BLOCK_H - 10, x0 + 10:x0 + BLOCK_W - 10].mean() > 128:
+        if img[20 : 10 + BLOCK_H - 10, x0 + 10 : x0 + BLOCK_W - 10].mean() > 128:
             value |= 1 << b
     return value
 
@@ -97,8 +97,9 @@ def test_frames_come_in_order_and_the_newest_is_returned(tmp_path):
 
 def test_end_of_file_is_a_loss_then_the_camera_reopens(tmp_path):
     path = write_video(tmp_path / "short.avi", 30, fps=100.0)
-    with WebcamCamera(path, backend=cv2.CAP_ANY, warmup_frames=2, reopen_initial_delay_s=0.05,
-                      reopen_max_attempts=3) as cam:
+    with WebcamCamera(
+        path, backend=cv2.CAP_ANY, warmup_frames=2, reopen_initial_delay_s=0.05, reopen_max_attempts=3
+    ) as cam:
         assert cam.read().connection == 0
         assert wait_until(lambda: camera_lost(cam))  # end of the video
         with pytest.raises(RigFault, match="lost"):
@@ -117,8 +118,15 @@ def test_deleted_file_is_a_loss_and_reopening_backs_off_then_gives_up(tmp_path):
         opened_at.append(time.monotonic())
         return cv2.VideoCapture(source, backend)
 
-    cam = WebcamCamera(path, backend=cv2.CAP_FFMPEG, warmup_frames=1, capture_factory=factory,
-                       reopen_max_attempts=4, reopen_initial_delay_s=0.04, reopen_max_delay_s=1.0)
+    cam = WebcamCamera(
+        path,
+        backend=cv2.CAP_FFMPEG,
+        warmup_frames=1,
+        capture_factory=factory,
+        reopen_max_attempts=4,
+        reopen_initial_delay_s=0.04,
+        reopen_max_delay_s=1.0,
+    )
     try:
         cam.read()
         os.remove(path)
@@ -158,8 +166,13 @@ class FreezingCapture:
 
 def test_a_frozen_stream_is_detected_as_stale(tmp_path):
     path = write_video(tmp_path / "frozen.avi", 50, fps=100.0)
-    cam = WebcamCamera(path, backend=cv2.CAP_FFMPEG, warmup_frames=0, stale_timeout_s=0.2,
-                       capture_factory=lambda s, b: FreezingCapture(s, b, n=5))
+    cam = WebcamCamera(
+        path,
+        backend=cv2.CAP_FFMPEG,
+        warmup_frames=0,
+        stale_timeout_s=0.2,
+        capture_factory=lambda s, b: FreezingCapture(s, b, n=5),
+    )
     try:
         assert wait_until(lambda: cam.frames_read == 5)
         cam.frame()  # fresh enough
@@ -253,9 +266,16 @@ def test_a_frozen_read_is_caught_by_the_watchdog_and_close_never_releases_during
         return made[-1]
 
     clock = StepClock()
-    cam = WebcamCamera(path, backend=cv2.CAP_FFMPEG, warmup_frames=0, stale_timeout_s=100.0,
-                       read_timeout_s=0.5, close_timeout_s=0.2, clock=clock,
-                       capture_factory=factory)
+    cam = WebcamCamera(
+        path,
+        backend=cv2.CAP_FFMPEG,
+        warmup_frames=0,
+        stale_timeout_s=100.0,
+        read_timeout_s=0.5,
+        close_timeout_s=0.2,
+        clock=clock,
+        capture_factory=factory,
+    )
     cap = made[0]
     try:
         # the backend's own read timeout is asked for

@@ -80,8 +80,14 @@ def test_reward_never_positive(f, v, x, f_max):
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.lists(st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf),
-                          st.floats(-1e300, 1e300)), min_size=3, max_size=3), st.floats(1e-3, 5))
+@given(
+    st.lists(
+        st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.floats(-1e300, 1e300)),
+        min_size=3,
+        max_size=3,
+    ),
+    st.floats(1e-3, 5),
+)
 def test_force_limit_by_magnitude(values, f_max):
     f = safe_force(np.array(values), f_max)
     assert np.all(np.isfinite(f))

@@ -2,7 +2,6 @@
 
 import io
 import os
-import pickle
 
 import numpy as np
 import pytest
@@ -82,7 +81,7 @@ def test_ddpg_really_learns_a_task_conditioned_push():
     +x for task +1 and along -x for task -1, at full strength."""
     rng = np.random.default_rng(0)
     ag = DDPG(1, 3, DDPGConfig(hidden=(64, 64), batch_size=32, buffer_size=10000), seed=0)
-    for episode in range(40):
+    for _episode in range(40):
         task = rng.choice([-1.0, 1.0], size=(50, 1))
         act = np.array([ag.act(t) for t in task]) + 0.5 * rng.normal(size=(50, 3))
         act /= np.maximum(1.0, np.linalg.norm(act, axis=1, keepdims=True))
@@ -142,8 +141,13 @@ def test_checkpoint_resumes_exactly():
     def make():
         ag = DDPG(7, config=SMALL, seed=4)
         rng = np.random.default_rng(1)
-        ag.buffer.add_batch(rng.normal(size=(300, 7)), rng.uniform(-1, 1, (300, 3)), rng.normal(size=300),
-                            rng.normal(size=(300, 7)), np.zeros(300))
+        ag.buffer.add_batch(
+            rng.normal(size=(300, 7)),
+            rng.uniform(-1, 1, (300, 3)),
+            rng.normal(size=300),
+            rng.normal(size=(300, 7)),
+            np.zeros(300),
+        )
         ag.train(20)
         return ag
 

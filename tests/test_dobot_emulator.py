@@ -116,8 +116,7 @@ def ask(emu: DobotEmulator, clock: ManualClock, request) -> bytes:
     return decode(answer).params
 
 
-def run_until(emu: DobotEmulator, clock: ManualClock, done, step_s: float = 0.001,
-              limit_s: float = 5.0) -> None:
+def run_until(emu: DobotEmulator, clock: ManualClock, done, step_s: float = 0.001, limit_s: float = 5.0) -> None:
     end = clock.t + limit_s
     while not done():
         assert clock.t < end, "the model never got there"
@@ -200,7 +199,9 @@ def test_a_ptp_move_runs_at_the_set_speed_on_the_injected_clock() -> None:
     assert np.allclose(pts[:, [0, 2]], [220.0, 30.0], atol=1e-6), "MOVL: a straight line"
     assert np.allclose(emu.pose_mm(), target, atol=1e-9)
     # the real joint limits: a target the rear arm cannot reach is refused, and nothing moves
-    index = cmd.decode_index(ask(emu, clock, cmd.ptp_cmd_request(cmd.PTPCmd(cmd.PTPMode.MOVJ_XYZ, 150.0, 0.0, 140.0, 0.0))))
+    index = cmd.decode_index(
+        ask(emu, clock, cmd.ptp_cmd_request(cmd.PTPCmd(cmd.PTPMode.MOVJ_XYZ, 150.0, 0.0, 140.0, 0.0)))
+    )
     clock.t += 0.1
     assert Alarm.PLAN_INV_LIMIT in cmd_alarms(ask(emu, clock, cmd.get_alarms_request()))
     assert np.allclose(emu.pose_mm(), target, atol=1e-12)

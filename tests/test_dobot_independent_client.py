@@ -50,7 +50,7 @@ class Client:
                 n = self.buf[start + 2]
                 end = start + 3 + n + 1
                 if len(self.buf) >= end:
-                    payload = self.buf[start + 3:end - 1]
+                    payload = self.buf[start + 3 : end - 1]
                     check = self.buf[end - 1]
                     self.buf = self.buf[end:]
                     assert (sum(payload) + check) % 256 == 0, "bad checksum from the emulator"
@@ -62,8 +62,9 @@ class Client:
             if ready:
                 self.buf += os.read(self.fd, 1024)
 
-    def send(self, cmd_id: int, params: bytes = b"", rw: int = 0, queued: int = 0,
-             timeout_s: float = 2.0) -> bytes | None:
+    def send(
+        self, cmd_id: int, params: bytes = b"", rw: int = 0, queued: int = 0, timeout_s: float = 2.0
+    ) -> bytes | None:
         os.write(self.fd, frame(cmd_id, params, rw, queued))
         while True:
             got = self._read_frame(timeout_s)
@@ -89,8 +90,7 @@ class Client:
 
 @pytest.fixture
 def emulated():
-    proc = subprocess.Popen([TAHSC, "rig", "emulate"], stdout=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen([TAHSC, "rig", "emulate"], stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
         first = proc.stdout.readline().strip()
         assert first.startswith("dobot: /dev/"), first

@@ -209,9 +209,7 @@ def test_parser_resyncs_after_false_header() -> None:
 
 def test_parser_recovers_every_frame_from_noise() -> None:
     rng = random.Random(1234)
-    frames = [
-        cmd.cp_cmd_request(rng.uniform(-5, 5), rng.uniform(-5, 5), 0.0, 50.0) for _ in range(50)
-    ]
+    frames = [cmd.cp_cmd_request(rng.uniform(-5, 5), rng.uniform(-5, 5), 0.0, 50.0) for _ in range(50)]
     stream = bytearray()
     for req in frames:
         stream += bytes(rng.randrange(256) for _ in range(rng.randrange(0, 12)))

@@ -83,9 +83,7 @@ def drive(slave: DobotSlave, velocity, duration_s: float, emulator: DobotEmulato
     return np.array(times), np.array(velocities), truth
 
 
-def integrated(
-    p0: np.ndarray, times: np.ndarray, velocities: np.ndarray, t: float, hold_s: float
-) -> np.ndarray:
+def integrated(p0: np.ndarray, times: np.ndarray, velocities: np.ndarray, t: float, hold_s: float) -> np.ndarray:
     """The commanded position at t: each command held until the next one or for hold_s."""
     p = p0.copy()
     for i, (ti, vi) in enumerate(zip(times, velocities)):
@@ -202,9 +200,7 @@ def assert_no_segment_during_a_stop(emulator: DobotEmulator) -> None:
 
 
 @pytest.mark.parametrize("speed", [70.0, 150.0])
-def test_stop_stops_the_arm_where_it_is(
-    slave: DobotSlave, emulator: DobotEmulator, speed: float
-) -> None:
+def test_stop_stops_the_arm_where_it_is(slave: DobotSlave, emulator: DobotEmulator, speed: float) -> None:
     drive(slave, [0.0, speed, 0.0], 0.5)
     v_req = emulator.speed_mm_s()
     p_req = emulator.pose_mm()
@@ -218,12 +214,12 @@ def test_stop_stops_the_arm_where_it_is(
     assert v_req > 0.8 * speed, f"the arm ran at {v_req:.0f} mm/s, not near {speed:.0f}"
     # The physics, exactly, from the emulator's record of the force stop (242): from there the
     # arm only brakes, v^2 / 2d, whatever the scheduler does.
-    [stop] = [f for f in emulator.received() if f.cmd_id == CommandId.QUEUED_CMD_FORCE_STOP_EXEC
-              and f.time_s >= t0]
+    [stop] = [f for f in emulator.received() if f.cmd_id == CommandId.QUEUED_CMD_FORCE_STOP_EXEC and f.time_s >= t0]
     d = emulator.config.force_stop_decel_mm_s2
     braked = float(np.linalg.norm(p_end - np.asarray(stop.pose_mm)))
     assert braked <= stop.speed_mm_s**2 / (2 * d) + 1e-6, (
-        f"{braked:.3f} mm after the force stop at {stop.speed_mm_s:.0f} mm/s")
+        f"{braked:.3f} mm after the force stop at {stop.speed_mm_s:.0f} mm/s"
+    )
     # The latency of the request is the scheduler's: 25 ms on a quiet machine (docs/rig.md), a
     # bound that holds beside a CPU-bound process here, and the distance it allows.
     latency = stop.time_s - t0
@@ -246,9 +242,7 @@ def test_stop_stops_the_arm_where_it_is(
 
 
 @pytest.mark.parametrize("speed", [70.0, 150.0])
-def test_the_hold_timeout_stops_the_arm_where_it_is(
-    slave: DobotSlave, emulator: DobotEmulator, speed: float
-) -> None:
+def test_the_hold_timeout_stops_the_arm_where_it_is(slave: DobotSlave, emulator: DobotEmulator, speed: float) -> None:
     cfg = slave.config
     times, _, _ = drive(slave, [0.0, speed, 0.0], 0.5)
     deadline = times[-1] + cfg.command_timeout_s
@@ -315,9 +309,7 @@ def test_outside_the_box_only_moves_back_in(slave: DobotSlave, emulator: DobotEm
     assert emulator.pose_mm()[1] < 155.0, "back towards the box, without a jump"
 
 
-def test_non_finite_velocity_never_reaches_the_arm(
-    slave: DobotSlave, emulator: DobotEmulator
-) -> None:
+def test_non_finite_velocity_never_reaches_the_arm(slave: DobotSlave, emulator: DobotEmulator) -> None:
     bad = iter([np.nan, np.inf, -np.inf] * 20)
     drive(slave, lambda t: [next(bad), 0.0, 10.0], 0.3)
     time.sleep(0.15)
@@ -348,7 +340,7 @@ def test_alarm_surfaces_as_rig_fault_and_clears(slave: DobotSlave, emulator: Dob
     ids = [f.cmd_id for f in emulator.received()]
     stop = len(ids) - 1 - ids[::-1].index(CommandId.QUEUED_CMD_FORCE_STOP_EXEC)
     assert ids[stop + 1] == CommandId.QUEUED_CMD_CLEAR
-    assert set(ids[stop + 2:]) <= {CommandId.GET_POSE}, "then only waits for rest: no restart"
+    assert set(ids[stop + 2 :]) <= {CommandId.GET_POSE}, "then only waits for rest: no restart"
     assert emulator.speed_mm_s() == 0.0, "at rest when the fault surfaces"
     slave.stop()  # the episode loop's fault path: must not raise
     slave.clear_fault()

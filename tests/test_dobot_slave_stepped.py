@@ -24,8 +24,13 @@ class Stepped:
         self.clock = ManualClock(100.0)
         self.emulator = DobotEmulator(EmulatorConfig(start_pose_mm=START_MM), clock=self.clock)
         self.port = EmulatorPort(self.emulator, self.clock)
-        self.slave = DobotSlave(DobotConfig(port="in-process emulator", **config), clock=self.clock,
-                                open_port=self.port.open_port, threaded=False, sleep=self.clock.advance)
+        self.slave = DobotSlave(
+            DobotConfig(port="in-process emulator", **config),
+            clock=self.clock,
+            open_port=self.port.open_port,
+            threaded=False,
+            sleep=self.clock.advance,
+        )
 
     def run(self, seconds: float, velocity: tuple[float, float, float] | None = None) -> None:
         """Command `velocity` (None: nothing) every 10 ms (the rig's loop), and step the slave

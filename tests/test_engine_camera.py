@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from protocol_kit import KEY, crash, tiny_protocol
 
 from tahsc.controller.policy_file import load_policy, policy_bytes
 from tahsc.controller.task_detector import RandomFeaturesWarning, TaskDetector
@@ -26,12 +27,13 @@ from tahsc.protocol.study import create_simulated_study, make_participant, run_s
 from tahsc.rig.camera import load_task_image
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, crash, tiny_protocol
 
 torch.set_num_threads(1)
 
-CAMERA = ('[task]\nsource = "camera"\n[hyperparameters]\ntask_head_prefit_steps = 300\n'
-          '[hyperparameters.ddpg]\nhidden = [64, 64]\nbatch_size = 32\nbuffer_size = 5000\n')
+CAMERA = (
+    '[task]\nsource = "camera"\n[hyperparameters]\ntask_head_prefit_steps = 300\n'
+    "[hyperparameters.ddpg]\nhidden = [64, 64]\nbatch_size = 32\nbuffer_size = 5000\n"
+)
 """The tiny protocol with the camera task source; a short prefit of the task head, small networks
 and a small replay buffer (518-wide observations: the default 200 000 would take 0.8 GB)."""
 
@@ -96,7 +98,10 @@ def test_the_task_source_field_is_validated_and_given_stays_the_default() -> Non
     # the feature statistics need two unassisted first frames before training
     few = camera_protocol().replace("epochs = 1\ndemos_per_direction", "epochs = 0\ndemos_per_direction", 1)
     few = few.replace("calibration_episodes = 2", "calibration_episodes = 1")
-    with pytest.raises(ProtocolError, match=r"cam.toml: familiarization: the camera task source .* needs at least 2, this protocol has 1"):
+    with pytest.raises(
+        ProtocolError,
+        match=r"cam.toml: familiarization: the camera task source .* needs at least 2, this protocol has 1",
+    ):
         parse_protocol(few, "cam.toml")
 
 
@@ -114,12 +119,16 @@ def test_every_episode_stores_its_task_image_and_the_session_its_detector(study:
         for s in store.list_sessions():
             cam = s["engine_state"]["camera"]
             assert {k: v for k, v in cam["detector"].items() if k != "kernels"} == {
-                "mode": "first", "feature_dim": 512, "input_px": 160,
-                "weights": {"source": "random", "seed": 0}}
+                "mode": "first",
+                "feature_dim": 512,
+                "input_px": 160,
+                "weights": {"source": "random", "seed": 0},
+            }
             assert len(cam["detector"]["kernels"]) == 13
             # the statistics' and the auxiliary loss' episodes: 2 calibration + 2 familiarization
-            assert [x["source"] for x in cam["calibration"] + cam["examples"]] == \
-                ["calibration"] * 2 + ["familiarization"] * 2
+            assert [x["source"] for x in cam["calibration"] + cam["examples"]] == ["calibration"] * 2 + [
+                "familiarization"
+            ] * 2
             assert all((study / x["image"]).exists() for x in cam["calibration"] + cam["examples"])
 
 
@@ -142,16 +151,28 @@ def test_the_stored_policy_says_camera_and_carries_the_statistics_of_the_unassis
     # the standardisation in the policy file = the statistics of S00's calibration and
     # familiarization first frames, recomputed here from the stored task images
     det = detector()
-    feats = np.array([det.features(load_task_image(study / x["image"]))
-                      for x in cam["calibration"] + cam["examples"]], dtype=np.float64)
+    feats = np.array(
+        [det.features(load_task_image(study / x["image"])) for x in cam["calibration"] + cam["examples"]],
+        dtype=np.float64,
+    )
     mean, std = feature_statistics(feats, "per-feature")
     ti = loaded.actor.task_input
     np.testing.assert_allclose(ti.feat_mean.numpy(), mean, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ti.feat_std.numpy(), std, rtol=1e-5, atol=1e-5)
+
     # the head was prefit (it starts at zero) and tells the directions apart on the
     # familiarization frames it was fitted on (the user went +1, then -1)
-    code = lambda f: float(ti.head((torch.from_numpy(det.features(load_task_image(study / f)))  # noqa: E731
-                                    - ti.feat_mean) / ti.feat_std).detach())
+    def code(f):
+        return float(
+            ti.head(
+                (
+                    torch.from_numpy(det.features(load_task_image(study / f)))  # noqa: E731
+                    - ti.feat_mean
+                )
+                / ti.feat_std
+            ).detach()
+        )
+
     fam = [code(x["image"]) for x in cam["examples"]]
     assert fam[0] > 0.5 and fam[1] < -0.5, fam
 
@@ -186,31 +207,46 @@ def _policy_of(task_source: str, detector_seed: int = 0) -> bytes:
     config = TrainConfig()
     if task_source == "camera":
         ctrl = RLController(config, 0, obs_dim=518, feature_dim=512)
-        meta = {"architecture": {"task_source": "camera", "task_dim": 1},
-                "task_detector": {"mode": "first", "feature_dim": 512, "input_px": 160,
-                                  "weights": {"source": "random", "seed": detector_seed}}}
+        meta = {
+            "architecture": {"task_source": "camera", "task_dim": 1},
+            "task_detector": {
+                "mode": "first",
+                "feature_dim": 512,
+                "input_px": 160,
+                "weights": {"source": "random", "seed": detector_seed},
+            },
+        }
     else:
         ctrl = RLController(config, 0)
         meta = {"architecture": {"task_source": "given", "task_dim": 1}}
     return policy_bytes(ctrl.agent.actor, {"omega_mm": 320.0, **meta})
 
 
-@pytest.mark.parametrize("study_source, policy, message", [
-    ("camera", ("given", 0), r"trained with the given task source, but study 'refuse' uses the camera one"),
-    ("given", ("camera", 0), r"trained with the camera task source, but study 'refuse' uses the given one"),
-    ("camera", ("camera", 7), r"trained on the features of the task detector on random VGG16 weights "
-                              r"\(seed 7\).*this study's detector runs on random VGG16 weights \(seed 0\)"),
-])
+@pytest.mark.parametrize(
+    "study_source, policy, message",
+    [
+        ("camera", ("given", 0), r"trained with the given task source, but study 'refuse' uses the camera one"),
+        ("given", ("camera", 0), r"trained with the camera task source, but study 'refuse' uses the given one"),
+        (
+            "camera",
+            ("camera", 7),
+            r"trained on the features of the task detector on random VGG16 weights "
+            r"\(seed 7\).*this study's detector runs on random VGG16 weights \(seed 0\)",
+        ),
+    ],
+)
 def test_a_policy_zero_of_another_task_source_or_detector_is_refused_before_anything_is_written(
-        tmp_path: Path, study_source: str, policy: tuple[str, int], message: str) -> None:
+    tmp_path: Path, study_source: str, policy: tuple[str, int], message: str
+) -> None:
     text = camera_protocol() if study_source == "camera" else tiny_protocol(3)
     data = new_study(tmp_path, "refuse", n_subjects=1, text=text)
     with Store.open(data) as store:
         pid = store.add_policy("S00", _policy_of(*policy), {"note": "imported"}, study="refuse")
         store.mark_policy_zero(pid)
         row = store.get_study("refuse")
-        engine = SubjectEngine(store, "refuse", "S01",
-                               make_participant(parse_protocol(row["protocol_toml"]), row["seed"], "S01"))
+        engine = SubjectEngine(
+            store, "refuse", "S01", make_participant(parse_protocol(row["protocol_toml"]), row["seed"], "S01")
+        )
         with pytest.raises(EngineError, match=message):
             engine.start()
         assert store.list_sessions("S01") == []  # refused before a session was opened
@@ -290,20 +326,24 @@ def test_a_session_is_not_resumed_on_another_detector(tmp_path: Path) -> None:
         store.set_engine_state(s["id"], state)
         engine.pause()
         again = SubjectEngine(store, "other", "S00", make_participant(protocol, row["seed"], "S00"))
-        with pytest.raises(EngineError, match=r"started with the task detector on random VGG16 "
-                                              r"weights \(seed 7\).*runs on random VGG16 weights \(seed 0\)"):
+        with pytest.raises(
+            EngineError,
+            match=r"started with the task detector on random VGG16 "
+            r"weights \(seed 7\).*runs on random VGG16 weights \(seed 0\)",
+        ):
             again.start()
         (s,) = store.list_sessions("S00")
         assert s["status"] == "paused" and s["engine_state"]["cursor"] == 0
 
 
 def test_a_subject_fine_tuning_policy_zero_starts_from_its_head_and_statistics(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """`init = "policy-zero"` with the camera: the subject's controller starts from policy-zero's
     actor and its task head and feature statistics (what its actor was trained on), not from
     statistics of the subject's own frames; the auxiliary examples are the subject's own
     unassisted episodes; the stored policy names policy-zero as its parent."""
-    text = camera_protocol(5).replace('  train = true\n', '  train = true\n  init = "policy-zero"\n', 1)
+    text = camera_protocol(5).replace("  train = true\n", '  train = true\n  init = "policy-zero"\n', 1)
     assert text.count('init = "policy-zero"') == 1
     data = new_study(tmp_path, "tune", n_subjects=1, text=text)
     seen: dict[str, dict] = {}
@@ -314,9 +354,11 @@ def test_a_subject_fine_tuning_policy_zero_starts_from_its_head_and_statistics(
         a = ctrl.agent
         seen[self.ctx.subject] = {
             "from_policy_zero": from_policy_zero,
-            "mean": a.actor.task_input.feat_mean.clone(), "std": a.actor.task_input.feat_std.clone(),
+            "mean": a.actor.task_input.feat_mean.clone(),
+            "std": a.actor.task_input.feat_std.clone(),
             "critic_mean": a.critic.task_input.feat_mean.clone(),
-            "examples": len(a._aux_feats), "own_examples": len(self.task_examples()),
+            "examples": len(a._aux_feats),
+            "own_examples": len(self.task_examples()),
             "actor_head": {k: v.clone() for k, v in a.actor.task_input.head.state_dict().items()},
         }
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from tahsc.controller.episode import EpisodeConfig
-from tahsc.simstudy.evaluation import push_along_path
 from tahsc.rig.sim import SimRig
+from tahsc.simstudy.evaluation import push_along_path
 
 
 def test_push_along_path_signs_and_spread():
@@ -19,8 +19,9 @@ def test_push_along_path_signs_and_spread():
     assert all(v is not None and v >= 0.0 for v in towards_x["se"].values())
 
     # the task code is the last observation entry (given task source): pushing along it helps both ways
-    along_task = push_along_path(SimRig(seed=3), lambda obs: np.array([0.5 * obs[6], 0.0, 0.0]), cfg,
-                                 episodes_per_direction=3)
+    along_task = push_along_path(
+        SimRig(seed=3), lambda obs: np.array([0.5 * obs[6], 0.0, 0.0]), cfg, episodes_per_direction=3
+    )
     assert along_task["+1"] > 0.0 and along_task["-1"] > 0.0
     assert along_task["+1"] == pytest.approx(towards_x["+1"], abs=0.1)  # the same push in direction +1
 

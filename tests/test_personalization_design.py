@@ -12,6 +12,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
+from protocol_kit import KEY, PERSONALIZATION_STAGES, crash, protocol_toml
 
 from tahsc.controller.policy_file import load_policy
 from tahsc.protocol.engine import EngineError, SubjectEngine
@@ -37,16 +38,24 @@ from tahsc.protocol.study import (
 )
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, PERSONALIZATION_STAGES, crash, protocol_toml
 
 torch.set_num_threads(1)
+
 
 def tinyp(seed: int = 2, k: int = 3, spread: float | None = None) -> str:
     """The personalization design in miniature: no pre-test, one training epoch, a post-test of
     all three conditions (counterbalanced), K = `k` candidates, small networks, short demos."""
-    return protocol_toml("tinyp", seed, stages=PERSONALIZATION_STAGES, demos_per_direction=2,
-                         calibration_episodes=1, policy_zero_seeds=k, spread=spread,
-                         primary="post:own vs post:policy-zero", small_networks=True)
+    return protocol_toml(
+        "tinyp",
+        seed,
+        stages=PERSONALIZATION_STAGES,
+        demos_per_direction=2,
+        calibration_episodes=1,
+        policy_zero_seeds=k,
+        spread=spread,
+        primary="post:own vs post:policy-zero",
+        small_networks=True,
+    )
 
 
 def make_study(tmp: Path, text: str, n_subjects: int, **kwargs) -> Path:
@@ -63,8 +72,7 @@ def completed(data: Path) -> dict[tuple, tuple]:
         e = episodes_table(store)
     e = e[e.outcome != "failed"]
     assert not e.duplicated(KEY).any()
-    return {tuple(r[k] for k in KEY): (r.reward, r.duration_s, r.outcome, r.policy_id != "")
-            for _, r in e.iterrows()}
+    return {tuple(r[k] for k in KEY): (r.reward, r.duration_s, r.outcome, r.policy_id != "") for _, r in e.iterrows()}
 
 
 # ---- the Latin square -------------------------------------------------------------------------
@@ -75,7 +83,7 @@ def test_three_conditions_get_a_full_latin_square_every_three_subjects(seed: int
     assert sorted(b.condition for b in post.blocks) == ["none", "own", "policy-zero"]
     orders = [condition_order(subject_plan(p, ROLE_SUBJECT, i, seed)) for i in range(1, 13)]
     for start in range(0, 12, 3):  # S01-S03, S04-S06, ...: each condition once in each position
-        square = orders[start:start + 3]
+        square = orders[start : start + 3]
         for position in range(3):
             assert sorted(o[position] for o in square) == ["none", "own", "policy-zero"], (seed, start)
     six = orders[:6]  # S01-S06: the whole Williams design, every ordered pair equally often
@@ -84,8 +92,7 @@ def test_three_conditions_get_a_full_latin_square_every_three_subjects(seed: int
     assert orders[6:12] == six  # then it repeats
     rows = [counterbalance_row_index(3, i, seed) for i in range(1, 7)]
     assert sorted(rows) == list(range(6))
-    assert all(list(o) == [post.blocks[j].condition for j in williams_rows(3)[r]]
-               for o, r in zip(six, rows))
+    assert all(list(o) == [post.blocks[j].condition for j in williams_rows(3)[r]] for o, r in zip(six, rows))
 
 
 def test_two_blocks_keep_their_old_rotation() -> None:
@@ -106,8 +113,7 @@ def test_the_shipped_personalization_protocols_design() -> None:
         one = subject_plan(p, ROLE_SUBJECT, 1, p.seed)
         train = lambda plan: [b for s in plan for b in s["blocks"] if b["train"]]  # noqa: E731
         # every candidate run has the subject's own training budget
-        assert all({k: v for k, v in b.items() if k != "candidate"} == train(one)[0]
-                   for b in train(zero))
+        assert all({k: v for k, v in b.items() if k != "candidate"} == train(one)[0] for b in train(zero))
         assert len(train(zero)) == p.policy_zero.seeds
     paper = load_protocol(shipped_protocol("paper"))
     assert paper.policy_zero.seeds == 1 and paper.analysis.primary is None
@@ -118,8 +124,9 @@ def test_the_primary_contrast_must_be_a_planned_one_naming_the_valid_ones() -> N
     with pytest.raises(ProtocolError) as e:
         parse_protocol(bad, "mine.toml")
     msg = str(e.value)
-    assert msg.startswith("mine.toml: analysis.primary: 'post:own vs post:policy zero' is not a "
-                          "planned contrast; use one of: ")
+    assert msg.startswith(
+        "mine.toml: analysis.primary: 'post:own vs post:policy zero' is not a planned contrast; use one of: "
+    )
     assert "'post:own vs post:policy-zero'" in msg and "'post:own vs post:none'" in msg
     with pytest.raises(ProtocolError, match="analysis.primary: must be a valid string"):
         parse_protocol(tinyp().replace('"post:own vs post:policy-zero"', "3"), "mine.toml")
@@ -128,20 +135,24 @@ def test_the_primary_contrast_must_be_a_planned_one_naming_the_valid_ones() -> N
     assert parse_protocol(paper + '\n[analysis]\nprimary = "post:own vs pre:policy-zero"\n')
     with pytest.raises(ProtocolError) as e:  # a planned contrast, but not in this design
         parse_protocol(paper + '\n[analysis]\nprimary = "post:own vs post:policy-zero"\n', "p.toml")
-    assert str(e.value) == ("p.toml: analysis.primary: this protocol's test stages never run "
-                            "post:policy-zero, so 'post:own vs post:policy-zero' cannot be tested; "
-                            "add that block or name another contrast")
+    assert str(e.value) == (
+        "p.toml: analysis.primary: this protocol's test stages never run "
+        "post:policy-zero, so 'post:own vs post:policy-zero' cannot be tested; "
+        "add that block or name another contrast"
+    )
 
 
-@pytest.mark.parametrize("field,value,expected", [
-    ("seeds", "0", "policy_zero.seeds: must be >= 1, got 0"),
-    ("seeds", "2.5", "policy_zero.seeds: must be a valid integer, got float 2.5"),
-    ("spread", "-0.5", "simulation.spread: must be >= 0.0, got -0.5"),
-    ("spread", '"wide"', "simulation.spread: must be a valid number, got str 'wide'"),
-])
+@pytest.mark.parametrize(
+    "field,value,expected",
+    [
+        ("seeds", "0", "policy_zero.seeds: must be >= 1, got 0"),
+        ("seeds", "2.5", "policy_zero.seeds: must be a valid integer, got float 2.5"),
+        ("spread", "-0.5", "simulation.spread: must be >= 0.0, got -0.5"),
+        ("spread", '"wide"', "simulation.spread: must be a valid number, got str 'wide'"),
+    ],
+)
 def test_bad_seeds_and_spread_are_refused_naming_the_field(field: str, value: str, expected: str) -> None:
-    text = tinyp(spread=1.0).replace(f"{field} = {3 if field == 'seeds' else 1.0}",
-                                     f"{field} = {value}")
+    text = tinyp(spread=1.0).replace(f"{field} = {3 if field == 'seeds' else 1.0}", f"{field} = {value}")
     with pytest.raises(ProtocolError) as e:
         parse_protocol(text, "mine.toml")
     assert str(e.value) == f"mine.toml: {expected}"
@@ -151,8 +162,9 @@ def test_with_spread_writes_the_spread_into_the_stored_protocol() -> None:
     for text in (tinyp(), tinyp(spread=2.0), tinyp().replace("[simulation]\nduration_scale = 0.5\n", "")):
         out = with_spread(text, 0.0, "t.toml")
         assert parse_protocol(out).simulation.spread == 0.0
-        assert parse_protocol(out).model_dump(exclude={"simulation"}) == \
-            parse_protocol(text).model_dump(exclude={"simulation"})
+        assert parse_protocol(out).model_dump(exclude={"simulation"}) == parse_protocol(text).model_dump(
+            exclude={"simulation"}
+        )
     with pytest.raises(ValueError, match="--spread must be a number >= 0"):
         with_spread(tinyp(), -1.0)
 
@@ -161,7 +173,7 @@ def test_candidate_assignment_is_random_balanced_and_one_candidate_for_k_1() -> 
     p3, p1 = parse_protocol(tinyp(k=3)), parse_protocol(tinyp(k=1))
     got = [policy_zero_candidate(p3, i, 0) for i in range(1, 301)]
     assert got == [policy_zero_candidate(p3, i, 0) for i in range(1, 301)]  # seeded
-    blocks = [tuple(got[j:j + 3]) for j in range(0, 300, 3)]
+    blocks = [tuple(got[j : j + 3]) for j in range(0, 300, 3)]
     assert all(sorted(b) == [0, 1, 2] for b in blocks)  # every 3 subjects meet every candidate
     # in a random order per block: all six orders occur, none more than chance allows (100 blocks)
     counts = {b: blocks.count(b) for b in set(blocks)}
@@ -174,16 +186,21 @@ def test_each_candidate_run_starts_from_the_practice_state_before_training() -> 
     p = parse_protocol(tinyp(k=3))
     zero, one = subject_plan(p, ROLE_POLICY_ZERO, 0, 2), subject_plan(p, ROLE_SUBJECT, 1, 2)
     zslots = plan_slots(zero)
-    firsts = [min(s.index for s in zslots if s.stage == "training" and
-                  zero[s.stage_index]["blocks"][s.block]["candidate"] == c) for c in range(3)]
+    firsts = [
+        min(
+            s.index
+            for s in zslots
+            if s.stage == "training" and zero[s.stage_index]["blocks"][s.block]["candidate"] == c
+        )
+        for c in range(3)
+    ]
     first_own = min(s.index for s in plan_slots(one) if s.stage == "training")
     assert [practice_episodes(zero, i) for i in firsts] == [first_own] * 3 == [2] * 3
     assert list(candidate_ends(zero)) == [0, 1, 2]
     paper = load_protocol(shipped_protocol("paper"))  # K = 1: practice = episodes done
     plan = subject_plan(paper, ROLE_POLICY_ZERO, 0, 0)
     assert "candidate" not in json.dumps(plan)
-    assert [practice_episodes(plan, i) for i in range(len(plan_slots(plan)))] == \
-        list(range(len(plan_slots(plan))))
+    assert [practice_episodes(plan, i) for i in range(len(plan_slots(plan)))] == list(range(len(plan_slots(plan))))
 
 
 # ---- a whole study with K candidates ----------------------------------------------------------
@@ -209,8 +226,13 @@ def test_subject_zero_trains_k_candidates_each_stored_with_its_lineage(k3_study:
             trained = eps[eps.episode_id.isin(p["trained_on_episode_ids"])]
             # each candidate learnt from its own run's training episodes only, all of them
             assert set(trained.block) == {c} and set(trained.phase) == {"train"}
-            mine = eps[(eps.subject == "S00") & (eps.stage == "training") & (eps.block == c)
-                       & (eps.phase == "train") & (eps.outcome != "failed")]
+            mine = eps[
+                (eps.subject == "S00")
+                & (eps.stage == "training")
+                & (eps.block == c)
+                & (eps.phase == "train")
+                & (eps.outcome != "failed")
+            ]
             assert sorted(p["trained_on_episode_ids"]) == sorted(mine.episode_id)
             assert store.policy_lineage(p["id"])[-1]["id"] == p["id"]  # from scratch: no parent
             first = int(mine.episode_id.min())
@@ -232,8 +254,7 @@ def test_each_subject_meets_the_candidate_assigned_to_them_recorded_everywhere(k
     assert plan["policy_zero_seeds"] == 3 and plan["spread"] == 0.0
     protocol = parse_protocol(tinyp(seed=2, k=3, spread=0.0))
     with Store.open(k3_study) as store:
-        by_candidate = {p["meta"]["policy_zero_candidate"]: p["id"]
-                        for p in store.list_policies("S00", study="tinyp")}
+        by_candidate = {p["meta"]["policy_zero_candidate"]: p["id"] for p in store.list_policies("S00", study="tinyp")}
         eps = episodes_table(store, "tinyp")
         seen = set()
         for code, index in (("S01", 1), ("S02", 2), ("S03", 3), ("S04", 4)):
@@ -260,8 +281,7 @@ def test_each_subject_meets_the_candidate_assigned_to_them_recorded_everywhere(k
 
 def test_spread_zero_makes_every_subject_subject_zeros_twin(k3_study: Path) -> None:
     with Store.open(k3_study) as store:
-        traits = {s["subject"]: s["engine_state"]["participant"]["traits"]
-                  for s in store.list_sessions(study="tinyp")}
+        traits = {s["subject"]: s["engine_state"]["participant"]["traits"] for s in store.list_sessions(study="tinyp")}
     strip = lambda t: {k: v for k, v in t.items() if k != "index"}  # noqa: E731
     assert all(strip(t) == strip(traits["S00"]) for t in traits.values())
 
@@ -321,8 +341,15 @@ def test_a_killed_study_with_three_candidates_resumes_to_the_same_episodes(k3_st
     s0 = eps[eps.subject == "S00"].sort_values("episode_id").reset_index(drop=True)
     n = s0.episode_id.map(steps)
     before = dict(zip(s0.episode_id, n.cumsum() - n))  # control steps before each of S00's episodes
-    run = lambda c, phase: list(s0[(s0.stage == "training") & (s0.block == c)  # noqa: E731
-                                   & (s0.phase == phase)].episode_id)
+
+    def run(c, phase):
+        return list(
+            s0[
+                (s0.stage == "training")
+                & (s0.block == c)  # noqa: E731
+                & (s0.phase == phase)
+            ].episode_id
+        )
 
     data = make_study(tmp_path, tinyp(seed=2, k=3, spread=0.0), 4)
     # 1. inside candidate 0's testing epoch, after its run's checkpoints
@@ -348,35 +375,50 @@ def test_a_killed_study_with_three_candidates_resumes_to_the_same_episodes(k3_st
     for key in expected:  # exact: same returns and durations
         assert got[key] == expected[key], key
     with Store.open(k3_study) as a, Store.open(data) as b:
+
         def pols(s: Store) -> list[tuple]:  # weights and metadata (but the git commit: others commit)
             out = []
             for p in s.list_policies():
                 loaded = load_policy(s.load_policy_bytes(p["id"]))
                 meta = {k: v for k, v in loaded.metadata.items() if k != "code_version"}
-                out.append((p["subject"], p["meta"].get("policy_zero_candidate") or 0,
-                            json.dumps(meta, sort_keys=True),
-                            [t.numpy().tobytes() for t in loaded.actor.state_dict().values()]))
+                out.append(
+                    (
+                        p["subject"],
+                        p["meta"].get("policy_zero_candidate") or 0,
+                        json.dumps(meta, sort_keys=True),
+                        [t.numpy().tobytes() for t in loaded.actor.state_dict().values()],
+                    )
+                )
             return sorted(out, key=lambda r: r[:2])
+
         assert pols(a) == pols(b)  # the same policies, bit for bit, and no duplicate
-        used = lambda s: sorted(episodes_table(s, "tinyp").query("condition == 'policy-zero'")  # noqa: E731
-                                .merge(pd.DataFrame([(p["id"], p["subject"], p["version"])
-                                                     for p in s.list_policies()],
-                                                    columns=["policy_id", "owner", "version"]))
-                                [["subject", "owner", "version"]].drop_duplicates()
-                                .itertuples(index=False))
+
+        def used(s):
+            return sorted(
+                episodes_table(s, "tinyp")
+                .query("condition == 'policy-zero'")  # noqa: E731
+                .merge(
+                    pd.DataFrame(
+                        [(p["id"], p["subject"], p["version"]) for p in s.list_policies()],
+                        columns=["policy_id", "owner", "version"],
+                    )
+                )[["subject", "owner", "version"]]
+                .drop_duplicates()
+                .itertuples(index=False)
+            )
+
         assert used(a) == used(b)  # every subject met the same candidate
 
 
 def test_fine_tuning_starts_from_the_subjects_own_candidate(tmp_path: Path) -> None:
     # init = "policy-zero" with K = 2: each subject fine-tunes the candidate they were assigned
     # (seed 6 gives S01 candidate 1 and S02 candidate 0), and the lineage says so
-    text = tinyp(seed=6, k=2).replace("  test_every = 1\n", "  test_every = 1\n  init = \"policy-zero\"\n")
+    text = tinyp(seed=6, k=2).replace("  test_every = 1\n", '  test_every = 1\n  init = "policy-zero"\n')
     data = make_study(tmp_path, text, 2)
     assert run_simulated_study(data)[0].complete
     protocol = parse_protocol(text)
     with Store.open(data) as store:
-        candidates = {p["meta"]["policy_zero_candidate"]: p["id"]
-                      for p in store.list_policies("S00", study="tinyp")}
+        candidates = {p["meta"]["policy_zero_candidate"]: p["id"] for p in store.list_policies("S00", study="tinyp")}
         parents = []
         for code, index in (("S01", 1), ("S02", 2)):
             (own,) = store.list_policies(code, study="tinyp")

@@ -8,8 +8,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tahsc.protocol.ceiling import (CEILING_COLUMNS, PathField, ceiling_table, mean_path, population_subject,
-                              write_ceiling)
+from tahsc.protocol.ceiling import (
+    CEILING_COLUMNS,
+    PathField,
+    ceiling_table,
+    mean_path,
+    population_subject,
+    write_ceiling,
+)
 from tahsc.protocol.schema import load_protocol, shipped_protocol
 from tahsc.protocol.study import simulated_subject
 from tahsc.rig.demos import Demo, DemoSet, DemoStyle
@@ -45,8 +51,7 @@ def test_own_field_beats_no_assistance_and_subject_zeros_field(tmp_path) -> None
     assert list(table["subject"]) == ["S01", "S02"]
     assert (table["own_field_s"] < table["none_s"]).all()
     assert (table["own_field_s"] <= table["subject0_field_s"]).all()
-    np.testing.assert_allclose(table["personal_gain_s"],
-                               table["subject0_field_s"] - table["own_field_s"])
+    np.testing.assert_allclose(table["personal_gain_s"], table["subject0_field_s"] - table["own_field_s"])
 
 
 def test_at_spread_zero_there_is_nothing_personal_to_gain(tmp_path) -> None:
@@ -76,8 +81,25 @@ def test_the_ceiling_runs_the_protocols_episode_settings(tmp_path) -> None:
 def test_cli_prints_the_table_and_writes_csv_and_figure(tmp_path, capsys) -> None:
     _, path = _protocol(tmp_path)
     out = tmp_path / "ceiling"
-    assert main(["population", "ceiling", "--protocol", str(path), "--subjects", "1",
-                 "--spread", "0.5", "--epochs", "1", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "population",
+                "ceiling",
+                "--protocol",
+                str(path),
+                "--subjects",
+                "1",
+                "--spread",
+                "0.5",
+                "--epochs",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "S01" in printed and "personal gain" in printed
     csv = pd.read_csv(out / "ceiling.csv")
@@ -86,14 +108,17 @@ def test_cli_prints_the_table_and_writes_csv_and_figure(tmp_path, capsys) -> Non
     assert (out / "ceiling.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--subjects", "0"], "--subjects must be at least 1"),
-    (["--spread", "-0.5"], "--spread must be 0 or more"),
-    (["--protocol", "no-such-protocol"], "no shipped protocol 'no-such-protocol'"),
-    (["--protocol", "missing/p.toml"], "protocol file missing/p.toml does not exist"),
-    (["--epochs", "0"], "--epochs must be at least 1"),
-    (["--population-from", "no/such/dir"], "fitted subjects"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--subjects", "0"], "--subjects must be at least 1"),
+        (["--spread", "-0.5"], "--spread must be 0 or more"),
+        (["--protocol", "no-such-protocol"], "no shipped protocol 'no-such-protocol'"),
+        (["--protocol", "missing/p.toml"], "protocol file missing/p.toml does not exist"),
+        (["--epochs", "0"], "--epochs must be at least 1"),
+        (["--population-from", "no/such/dir"], "fitted subjects"),
+    ],
+)
 def test_cli_refuses_bad_input_saying_what_to_do_and_writes_nothing(tmp_path, capsys, args, message) -> None:
     out = tmp_path / "never"
     assert main(["population", "ceiling", "--out", str(out), *args]) == 2
@@ -111,8 +136,18 @@ def test_ceiling_table_refuses_bad_arguments(tmp_path) -> None:
 
 
 def test_write_ceiling_keeps_exactly_the_documented_columns(tmp_path) -> None:
-    table = pd.DataFrame([{"subject": "S01", "spread": 1.0, "none_s": 4.0, "subject0_field_s": 3.5,
-                           "own_field_s": 3.0, "personal_gain_s": 0.5}])
+    table = pd.DataFrame(
+        [
+            {
+                "subject": "S01",
+                "spread": 1.0,
+                "none_s": 4.0,
+                "subject0_field_s": 3.5,
+                "own_field_s": 3.0,
+                "personal_gain_s": 0.5,
+            }
+        ]
+    )
     csv, png = write_ceiling(table, tmp_path / "x")
     assert csv.read_text().splitlines()[0] == ",".join(CEILING_COLUMNS)
     assert png.exists()

@@ -88,8 +88,12 @@ def test_a_push_along_the_intended_motion_or_no_push_costs_a_stiff_user_nothing(
 
 def test_a_sideways_push_slows_a_stiff_user_over_a_whole_episode() -> None:
     sideways = lambda o: np.array([0.0, 0.8, 0.0])  # noqa: E731
-    times = [run_episode(SimRig(default_demos(), seed=2, config=SimConfig(stiffening=k)), 1,
-                         sideways, EpisodeConfig()).duration_s for k in (0.0, 1.0, 2.0)]
+    times = [
+        run_episode(
+            SimRig(default_demos(), seed=2, config=SimConfig(stiffening=k)), 1, sideways, EpisodeConfig()
+        ).duration_s
+        for k in (0.0, 1.0, 2.0)
+    ]
     assert times[0] < times[1] < times[2]
 
 
@@ -112,8 +116,12 @@ def test_the_way_back_can_differ_from_the_way_out() -> None:
 def test_the_rig_never_sees_a_condition_or_a_stage() -> None:
     """The traits act through the forces the rig is given: the rig's API takes a direction (and
     a demo index), never a condition, stage or policy, and no simulator setting names one."""
-    for fn in (SimRig.begin_episode, PracticedSimRig.begin_episode, SimulatedSubject.make_rig,
-               SimulatedSubject.practise):
+    for fn in (
+        SimRig.begin_episode,
+        PracticedSimRig.begin_episode,
+        SimulatedSubject.make_rig,
+        SimulatedSubject.practise,
+    ):
         names = set(inspect.signature(fn).parameters)
         assert not names & {"condition", "stage", "policy", "phase", "block"}, (fn, names)
     words = ("condition", "stage", "policy", "assist", "outcome")

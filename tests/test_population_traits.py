@@ -68,10 +68,8 @@ def test_additive_traits_scale_linearly_and_scale_traits_on_a_log_scale() -> Non
 
 def test_drawing_around_a_subject_centres_the_differences_on_them() -> None:
     centre = SubjectTraits.draw(7, 11)
-    assert SubjectTraits.draw(3, 0, 0.0, around=centre) == SubjectTraits.from_dict(
-        {**centre.to_dict(), "index": 3})
-    assert SubjectTraits.draw(0, 0, 1.0, around=centre) == SubjectTraits.from_dict(
-        {**centre.to_dict(), "index": 0})
+    assert SubjectTraits.draw(3, 0, 0.0, around=centre) == SubjectTraits.from_dict({**centre.to_dict(), "index": 3})
+    assert SubjectTraits.draw(0, 0, 1.0, around=centre) == SubjectTraits.from_dict({**centre.to_dict(), "index": 0})
     # the same drawn difference, around another centre
     t, plain = SubjectTraits.draw(3, 0, 1.0, around=centre), SubjectTraits.draw(3, 0, 1.0)
     assert t.style.side_mm - centre.style.side_mm == pytest.approx(plain.style.side_mm)

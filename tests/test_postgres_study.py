@@ -13,16 +13,17 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from protocol_kit import PG_ADMIN_URL, rig_micro_protocol
 from sqlalchemy.engine import make_url
 
-from protocol_kit import PG_ADMIN_URL, rig_micro_protocol
 from tahsc.protocol.plan import plan_for, plan_slots
 from tahsc.protocol.schema import parse_protocol
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table
 
-pytestmark = pytest.mark.skipif(not PG_ADMIN_URL, reason="set TAHSC_TEST_PG_URL "
-                                "(make test-postgres starts a local server)")
+pytestmark = pytest.mark.skipif(
+    not PG_ADMIN_URL, reason="set TAHSC_TEST_PG_URL (make test-postgres starts a local server)"
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 TAHSC = str(Path(sys.executable).with_name("tahsc"))
@@ -31,8 +32,14 @@ MICRO = rig_micro_protocol("pgmicro", 3)
 
 def tahsc(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     base = {k: v for k, v in os.environ.items() if k != "TAHSC_DB_URL"}
-    return subprocess.run([TAHSC, *args], capture_output=True, text=True, cwd=ROOT, timeout=900,
-                          env={**base, "OMP_NUM_THREADS": "1", **(env or {})})
+    return subprocess.run(
+        [TAHSC, *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=900,
+        env={**base, "OMP_NUM_THREADS": "1", **(env or {})},
+    )
 
 
 def test_study_run_export_report_resume_on_postgresql(pg_url: str, tmp_path: Path) -> None:
@@ -41,8 +48,20 @@ def test_study_run_export_report_resume_on_postgresql(pg_url: str, tmp_path: Pat
     proto = tmp_path / "micro.toml"
     proto.write_text(MICRO)
     data = tmp_path / "data"
-    run = tahsc("study", "run", "--simulated", "--subjects", "1", "--protocol", str(proto),
-                "--data", str(data), "--db", plain, "--quiet")
+    run = tahsc(
+        "study",
+        "run",
+        "--simulated",
+        "--subjects",
+        "1",
+        "--protocol",
+        str(proto),
+        "--data",
+        str(data),
+        "--db",
+        plain,
+        "--quiet",
+    )
     assert run.returncode == 0, run.stderr
     assert "study pgmicro" in run.stdout and "complete" in run.stdout
     assert not (data / "study.sqlite").exists()  # the rows are on the server

@@ -8,18 +8,31 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from tahsc.analysis.power import (DRAW_COLUMNS, POWER_COLUMNS, analytic_power, analytic_sensitivity,
-                            check_request, clopper_pearson, distinct_studies, draw_studies,
-                            minimum_n, pool_subjects, power_figure, power_table,
-                            primary_contrast, resample_tests, save_figure, smallest_n)
+from tahsc.analysis.power import (
+    DRAW_COLUMNS,
+    POWER_COLUMNS,
+    analytic_power,
+    analytic_sensitivity,
+    check_request,
+    clopper_pearson,
+    distinct_studies,
+    draw_studies,
+    minimum_n,
+    pool_subjects,
+    power_figure,
+    power_table,
+    primary_contrast,
+    resample_tests,
+    save_figure,
+    smallest_n,
+)
 from tahsc.analysis.primary import primary_test
 from tahsc.analysis.rules import StatsRules
 
 PZ = "post:own vs post:policy-zero"
 
 
-def pool(m: int, d_z: float, *, none_effect: float = 0.0, epochs: int = 1,
-         seed: int = 0) -> pd.DataFrame:
+def pool(m: int, d_z: float, *, none_effect: float = 0.0, epochs: int = 1, seed: int = 0) -> pd.DataFrame:
     """A pool of `m` subjects whose log time differences own - policy-zero are exactly normal
     quantiles with mean `d_z` * 0.1 and SD 0.1 (so the pool's d_z is `d_z` exactly), with every
     epoch of a cell equal (the subject's cell value is then known). Subject 0 trains only.
@@ -36,15 +49,31 @@ def pool(m: int, d_z: float, *, none_effect: float = 0.0, epochs: int = 1,
         for epoch in range(1, epochs + 1):
             for episode in (0, 1):
                 eid += 1
-                rows.append({"study": "pool", "subject": subject, "session": 1, "stage": stage,
-                             "block": 0, "condition": condition, "epoch": epoch,
-                             "phase": "test", "episode": episode, "episode_id": eid,
-                             "direction": 1 - 2 * episode, "outcome": "successful",
-                             "timeout": False, "duration_s": epoch_time / 2, "reward": -50.0,
-                             "mean_speed": 80.0, "mean_force": 0.5,
-                             "policy_id": "" if condition == "none" else "P",
-                             "x_mm_s": 120.0, "started_at": "2026-01-01T00:00:00+00:00",
-                             "task_image": ""})
+                rows.append(
+                    {
+                        "study": "pool",
+                        "subject": subject,
+                        "session": 1,
+                        "stage": stage,
+                        "block": 0,
+                        "condition": condition,
+                        "epoch": epoch,
+                        "phase": "test",
+                        "episode": episode,
+                        "episode_id": eid,
+                        "direction": 1 - 2 * episode,
+                        "outcome": "successful",
+                        "timeout": False,
+                        "duration_s": epoch_time / 2,
+                        "reward": -50.0,
+                        "mean_speed": 80.0,
+                        "mean_force": 0.5,
+                        "policy_id": "" if condition == "none" else "P",
+                        "x_mm_s": 120.0,
+                        "started_at": "2026-01-01T00:00:00+00:00",
+                        "task_image": "",
+                    }
+                )
 
     add("S00", "training", "own", 4.0)
     for i in range(m):
@@ -69,7 +98,7 @@ def test_a_known_effect_is_detected_with_its_analytic_power():
     r = 400
     draws = resample_tests(episodes, [8], simulations=r, seed=1)
     table = power_table(draws, pool=400, spread=1.0)
-    expected = analytic_power(0.8, [8])["power"].iloc[0]        # ~0.52
+    expected = analytic_power(0.8, [8])["power"].iloc[0]  # ~0.52
     power = table["power"].iloc[0]
     se = math.sqrt(expected * (1 - expected) / r)
     assert abs(power - expected) < 4 * se, (power, expected)
@@ -83,7 +112,7 @@ def test_a_null_effect_is_significant_at_about_alpha():
     r = 1000
     draws = resample_tests(episodes, [6], simulations=r, seed=2)
     hits = int((draws["p"] < 0.05).sum())
-    low, high = stats.binom.ppf([0.0005, 0.9995], r, 0.05)    # 99.9% of Binomial(R, alpha)
+    low, high = stats.binom.ppf([0.0005, 0.9995], r, 0.05)  # 99.9% of Binomial(R, alpha)
     assert low <= hits <= high, hits
     table = power_table(draws, pool=400, spread=0.0)
     assert table["ci_low"].iloc[0] <= 0.05 <= table["ci_high"].iloc[0]
@@ -108,7 +137,7 @@ def test_tables_columns_and_values():
     assert list(draws.columns) == DRAW_COLUMNS
     assert len(draws) == 40 and set(draws["n"]) == {4, 5}
     assert all(len(s.split(";")) == n for s, n in zip(draws["subjects"], draws["n"]))
-    assert not any("S00" in s.split(";") for s in draws["subjects"])   # Subject 0 never drawn
+    assert not any("S00" in s.split(";") for s in draws["subjects"])  # Subject 0 never drawn
     table = power_table(draws, pool=30, spread=0.5)
     assert list(table.columns) == POWER_COLUMNS
     assert table["simulations"].tolist() == [20, 20]
@@ -131,10 +160,19 @@ def test_a_drawn_study_gets_the_row_primary_test_gives_its_whole_episodes():
 
 
 def test_nan_p_counts_as_not_significant():
-    draws = pd.DataFrame({"n": [3, 3, 3, 3], "simulation": range(4), "subjects": list("abcd"),
-                          "contrast": PZ, "test": "paired t (log)",
-                          "p": [0.01, np.nan, 0.2, 0.04], "estimate": 1.0, "effect_size": 1.0,
-                          "note": ""})
+    draws = pd.DataFrame(
+        {
+            "n": [3, 3, 3, 3],
+            "simulation": range(4),
+            "subjects": list("abcd"),
+            "contrast": PZ,
+            "test": "paired t (log)",
+            "p": [0.01, np.nan, 0.2, 0.04],
+            "estimate": 1.0,
+            "effect_size": 1.0,
+            "note": "",
+        }
+    )
     assert power_table(draws, pool=10)["power"].iloc[0] == 0.5
 
 
@@ -213,10 +251,20 @@ def test_analytic_sensitivity_is_the_80_percent_d_z_of_a_paired_t():
 
 
 def test_power_figure_draws_one_line_per_spread(tmp_path):
-    table = pd.DataFrame({"n": [3, 6, 3, 6], "spread": [0.0, 0.0, 1.0, 1.0], "contrast": PZ,
-                          "test": "paired t (log)", "alpha": 0.05,
-                          "power": [0.05, 0.06, 0.3, 0.7], "ci_low": [0.03, 0.04, 0.25, 0.65],
-                          "ci_high": [0.07, 0.08, 0.35, 0.75], "simulations": 100, "pool": 12})
+    table = pd.DataFrame(
+        {
+            "n": [3, 6, 3, 6],
+            "spread": [0.0, 0.0, 1.0, 1.0],
+            "contrast": PZ,
+            "test": "paired t (log)",
+            "alpha": 0.05,
+            "power": [0.05, 0.06, 0.3, 0.7],
+            "ci_low": [0.03, 0.04, 0.25, 0.65],
+            "ci_high": [0.07, 0.08, 0.35, 0.75],
+            "simulations": 100,
+            "pool": 12,
+        }
+    )
     fig = power_figure(table)
     ax = fig.axes[0]
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["spread 0", "spread 1"]

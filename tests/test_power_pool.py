@@ -7,20 +7,33 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from protocol_kit import PERSONALIZATION_STAGES, protocol_toml
 
 from tahsc.analysis.power import POWER_COLUMNS
-from tahsc.protocol.power import (PoolSpec, PowerRequest, build_pool, plan_shards, pool_episodes,
-                            prepare_pool, run_power, shard_seed, spread_dir,
-                            with_policy_zero_seeds)
+from tahsc.protocol.power import (
+    PoolSpec,
+    PowerRequest,
+    build_pool,
+    plan_shards,
+    pool_episodes,
+    prepare_pool,
+    run_power,
+    shard_seed,
+    spread_dir,
+    with_policy_zero_seeds,
+)
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import simulated_studies
 from tahsc.study.cli import main
-from protocol_kit import PERSONALIZATION_STAGES, protocol_toml
 
-TINY_PZ = protocol_toml("tiny-pz", 0, stages=(("training", None, (("own", 2, 2),)),
-                                             PERSONALIZATION_STAGES[1]),
-                        policy_zero_seeds=2, primary="post:own vs post:policy-zero",
-                        small_networks=True)
+TINY_PZ = protocol_toml(
+    "tiny-pz",
+    0,
+    stages=(("training", None, (("own", 2, 2),)), PERSONALIZATION_STAGES[1]),
+    policy_zero_seeds=2,
+    primary="post:own vs post:policy-zero",
+    small_networks=True,
+)
 """The personalization design with two training epochs and K = 2 candidates."""
 M = 3
 
@@ -45,14 +58,21 @@ def tiny(tmp_path_factory):
     shards = prepare_pool(spec, directory, 1)
     before = pool_episodes(directory, shards)
     episodes = build_pool(spec, directory, processes=1)
-    return {"root": root, "protocol": protocol, "out": out, "spec": spec,
-            "directory": directory, "before": before, "episodes": episodes}
+    return {
+        "root": root,
+        "protocol": protocol,
+        "out": out,
+        "spec": spec,
+        "directory": directory,
+        "before": before,
+        "episodes": episodes,
+    }
 
 
 def test_an_interrupted_pool_continues_where_it_stopped(tiny):
     before, after = tiny["before"], tiny["episodes"]
     assert 0 < len(before) < len(after)
-    assert set(before["episode_id"]) <= set(after["episode_id"])   # nothing redone or lost
+    assert set(before["episode_id"]) <= set(after["episode_id"])  # nothing redone or lost
     pool = after[after["stage"] == "post"]
     assert sorted(pool["subject"].unique()) == [f"shard-00/S0{i}" for i in range(1, M + 1)]
     for _, subject in pool.groupby("subject"):
@@ -65,7 +85,7 @@ def test_the_shards_run_the_protocol_with_the_pool_settings(tiny):
     plan = simulated_studies(tiny["directory"] / "shard-00")[0]
     assert plan["seed"] == shard_seed(0, 0) and plan["spread"] == 1.0
     assert plan["policy_zero_seeds"] == 2
-    assert len(plan["subjects"]) == M + 1          # Subject 0 and the pool
+    assert len(plan["subjects"]) == M + 1  # Subject 0 and the pool
     manifest = json.loads((tiny["directory"] / "pool.json").read_text())
     assert manifest["size"] == M and manifest["spread"] == 1.0
 
@@ -74,14 +94,15 @@ def test_shards_split_the_pool_with_independent_seeds():
     shards = plan_shards(7, 3, pool_seed=5)
     assert [s.n_subjects for s in shards] == [3, 2, 2]
     assert len({s.seed for s in shards}) == 3
-    assert plan_shards(2, 8, 0) == plan_shards(2, 2, 0)   # at most one shard per subject
+    assert plan_shards(2, 8, 0) == plan_shards(2, 2, 0)  # at most one shard per subject
     assert shard_seed(5, 0) != shard_seed(6, 0)
 
 
 def test_run_power_writes_the_tables_and_figure_and_reuses_the_pool(tiny):
     n_before = len(tiny["episodes"])
-    request = PowerRequest(tiny["protocol"], n_values=(3,), spreads=(1.0,), pool=M,
-                           simulations=40, out=tiny["out"], seed=0)
+    request = PowerRequest(
+        tiny["protocol"], n_values=(3,), spreads=(1.0,), pool=M, simulations=40, out=tiny["out"], seed=0
+    )
     result = run_power(request)
     table = pd.read_csv(tiny["out"] / "power.csv")
     assert list(table.columns) == POWER_COLUMNS
@@ -94,31 +115,51 @@ def test_run_power_writes_the_tables_and_figure_and_reuses_the_pool(tiny):
     assert (tiny["out"] / "power.png").read_bytes()[:4] == b"\x89PNG"
     draws = pd.read_csv(tiny["out"] / "draws.csv")
     assert len(draws) == 40
-    assert len(pool_episodes(tiny["directory"], prepare_pool(tiny["spec"], tiny["directory"], 1))) \
-        == n_before                                            # the pool was not run again
+    assert (
+        len(pool_episodes(tiny["directory"], prepare_pool(tiny["spec"], tiny["directory"], 1))) == n_before
+    )  # the pool was not run again
 
 
 def _files(root: Path) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.is_file())
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--contrast", "post:own vs post:nothing"], "not a planned contrast"),
-    (["--contrast", "post:own vs pre:policy-zero"], "needs pre:policy-zero"),
-    (["--n", "2,3"], "below the paired t .log.'s minimum of 3"),
-    (["--n", "3,4", "--pool", "3"], "fewer than the largest study size --n 4"),
-    (["--n", "3,x"], "--n takes whole numbers"),
-    (["--spread", "-1"], "--spread must be between 0 and 10"),
-    (["--spread", "nan"], "--spread takes finite numbers"),
-    (["--pz-seeds", "0"], "--pz-seeds must be a whole number >= 1"),
-    (["--simulations", "0"], "--simulations must be"),
-    (["--seed", "1"], "holds a pool made with other settings .seed 0"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--contrast", "post:own vs post:nothing"], "not a planned contrast"),
+        (["--contrast", "post:own vs pre:policy-zero"], "needs pre:policy-zero"),
+        (["--n", "2,3"], "below the paired t .log.'s minimum of 3"),
+        (["--n", "3,4", "--pool", "3"], "fewer than the largest study size --n 4"),
+        (["--n", "3,x"], "--n takes whole numbers"),
+        (["--spread", "-1"], "--spread must be between 0 and 10"),
+        (["--spread", "nan"], "--spread takes finite numbers"),
+        (["--pz-seeds", "0"], "--pz-seeds must be a whole number >= 1"),
+        (["--simulations", "0"], "--simulations must be"),
+        (["--seed", "1"], "holds a pool made with other settings .seed 0"),
+    ],
+)
 def test_bad_requests_are_refused_writing_nothing(tiny, capsys, extra, message):
     before = _files(tiny["root"])
-    args = ["study", "power", "--protocol", str(tiny["protocol"]), "--n", "3", "--pool", str(M),
-            "--spread", "1", "--simulations", "10", "--out", str(tiny["out"]), "--quiet",
-            "--processes", "1"]
+    args = [
+        "study",
+        "power",
+        "--protocol",
+        str(tiny["protocol"]),
+        "--n",
+        "3",
+        "--pool",
+        str(M),
+        "--spread",
+        "1",
+        "--simulations",
+        "10",
+        "--out",
+        str(tiny["out"]),
+        "--quiet",
+        "--processes",
+        "1",
+    ]
     assert main(args + extra) == 2
     err = capsys.readouterr().err
     assert err.startswith("tahsc: error: ")
@@ -129,8 +170,24 @@ def test_bad_requests_are_refused_writing_nothing(tiny, capsys, extra, message):
 
 def test_a_new_out_dir_is_not_created_by_a_refused_request(tmp_path, tiny, capsys):
     out = tmp_path / "never"
-    assert main(["study", "power", "--protocol", str(tiny["protocol"]), "--n", "2",
-                 "--pool", "3", "--out", str(out), "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "study",
+                "power",
+                "--protocol",
+                str(tiny["protocol"]),
+                "--n",
+                "2",
+                "--pool",
+                "3",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert not out.exists()
 
 

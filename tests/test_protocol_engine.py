@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from protocol_kit import KEY, crash, tiny_protocol
 
 from tahsc.controller.policy_file import load_policy
 from tahsc.protocol.engine import EngineError, SubjectEngine
@@ -23,7 +24,6 @@ from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import create_simulated_study, make_participant, run_simulated_study
 from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store
 from tahsc.subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, crash, tiny_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -42,8 +42,7 @@ def new_study(tmp: Path, name: str, text: str = TINY, n_subjects: int = 1) -> Pa
 
 def engine_for(store: Store, study: str, code: str) -> SubjectEngine:
     row = store.get_study(study)
-    return SubjectEngine(store, study, code,
-                         make_participant(parse_protocol(row["protocol_toml"]), row["seed"], code))
+    return SubjectEngine(store, study, code, make_participant(parse_protocol(row["protocol_toml"]), row["seed"], code))
 
 
 def completed(data: Path) -> dict[tuple, tuple[float, float]]:
@@ -60,15 +59,15 @@ def test_interrupted_and_resumed_study_gives_the_same_episodes_as_an_uninterrupt
     expected = completed(ref)
 
     data = new_study(tmp_path / "interrupted", "tiny")
-    crash(data, "step", 500)      # S00, inside a training episode (checkpoints exist by then)
+    crash(data, "step", 500)  # S00, inside a training episode (checkpoints exist by then)
     with Store.open(data) as store:
         (s0,) = store.list_sessions("S00")
         assert s0["status"] == "running" and s0["engine_state"]["cursor"] > 2
-    crash(data, "commit", 2)      # 1 more training episode, then dies before committing the next
+    crash(data, "commit", 2)  # 1 more training episode, then dies before committing the next
     with Store.open(data) as store:
         pending = [s["engine_state"]["pending"] for s in store.list_sessions() if s["status"] == "running"]
         assert pending and pending[-1] is not None  # the checkpoint carries an uncommitted episode
-    crash(data, "step", 1500)     # somewhere in S01's stages
+    crash(data, "step", 1500)  # somewhere in S01's stages
     summary = run_simulated_study(data)
     assert summary[0].complete
 
@@ -82,8 +81,10 @@ def test_interrupted_and_resumed_study_gives_the_same_episodes_as_an_uninterrupt
 
 
 def test_labelling_api_failed_repeats_unsuccessful_labels_and_pause_resume(tmp_path: Path) -> None:
-    text = TINY.split("[[stages]]")[0] + '[[stages]]\nname = "training"\n  [[stages.blocks]]\n' \
+    text = (
+        TINY.split("[[stages]]")[0] + '[[stages]]\nname = "training"\n  [[stages.blocks]]\n'
         '  condition = "own"\n  train = true\n  epochs = 1\n'
+    )
     data = new_study(tmp_path, "label", text, n_subjects=0)
     store = Store.open(data)
     engine = engine_for(store, "label", "S00")
@@ -199,9 +200,14 @@ def test_a_second_session_for_a_running_subject_is_refused(after_subject_zero: P
         e = SubjectEngine(store, "tiny", "S01", make_participant(parse_protocol(row["protocol_toml"]), row["seed"], "S01"))
         e.start(); print("started", flush=True); sys.stdin.readline()
     """)
-    child = subprocess.Popen([sys.executable, "-c", script, str(data)], stdin=subprocess.PIPE,
-                             stdout=subprocess.PIPE, text=True, cwd=ROOT,
-                             env={**os.environ, "OMP_NUM_THREADS": "1"})
+    child = subprocess.Popen(
+        [sys.executable, "-c", script, str(data)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     try:
         assert child.stdout.readline().strip() == "started"
         with pytest.raises(SessionConflictError, match="alive"):
@@ -231,8 +237,9 @@ def test_plan_and_condition_order_are_recorded_in_the_session(after_subject_zero
         e.start()
         s = store.get_session(e.session_id)
         state = s["engine_state"]
-        assert s["condition_order"] == [b["condition"] for st in state["plan"]
-                                        if st["stage"] in ("pre", "post") for b in st["blocks"]]
+        assert s["condition_order"] == [
+            b["condition"] for st in state["plan"] if st["stage"] in ("pre", "post") for b in st["blocks"]
+        ]
         assert state["total_slots"] == len(plan_slots(state["plan"])) == 2 * (1 + 2 + 2 + 1 + 2)
         assert state["x_mm_s"] > 0 and (data / state["demos"]["path"]).exists()
         assert np.isfinite(state["x_mm_s"])

@@ -107,9 +107,12 @@ def test_williams_rows_are_latin_squares_balanced_for_carry_over() -> None:
 
 
 def test_counterbalancing_alternates_across_subjects_and_is_consistent_within_one() -> None:
-    p = parse_protocol(GOOD.replace('name = "post"', 'name = "post"\norder = "counterbalanced"')
-                       .replace('condition = "own"\n  epochs = 2', 'condition = "own"\n  epochs = 2\n'
-                                '  [[stages.blocks]]\n  condition = "none"\n  epochs = 2'))
+    p = parse_protocol(
+        GOOD.replace('name = "post"', 'name = "post"\norder = "counterbalanced"').replace(
+            'condition = "own"\n  epochs = 2',
+            'condition = "own"\n  epochs = 2\n  [[stages.blocks]]\n  condition = "none"\n  epochs = 2',
+        )
+    )
     orders = [condition_order(subject_plan(p, ROLE_SUBJECT, i, seed=0)) for i in (1, 2, 3, 4)]
     assert orders[0] == orders[2] and orders[1] == orders[3] and orders[0] != orders[1]
     assert {o[0] for o in orders} == {"none", "policy-zero"}
@@ -122,35 +125,71 @@ def test_counterbalancing_alternates_across_subjects_and_is_consistent_within_on
 
 BAD = [
     ("syntax", GOOD.replace('name = "t"', 'name = "t'), "invalid TOML"),
-    ("unknown-field", GOOD.replace("epochs = 4", "epochs = 4\n  epoch = 3"),
-     "stages[1].blocks[0].epoch: unknown field"),
-    ("unknown-top", 'subjcts = 3\n' + GOOD, "quick.toml: subjcts: unknown field"),
-    ("wrong-type", GOOD.replace("epochs = 4", 'epochs = "4"'),
-     "stages[1].blocks[0].epochs: must be a valid integer, got str '4'"),
-    ("negative", GOOD.replace('condition = "own"\n  epochs = 2', 'condition = "own"\n  epochs = -1'),
-     "stages[2].blocks[0].epochs: must be >= 1, got -1"),
+    (
+        "unknown-field",
+        GOOD.replace("epochs = 4", "epochs = 4\n  epoch = 3"),
+        "stages[1].blocks[0].epoch: unknown field",
+    ),
+    ("unknown-top", "subjcts = 3\n" + GOOD, "quick.toml: subjcts: unknown field"),
+    (
+        "wrong-type",
+        GOOD.replace("epochs = 4", 'epochs = "4"'),
+        "stages[1].blocks[0].epochs: must be a valid integer, got str '4'",
+    ),
+    (
+        "negative",
+        GOOD.replace('condition = "own"\n  epochs = 2', 'condition = "own"\n  epochs = -1'),
+        "stages[2].blocks[0].epochs: must be >= 1, got -1",
+    ),
     ("zero", GOOD.replace("epochs = 4", "epochs = 0"), "stages[1].blocks[0].epochs: must be >= 1, got 0"),
-    ("condition", GOOD.replace('"policy-zero"', '"assisted"'),
-     "stages[0].blocks[1].condition: must be one of 'none', 'policy-zero' or 'own', got 'assisted'"),
+    (
+        "condition",
+        GOOD.replace('"policy-zero"', '"assisted"'),
+        "stages[0].blocks[1].condition: must be one of 'none', 'policy-zero' or 'own', got 'assisted'",
+    ),
     ("stage", GOOD.replace('name = "post"', 'name = "after"'), "stages[2].name: must be one of"),
-    ("own-in-pre", GOOD.replace('"policy-zero"', '"own"'),
-     "stages[0].blocks[1].condition: 'own' before the training stage"),
-    ("train-in-pre", GOOD.replace('condition = "none"\n  epochs = 2', 'condition = "none"\n  epochs = 2\n  train = true'),
-     "stages[0].blocks[0].train: only the training stage trains"),
-    ("order", GOOD.replace('name = "pre"', 'name = "post_tmp"').replace('name = "post"', 'name = "pre"')
-     .replace('name = "post_tmp"', 'name = "post"'), "stages: stages must run in the order"),
-    ("hyper-unknown", GOOD + "\n[hyperparameters.ddpg]\nbatch_sise = 32\n",
-     "hyperparameters.ddpg.batch_sise: unknown field of DDPGConfig"),
-    ("hyper-type", GOOD + '\n[hyperparameters]\nar_order = "three"\n', "hyperparameters.ar_order: must be int, got str 'three'"),
+    (
+        "own-in-pre",
+        GOOD.replace('"policy-zero"', '"own"'),
+        "stages[0].blocks[1].condition: 'own' before the training stage",
+    ),
+    (
+        "train-in-pre",
+        GOOD.replace('condition = "none"\n  epochs = 2', 'condition = "none"\n  epochs = 2\n  train = true'),
+        "stages[0].blocks[0].train: only the training stage trains",
+    ),
+    (
+        "order",
+        GOOD.replace('name = "pre"', 'name = "post_tmp"')
+        .replace('name = "post"', 'name = "pre"')
+        .replace('name = "post_tmp"', 'name = "post"'),
+        "stages: stages must run in the order",
+    ),
+    (
+        "hyper-unknown",
+        GOOD + "\n[hyperparameters.ddpg]\nbatch_sise = 32\n",
+        "hyperparameters.ddpg.batch_sise: unknown field of DDPGConfig",
+    ),
+    (
+        "hyper-type",
+        GOOD + '\n[hyperparameters]\nar_order = "three"\n',
+        "hyperparameters.ar_order: must be int, got str 'three'",
+    ),
     ("hyper-owned", GOOD + "\n[hyperparameters]\nepochs = 3\n", "hyperparameters.epochs: set by the protocol"),
     ("trait", GOOD + "\n[simulation.sim]\nk_u = 3.0\n", "simulation.sim.k_u: is a simulated subject's trait"),
-    ("subject-code", GOOD + '\n[policy_zero]\nsubject = "../S 00"\n', "policy_zero.subject: '../S 00' is not a subject code"),
-    ("no-training", GOOD.split("[[stages]]\nname = \"training\"")[0], "stages: a 'training' stage is required"),
+    (
+        "subject-code",
+        GOOD + '\n[policy_zero]\nsubject = "../S 00"\n',
+        "policy_zero.subject: '../S 00' is not a subject code",
+    ),
+    ("no-training", GOOD.split('[[stages]]\nname = "training"')[0], "stages: a 'training' stage is required"),
 ]
 
 
 @pytest.mark.parametrize("text,expected", [b[1:] for b in BAD], ids=[b[0] for b in BAD])
-def test_malformed_protocols_are_refused_naming_file_field_and_problem(tmp_path: Path, text: str, expected: str) -> None:
+def test_malformed_protocols_are_refused_naming_file_field_and_problem(
+    tmp_path: Path, text: str, expected: str
+) -> None:
     path = tmp_path / "quick.toml"
     path.write_text(text)
     with pytest.raises(ProtocolError) as e:
@@ -173,13 +212,36 @@ def test_cli_refuses_a_bad_protocol_and_writes_nothing(tmp_path: Path) -> None:
     bad.write_text(GOOD.replace("epochs = 4", "epochs = 0"))
     data = tmp_path / "data"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([str(TAHSC), "study", "run", "--simulated", "--subjects", "1", "--data", str(data),
-                        "--protocol", str(bad), "--quiet"], capture_output=True, text=True, cwd=ROOT,
-                       env=env, timeout=120)
+    r = subprocess.run(
+        [
+            str(TAHSC),
+            "study",
+            "run",
+            "--simulated",
+            "--subjects",
+            "1",
+            "--data",
+            str(data),
+            "--protocol",
+            str(bad),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+        timeout=120,
+    )
     assert r.returncode == 2
     assert "bad.toml: stages[1].blocks[0].epochs: must be >= 1, got 0" in r.stderr
     assert not data.exists()
-    r = subprocess.run([str(TAHSC), "study", "run", "--subjects", "1", "--data", str(data)],
-                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
+    r = subprocess.run(
+        [str(TAHSC), "study", "run", "--subjects", "1", "--data", str(data)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+        timeout=120,
+    )
     assert r.returncode == 2 and "only simulated studies can run for now" in r.stderr
     assert not data.exists()

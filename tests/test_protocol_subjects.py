@@ -74,6 +74,5 @@ def test_every_demo_terminates_unassisted(index: int) -> None:
     rig = s.make_rig(demos, seed=index)
     for direction in (1, -1):
         for k in range(len(demos.of_direction(direction))):
-            r = run_episode(rig, direction, None, EpisodeConfig(),
-                            begin_kwargs={"demo_index": k})
+            r = run_episode(rig, direction, None, EpisodeConfig(), begin_kwargs={"demo_index": k})
             assert r.outcome == "successful" and not r.timeout, (index, direction, k, r.duration_s)

@@ -46,8 +46,7 @@ class FakeTime:
         self.t += 1e-5
 
     def clock(self, period_s=0.01, spin_s=0.0) -> RealTimeClock:
-        return RealTimeClock(period_s, spin_s=spin_s, time_fn=self.time, sleep_fn=self.sleep,
-                             yield_fn=self.yield_)
+        return RealTimeClock(period_s, spin_s=spin_s, time_fn=self.time, sleep_fn=self.sleep, yield_fn=self.yield_)
 
 
 def test_it_is_a_clock():
@@ -127,8 +126,15 @@ def test_reset_forgets_and_restarts():
         clk.tick()
     ft.t += 1.0
     clk.reset()
-    assert clk.jitter_stats() == {"p50_ms": 0.0, "p99_ms": 0.0, "max_ms": 0.0, "overruns": 0,
-                                  "resyncs": 0, "ticks": 0, "period_ms": 10.0}
+    assert clk.jitter_stats() == {
+        "p50_ms": 0.0,
+        "p99_ms": 0.0,
+        "max_ms": 0.0,
+        "overruns": 0,
+        "resyncs": 0,
+        "ticks": 0,
+        "period_ms": 10.0,
+    }
     t = ft.t
     clk.tick()  # due one period after the reset, not an overrun
     assert clk.overruns == 0 and ft.t - t == pytest.approx(0.01, abs=1e-4)
@@ -136,8 +142,15 @@ def test_reset_forgets_and_restarts():
 
 def test_episode_timing_info_names():
     info = episode_timing_info(FakeTime().clock().jitter_stats())
-    assert set(info) == {"loop_jitter_p50_ms", "loop_jitter_p99_ms", "loop_jitter_max_ms", "loop_overruns",
-                         "loop_resyncs", "loop_ticks", "loop_period_ms"}
+    assert set(info) == {
+        "loop_jitter_p50_ms",
+        "loop_jitter_p99_ms",
+        "loop_jitter_max_ms",
+        "loop_overruns",
+        "loop_resyncs",
+        "loop_ticks",
+        "loop_period_ms",
+    }
 
 
 def test_bad_arguments_are_named():

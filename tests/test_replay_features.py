@@ -53,9 +53,13 @@ class FullObsReplay:
     def state_dict(self) -> dict:
         n = self.size
         return {
-            "obs": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
-            "next_obs": self.next_obs[:n].clone(), "absorbing": self.absorbing[:n].clone(),
-            "pos": torch.tensor(self.pos), "gen": self.gen.get_state(),
+            "obs": self.obs[:n].clone(),
+            "act": self.act[:n].clone(),
+            "rew": self.rew[:n].clone(),
+            "next_obs": self.next_obs[:n].clone(),
+            "absorbing": self.absorbing[:n].clone(),
+            "pos": torch.tensor(self.pos),
+            "gen": self.gen.get_state(),
         }
 
 

@@ -29,8 +29,14 @@ def no_rig_env(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
 
 
 def test_the_emulated_rig_gets_the_simulated_user_and_opens_nothing_yet(subject):
-    p = participant(RigKind.EMULATED, episode=EpisodeConfig(time_limit_s=7.0), subject=subject,
-                    rig_seed=5, n_intended=3, synthetic_camera_seed=9)
+    p = participant(
+        RigKind.EMULATED,
+        episode=EpisodeConfig(time_limit_s=7.0),
+        subject=subject,
+        rig_seed=5,
+        n_intended=3,
+        synthetic_camera_seed=9,
+    )
     assert isinstance(p, RigParticipant) and isinstance(p, Participant)
     assert p.rig_name == "emulated" and p.config.kind is RigKind.EMULATED and p.closed
     assert p.subject is subject and p.rig_seed == 5 and p.n_intended == 3 and p.has_camera
@@ -75,8 +81,9 @@ def test_the_kind_is_stored_as_the_enum_and_the_master_is_checked_against_it():
 
 def test_a_missing_real_rig_is_named_device_by_device(no_rig_env, tmp_path):
     no_rig_env.setenv(LIBHD_ENV, str(tmp_path / "libHD.so"))
-    problems = RigConfig.real_from_env(port=str(tmp_path / "ttyUSB9"), camera=str(tmp_path / "video3"),
-                                       geometry_demos=str(tmp_path / "demos.npz")).problems()
+    problems = RigConfig.real_from_env(
+        port=str(tmp_path / "ttyUSB9"), camera=str(tmp_path / "video3"), geometry_demos=str(tmp_path / "demos.npz")
+    ).problems()
     assert len(problems) == 4, problems
     port, libhd, demos, camera = problems
     assert "ttyUSB9" in port and f"${PORT_ENV}" in port

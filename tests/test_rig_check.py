@@ -28,8 +28,9 @@ def test_the_emulated_rig_checks_out():
 
 
 def test_a_task_that_does_not_fit_the_arm_fails_naming_the_first_unreachable_target():
-    out = tahsc("rig", "check", "--rig", "emulated", "--seconds", "0.2",
-                "--arm-xi", "1.5", "--arm-offset", "230", "0", "10")  # the paper's map
+    out = tahsc(
+        "rig", "check", "--rig", "emulated", "--seconds", "0.2", "--arm-xi", "1.5", "--arm-offset", "230", "0", "10"
+    )  # the paper's map
     assert out.returncode == 1, out.stdout + out.stderr
     text = out.stdout
     line = next(ln for ln in text.splitlines() if ln.lstrip().startswith("task"))
@@ -47,8 +48,19 @@ def test_the_emulated_rig_as_json():
 
 
 def test_missing_devices_are_named_and_fail(tmp_path):
-    out = tahsc("rig", "check", "--rig", "real", "--port", str(tmp_path / "ttyUSB9"),
-                "--libhd", str(tmp_path / "libHD.so"), "--no-camera", "--seconds", "0.2")
+    out = tahsc(
+        "rig",
+        "check",
+        "--rig",
+        "real",
+        "--port",
+        str(tmp_path / "ttyUSB9"),
+        "--libhd",
+        str(tmp_path / "libHD.so"),
+        "--no-camera",
+        "--seconds",
+        "0.2",
+    )
     assert out.returncode == 1
     text = out.stdout
     assert re.search(r"touch\s+MISSING", text) and "libHD" in text

@@ -42,6 +42,7 @@ def at_step(n: int, action):
     def on_step(step, row):
         if step == n:
             action()
+
     return on_step
 
 
@@ -78,8 +79,7 @@ def test_simulated_subjects_paths_fit_with_a_margin(spread):
     """Every sample of 20 simulated subjects' demonstrations (both directions) is reachable with
     5 deg to spare on every joint under the rig's arm map."""
 
-    narrowed = MagicianGeometry(j1_range_deg=(-85.0, 85.0), j2_range_deg=(5.0, 80.0),
-                                j3_range_deg=(-5.0, 90.0))
+    narrowed = MagicianGeometry(j1_range_deg=(-85.0, 85.0), j2_range_deg=(5.0, 80.0), j3_range_deg=(-5.0, 90.0))
     pop = Population(seed=0, spread=spread)
     for i in range(1, 21):
         demos = SimulatedSubject(pop.traits(i), seed=i).demonstrations(4)
@@ -118,7 +118,7 @@ def test_an_unassisted_epoch_reaches_both_goals(rig):
         emu = rig.emulator
         stops = [r for r in emu.received() if r.cmd_id == 242 and r.time_s > t0]
         if stops:  # motion was queued at the end (the usual case at speed)
-            braking = stops[-1].speed_mm_s**2 / (2 * emu.config.force_stop_decel_mm_s2)
+            braking = stops[-1].speed_mm_s ** 2 / (2 * emu.config.force_stop_decel_mm_s2)
             assert np.linalg.norm(emu.pose_mm() - np.array(stops[-1].pose_mm)) <= braking + 1e-6
         else:  # nothing queued: nothing was sent, the arm rests where it was read
             assert np.linalg.norm(geo.to_task(emu.pose_mm()) - last) < geo.goal_tolerance_mm
@@ -129,8 +129,13 @@ def test_an_unassisted_epoch_reaches_both_goals(rig):
 
 
 def test_an_alarm_mid_episode_fails_it_and_the_next_one_works(rig):
-    res = run_episode(rig, 1, assist([0.3, 0.0, 0.0]), EpisodeConfig(),
-                      on_step=at_step(60, lambda: rig.emulator.inject_alarm(Alarm.LIMIT_AXIS2_POS)))
+    res = run_episode(
+        rig,
+        1,
+        assist([0.3, 0.0, 0.0]),
+        EpisodeConfig(),
+        on_step=at_step(60, lambda: rig.emulator.inject_alarm(Alarm.LIMIT_AXIS2_POS)),
+    )
     assert res.outcome == "failed"
     assert "LIMIT_AXIS2_POS" in res.info["fault"]
     assert np.all(rig.user.force_n == 0)
@@ -142,8 +147,13 @@ def test_an_alarm_mid_episode_fails_it_and_the_next_one_works(rig):
 
 def test_a_silent_arm_fails_the_episode_and_the_session_survives(rig):
     try:
-        res = run_episode(rig, -1, assist([0.3, 0.0, 0.0]), EpisodeConfig(),
-                          on_step=at_step(40, lambda: rig.emulator.set_answering(False)))
+        res = run_episode(
+            rig,
+            -1,
+            assist([0.3, 0.0, 0.0]),
+            EpisodeConfig(),
+            on_step=at_step(40, lambda: rig.emulator.set_answering(False)),
+        )
     finally:
         rig.emulator.set_answering(True)
     assert res.outcome == "failed"
@@ -155,8 +165,13 @@ def test_a_silent_arm_fails_the_episode_and_the_session_survives(rig):
 
 def test_the_apps_estop_is_latched_until_cleared(rig):
     try:
-        res = run_episode(rig, 1, assist([0.3, 0.0, 0.0]), EpisodeConfig(),
-                          on_step=at_step(30, lambda: threading.Thread(target=rig.estop).start()))
+        res = run_episode(
+            rig,
+            1,
+            assist([0.3, 0.0, 0.0]),
+            EpisodeConfig(),
+            on_step=at_step(30, lambda: threading.Thread(target=rig.estop).start()),
+        )
         assert res.outcome == "failed" and "e-stop" in res.info["fault"]
         assert np.all(rig.user.force_n == 0) and arm_is_still(rig)
         res = run_episode(rig, 1, None, EpisodeConfig())
@@ -173,6 +188,7 @@ def stall_at(rig, step_n: int, seen: dict, seconds: float = 0.2):
             seen["force_before"] = rig.user.force_n.copy()
             time.sleep(seconds)  # the loop stalls: no tick for that long
             seen["force_after"] = rig.user.force_n.copy()
+
     return stall
 
 
@@ -222,8 +238,13 @@ def test_the_touch_stub_as_master():
         assert res.outcome == "unsuccessful" and res.timeout  # the stub's stylus ignores the task
         assert res.info["master"] == "touch-stub" and res.info["loop_ticks"] == 50
         assert 0.5 < rig.stub.max_force_seen() <= 0.88 + 1e-9  # 1 N asked, the servo's limit held
-        res = run_episode(rig, -1, assist([0.0, 0.0, 1.0]), EpisodeConfig(time_limit_s=2.0),
-                          on_step=at_step(20, lambda: rig.stub.set_buttons(1)))
+        res = run_episode(
+            rig,
+            -1,
+            assist([0.0, 0.0, 1.0]),
+            EpisodeConfig(time_limit_s=2.0),
+            on_step=at_step(20, lambda: rig.stub.set_buttons(1)),
+        )
         rig.stub.set_buttons(0)
         assert res.outcome == "failed" and "e-stop" in res.info["fault"]
         assert float(np.linalg.norm(rig.stub.last_force())) == 0.0 and arm_is_still(rig)

@@ -29,9 +29,16 @@ def test_subject0_finishes_the_protocol_on_the_emulated_rig(tmp_path, monkeypatc
         blocks += 1
         assert blocks <= 6, "more blocks than the protocol has"
         for _ in range(40):
-            wait_until(at, lambda a: "Successful" in labels(a) or start_label(a) is not None
-                       or any("finished the protocol" in s for s in texts(a.success)),
-                       timeout=180.0, what="an episode to label or the block's end")
+            wait_until(
+                at,
+                lambda a: (
+                    "Successful" in labels(a)
+                    or start_label(a) is not None
+                    or any("finished the protocol" in s for s in texts(a.success))
+                ),
+                timeout=180.0,
+                what="an episode to label or the block's end",
+            )
             if "Successful" not in labels(at):
                 break
             button(at, "Successful").click().run()

@@ -14,8 +14,16 @@ from pathlib import Path
 import tahsc.protocol
 import tahsc.rig
 
-DEVICE_MODULES = ("tahsc.rig.touch", "tahsc.rig.dobot", "tahsc.rig.realtime", "tahsc.rig.real",
-                  "tahsc.rig.emulated", "tahsc.rig.camera.webcam", "tahsc.rig.check", "serial")
+DEVICE_MODULES = (
+    "tahsc.rig.touch",
+    "tahsc.rig.dobot",
+    "tahsc.rig.realtime",
+    "tahsc.rig.real",
+    "tahsc.rig.emulated",
+    "tahsc.rig.camera.webcam",
+    "tahsc.rig.check",
+    "serial",
+)
 """Module name prefixes that drive or open a device (or the driver's pyserial). rig.camera itself is
 not one: its task_image module is file handling, and the webcam loads on first use."""
 
@@ -37,10 +45,12 @@ def test_the_device_prefixes_name_real_modules():
 def test_no_protocol_module_loads_a_device_module():
     modules = sorted(f"tahsc.protocol.{m.name}" for m in pkgutil.iter_modules(tahsc.protocol.__path__))
     assert "tahsc.protocol.participant" in modules and "tahsc.protocol.engine" in modules
-    code = ("import importlib, json, sys\n"
-            f"for name in {modules!r}:\n"
-            "    importlib.import_module(name)\n"
-            "print(json.dumps(sorted(sys.modules)))\n")
+    code = (
+        "import importlib, json, sys\n"
+        f"for name in {modules!r}:\n"
+        "    importlib.import_module(name)\n"
+        "print(json.dumps(sorted(sys.modules)))\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr
     loaded = json.loads(out.stdout.strip().splitlines()[-1])

@@ -84,13 +84,12 @@ def session(tmp_path_factory):
     finally:
         stop.set()
         participant.close()
-    yield {"store": store, "engine": engine, "participant": participant, "status": status,
-           "protocol": protocol, **seen}
+    yield {"store": store, "engine": engine, "participant": participant, "status": status, "protocol": protocol, **seen}
     store.close()
 
 
 def test_the_session_lands_in_the_store_with_the_rig(session):
-    store, engine = session["store"], session["engine"]
+    store = session["store"]
     assert isinstance(session["participant"], Participant)
     assert session["status"] == "finished"
     s = store.list_sessions("S00", study="rigmicro")[-1]
@@ -199,8 +198,15 @@ def test_the_real_rig_waits_for_the_stylus_and_gives_up_recording(tmp_path):
     with emulated_devices(touch_stub=True) as env:
         if env["libhd"] is None:
             pytest.skip(env["touch_note"])
-        config = RigConfig(kind="real", master="touch", port=env["port"], libhd=env["libhd"],
-                           start_timeout_s=0.3, max_attempts=2, move_speed_mm_s=150.0)
+        config = RigConfig(
+            kind="real",
+            master="touch",
+            port=env["port"],
+            libhd=env["libhd"],
+            start_timeout_s=0.3,
+            max_attempts=2,
+            move_speed_mm_s=150.0,
+        )
         assert config.problems() == []  # the presence probes find the port and the library
         p = RigParticipant(config, episode=parse_protocol(MICRO).train_config().episode)
         assert p.rng_state(None) is None and p.describe()["dobot_port"] == env["port"]

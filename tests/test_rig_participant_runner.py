@@ -13,9 +13,9 @@ import pytest
 from app_kit import app, no_exception, texts
 from protocol_kit import rig_micro_protocol
 
+from tahsc.protocol.study import create_simulated_study, plan_file
 from tahsc.rig.assembly import RigParticipant
 from tahsc.rig.dobot.commands import CommandId
-from tahsc.protocol.study import create_simulated_study, plan_file
 from tahsc.study.cli import main
 from tahsc.study.runner import Runner, make_participant_for, rig_options
 from tahsc.subjects import Store
@@ -88,9 +88,11 @@ def test_the_session_page_offers_the_emulated_rig(tmp_path, monkeypatch):
     at = app(data, monkeypatch)
     no_exception(at)
     radio = at.radio(key="session-rig")
-    assert radio.options[:3] == ["Simulated subject (simulator)",
-                                 "Emulated rig (Dobot emulator + simulated user, real time)",
-                                 "Real rig (Touch + Dobot + webcam) (unavailable)"]
+    assert radio.options[:3] == [
+        "Simulated subject (simulator)",
+        "Emulated rig (Dobot emulator + simulated user, real time)",
+        "Real rig (Touch + Dobot + webcam) (unavailable)",
+    ]
     radio.set_value("emulated").run()
     no_exception(at)
     assert any("records the subject's demonstrations" in c for c in texts(at.caption))
@@ -123,9 +125,13 @@ def test_an_app_session_on_the_emulated_rig(tmp_path):
 
         def in_first_episode():
             v = run.view()
-            return (v["phase"] == "running" and v["episode_wall_s"] is not None
-                    and time.monotonic() - v["episode_wall_s"] > ready
-                    and v["live"] is not None and len(v["live"]) > 30)
+            return (
+                v["phase"] == "running"
+                and v["episode_wall_s"] is not None
+                and time.monotonic() - v["episode_wall_s"] > ready
+                and v["live"] is not None
+                and len(v["live"]) > 30
+            )
 
         wait_for(in_first_episode, 30, "30 steps of the first familiarization episode")
         sent = len(rig.emulator.received())
@@ -211,8 +217,7 @@ def test_a_pause_during_the_recording_keeps_nothing_and_closes_the_rig(tmp_path)
 
 def test_the_cli_runs_a_study_on_the_emulated_rig(tmp_path, capsys):
     path, data = study_dir(tmp_path, fam=0)
-    args = ["study", "run", "--subjects", "0", "--data", str(data), "--protocol", str(path),
-            "--quiet"]
+    args = ["study", "run", "--subjects", "0", "--data", str(data), "--protocol", str(path), "--quiet"]
     assert main(args + ["--rig", "real"]) == 2
     assert "from the app" in capsys.readouterr().err
     assert main(args + ["--rig", "emulated", "--simulated"]) == 2

@@ -155,8 +155,13 @@ def test_the_stylus_estop_fails_the_episode_until_released(parts):
 def test_the_apps_estop_from_another_thread(parts):
     rig, emu, stub = parts["rig"], parts["emu"], parts["stub"]
     try:
-        res = run_episode(rig, 1, lambda obs: FORCE, SHORT,
-                          on_step=lambda i, r: i == 20 and threading.Thread(target=rig.estop).start())
+        res = run_episode(
+            rig,
+            1,
+            lambda obs: FORCE,
+            SHORT,
+            on_step=lambda i, r: i == 20 and threading.Thread(target=rig.estop).start(),
+        )
         assert res.outcome == "failed" and "e-stop from the app" in res.info["fault"]
         assert rendered_force_n(stub) == 0.0 and arm_is_still(emu)
         assert rig.estopped
@@ -170,8 +175,13 @@ def test_the_apps_estop_from_another_thread(parts):
 def test_a_serial_timeout_fails_the_episode_and_the_next_one_works(parts):
     rig, emu, stub = parts["rig"], parts["emu"], parts["stub"]
     try:
-        res = run_episode(rig, 1, lambda obs: FORCE, EpisodeConfig(time_limit_s=2.0),
-                          on_step=lambda i, r: i == 20 and emu.set_answering(False))
+        res = run_episode(
+            rig,
+            1,
+            lambda obs: FORCE,
+            EpisodeConfig(time_limit_s=2.0),
+            on_step=lambda i, r: i == 20 and emu.set_answering(False),
+        )
     finally:
         emu.set_answering(True)
     assert res.outcome == "failed" and "Dobot" in res.info["fault"]

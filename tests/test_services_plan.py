@@ -9,8 +9,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from protocol_kit import tiny_protocol
-from tahsc.protocol.plan import (ROLE_POLICY_ZERO, ROLE_SUBJECT, block_progress, plan_for,
-                                 plan_slots, role_of)
+
+from tahsc.protocol.plan import ROLE_POLICY_ZERO, ROLE_SUBJECT, block_progress, plan_for, plan_slots, role_of
 from tahsc.protocol.schema import parse_protocol
 from tahsc.study.app_data import plan_table
 from tahsc.study.services import Position, done_test_blocks, subject_position, tlx_due
@@ -25,8 +25,7 @@ def test_role_is_subject_zero_or_subject() -> None:
     assert role_of(protocol, "S01") == role_of(protocol, "P7") == ROLE_SUBJECT
     zero = plan_for(protocol, "S00", 5)
     assert [s["stage"] for s in zero] == ["familiarization", "training"]  # Subject 0 only trains
-    assert [s["stage"] for s in plan_for(protocol, "S01", 5)] == [
-        "familiarization", "pre", "training", "post"]
+    assert [s["stage"] for s in plan_for(protocol, "S01", 5)] == ["familiarization", "pre", "training", "post"]
 
 
 def test_a_subject_without_a_session_is_at_the_start_of_the_engines_plan(tmp_path: Path) -> None:
@@ -37,7 +36,12 @@ def test_a_subject_without_a_session_is_at_the_start_of_the_engines_plan(tmp_pat
         plan = plan_for(parse_protocol(TINY), "S01", 5)
         assert pos.plan == plan and pos.slots == plan_slots(plan)
         assert (pos.status, pos.done, pos.total, pos.session, pos.x_mm_s) == (
-            "not started", 0, len(plan_slots(plan)), None, None)
+            "not started",
+            0,
+            len(plan_slots(plan)),
+            None,
+            None,
+        )
         assert pos.next == pos.slots[0] and pos.role == ROLE_SUBJECT
         assert tlx_due(store, "tiny", "S01") == []
         table = plan_table(pos)
@@ -70,5 +74,5 @@ def test_block_progress_and_the_completed_test_blocks(tmp_path: Path) -> None:
     assert done_test_blocks(at(cursor)) == [("pre", first_pre_block[0].condition)]
     assert done_test_blocks(at(mid)) == []
     assert done_test_blocks(at(len(slots))) == [
-        (s, c) for s, c in dict.fromkeys((sl.stage, sl.condition) for sl in slots
-                                         if sl.stage in ("pre", "post"))]
+        (s, c) for s, c in dict.fromkeys((sl.stage, sl.condition) for sl in slots if sl.stage in ("pre", "post"))
+    ]

@@ -40,7 +40,9 @@ def test_check_tells_a_helping_policy_from_an_opposing_one(tmp_path, capsys):
     figs = {}
     for name, sign in (("along", 1.0), ("against", -1.0)):
         policy = _task_push_policy(tmp_path / f"{name}.pt", sign)
-        code, out, _ = _check(capsys, policy, "--episodes", "3", "--epochs", "2", "--json", str(tmp_path / f"{name}.json"))
+        code, out, _ = _check(
+            capsys, policy, "--episodes", "3", "--epochs", "2", "--json", str(tmp_path / f"{name}.json")
+        )
         assert code == 0 and "push along the path" in out and "direction +1" in out
         figs[name] = json.loads((tmp_path / f"{name}.json").read_text())
     along, against = figs["along"], figs["against"]
@@ -71,9 +73,14 @@ def test_check_refuses_a_tampered_file_a_missing_one_and_bad_arguments(tmp_path,
 
 def _camera_policy(path, detector_seed: int) -> str:
     agent = DDPG(6 + 512, feature_dim=512, seed=0)
-    meta = {**META, "architecture": {"task_source": "camera", "task_dim": 1,
-                                     "detector": {"weights": "random", "seed": detector_seed, "mode": "first",
-                                                  "input_px": 160}}}
+    meta = {
+        **META,
+        "architecture": {
+            "task_source": "camera",
+            "task_dim": 1,
+            "detector": {"weights": "random", "seed": detector_seed, "mode": "first", "input_px": 160},
+        },
+    }
     path.write_bytes(policy_bytes(agent.actor, meta))
     return str(path)
 

@@ -6,7 +6,6 @@ import sys
 import warnings
 from dataclasses import replace
 
-import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -23,13 +22,38 @@ from tahsc.simstudy.training import train_run
 def test_sim_train_writes_every_output(tmp_path):
     out = tmp_path / "run"
     p = subprocess.run(
-        [sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--seeds", "1", "--epochs", "5", "--out", str(out),
-         "--processes", "1", "--quiet"],
-        capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "tahsc.study.cli",
+            "sim",
+            "train",
+            "--seeds",
+            "1",
+            "--epochs",
+            "5",
+            "--out",
+            str(out),
+            "--processes",
+            "1",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert p.returncode == 0, p.stderr
     curves = pd.read_csv(out / "curves.csv")
-    assert list(curves.columns) == ["seed", "epoch", "phase", "reward", "time_s", "mean_speed", "mean_force", "timeouts"]
+    assert list(curves.columns) == [
+        "seed",
+        "epoch",
+        "phase",
+        "reward",
+        "time_s",
+        "mean_speed",
+        "mean_force",
+        "timeouts",
+    ]
     assert len(curves[curves.phase == "train"]) == 5 and list(curves[curves.phase == "test"].epoch) == [5]
     assert (curves.reward < 0).all() and (curves.time_s > 1.0).all()
     summary = json.loads((out / "summary.json").read_text())
@@ -41,17 +65,35 @@ def test_sim_train_writes_every_output(tmp_path):
 
 
 def test_sim_train_refuses_bad_arguments(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--seeds", "0", "--out", str(tmp_path)],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--seeds", "0", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 2 and "at least 1" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "tahsc.study.cli", "sim", "train", "--demos", str(tmp_path / "nope.npz"),
-                        "--out", str(tmp_path)], capture_output=True, text=True)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tahsc.study.cli",
+            "sim",
+            "train",
+            "--demos",
+            str(tmp_path / "nope.npz"),
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 2 and "does not exist" in p.stderr
 
 
 def test_camera_task_head_is_trained_by_ddpg_and_the_base_stays_frozen(tmp_path):
     torch.set_num_threads(1)
-    config = RunConfig(replace(TrainConfig(), epochs=2, task_source="camera", calibration_episodes=2), baseline_epochs=1)
+    config = RunConfig(
+        replace(TrainConfig(), epochs=2, task_source="camera", calibration_episodes=2), baseline_epochs=1
+    )
     rig = make_sim_rig(SimSetup(camera=True), seed=0)
     captured = {}
     original = simtraining.RLController.__init__

@@ -15,12 +15,11 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-
 from protocol_kit import tiny_protocol
-from tahsc.subjects import Store, StoreError
-from tahsc.subjects.backup import (BlockBackups, backup_store, list_backups, restore_backup,
-                             rotate_backups, verify)
+
 from bench.store import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import Store, StoreError
+from tahsc.subjects.backup import BlockBackups, backup_store, list_backups, restore_backup, rotate_backups, verify
 from tahsc.subjects.tables import episodes_table, samples_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,8 +28,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def tahsc(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([TAHSC, *args], capture_output=True, text=True, cwd=ROOT, env=ENV,
-                          timeout=600)
+    return subprocess.run([TAHSC, *args], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=600)
 
 
 def tables_of(data: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -47,10 +45,26 @@ def live_backups(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[P
     proto = tmp / "tiny.toml"
     proto.write_text(tiny_protocol(11))
     data = tmp / "data"
-    proc = subprocess.Popen([TAHSC, "study", "run", "--simulated", "--protocol", str(proto),
-                             "--subjects", "1", "--data", str(data), "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env=ENV)
+    proc = subprocess.Popen(
+        [
+            TAHSC,
+            "study",
+            "run",
+            "--simulated",
+            "--protocol",
+            str(proto),
+            "--subjects",
+            "1",
+            "--data",
+            str(data),
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+    )
     backups = []
     try:
         while proc.poll() is None:
@@ -86,8 +100,7 @@ def test_a_backup_taken_while_a_session_writes_verifies_and_matches_up_to_its_mo
         # had when the backup was taken: the first n of the finished study
         pd.testing.assert_frame_equal(e, final_e.iloc[:n].reset_index(drop=True))
         ids = set(e["episode_id"])
-        pd.testing.assert_frame_equal(
-            s, final_s[final_s["episode_id"].isin(ids)].reset_index(drop=True))
+        pd.testing.assert_frame_equal(s, final_s[final_s["episode_id"].isin(ids)].reset_index(drop=True))
         partial += 0 < n < len(final_e)
     assert partial >= 2, f"only {partial} of {len(backups)} backups fell inside the run"
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-
 from protocol_kit import tiny_protocol
-from tahsc.subjects import Store
+
 from bench.store import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,9 +37,15 @@ def tahsc(*args: str, read_only: Path | None = None) -> subprocess.CompletedProc
     else the directory's write permission taken away (by the caller)."""
     cmd = [TAHSC, *args]
     if read_only is not None and os.geteuid() == 0:
-        cmd = ["unshare", "-m", "sh", "-c",
-               'mount --bind "$0" "$0" && mount -o remount,ro,bind "$0" "$0" && exec "$@"',
-               str(read_only), *cmd]
+        cmd = [
+            "unshare",
+            "-m",
+            "sh",
+            "-c",
+            'mount --bind "$0" "$0" && mount -o remount,ro,bind "$0" "$0" && exec "$@"',
+            str(read_only),
+            *cmd,
+        ]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=300)
 
 
@@ -48,9 +54,18 @@ def read_only_medium_available() -> bool:
         return True
     probe = Path(tempfile.mkdtemp(prefix="tahsc-ro-probe-"))
     try:
-        proc = subprocess.run(["unshare", "-m", "sh", "-c", 'mount --bind "$0" "$0" && mount -o '
-                               'remount,ro,bind "$0" "$0" && ! touch "$0/x" 2>/dev/null',
-                               str(probe)], capture_output=True, timeout=30)
+        proc = subprocess.run(
+            [
+                "unshare",
+                "-m",
+                "sh",
+                "-c",
+                'mount --bind "$0" "$0" && mount -o remount,ro,bind "$0" "$0" && ! touch "$0/x" 2>/dev/null',
+                str(probe),
+            ],
+            capture_output=True,
+            timeout=30,
+        )
         return proc.returncode == 0
     except (OSError, subprocess.SubprocessError):
         return False
@@ -60,8 +75,11 @@ def read_only_medium_available() -> bool:
 
 def snapshot(folder: Path) -> dict[str, str]:
     """Every file under `folder` (relative path -> sha256): what must not change."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +92,10 @@ def good_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
         store.add_subject("tiny", "S00")
         sid = store.open_session("S00", rig="sim", study="tiny")
         for k in range(N_EPISODES):
-            store.add_episode(synthetic_episode_meta(sid, epoch=k // 2 + 1, episode=k % 2,
-                                                     direction=1 if k % 2 == 0 else -1),
-                              synthetic_samples(400, seed=k))
+            store.add_episode(
+                synthetic_episode_meta(sid, epoch=k // 2 + 1, episode=k % 2, direction=1 if k % 2 == 0 else -1),
+                synthetic_samples(400, seed=k),
+            )
         store.finish_session(sid)
     assert not (data / "study.sqlite-wal").exists()
     return data
@@ -102,14 +121,16 @@ def _random_bytes(db: Path) -> None:
     page = 4096
     n_pages = len(data) // page
     for k in (2, n_pages // 2, n_pages - 2):
-        data[k * page:(k + 1) * page] = bytes(rng.randrange(256) for _ in range(page))
+        data[k * page : (k + 1) * page] = bytes(rng.randrange(256) for _ in range(page))
     db.write_bytes(bytes(data))
 
 
 FAULTS = {"truncated": _truncate, "zeroed header": _zero_header, "random bytes": _random_bytes}
-PROBLEM = {"truncated": ("shorter than its header says",),
-           "zeroed header": ("not a SQLite database header",),
-           "random bytes": ("damaged pages", "cannot read it", "bytes inside the file were changed")}
+PROBLEM = {
+    "truncated": ("shorter than its header says",),
+    "zeroed header": ("not a SQLite database header",),
+    "random bytes": ("damaged pages", "cannot read it", "bytes inside the file were changed"),
+}
 """What the paragraph says is wrong. Random bytes either break a b-tree (found by the check on
 open) or only a stored value (found when it is read); which, depends on where they land."""
 COMMANDS = {
@@ -128,13 +149,13 @@ def assert_refused(proc: subprocess.CompletedProcess, *names: str | tuple[str, .
     assert proc.stderr.startswith("tahsc: error: "), proc.stderr
     assert proc.stderr.count("\n") == 1, proc.stderr  # one paragraph
     for name in names:
-        assert any(n in proc.stderr for n in ((name,) if isinstance(name, str) else name)), (
-            name, proc.stderr)
+        assert any(n in proc.stderr for n in ((name,) if isinstance(name, str) else name)), (name, proc.stderr)
     assert "complete" not in proc.stdout and "wrote" not in proc.stdout, proc.stdout
 
 
-CASES = ([("truncated", c) for c in COMMANDS]
-         + [(f, c) for f in ("zeroed header", "random bytes") for c in ("export", "resume")])
+CASES = [("truncated", c) for c in COMMANDS] + [
+    (f, c) for f in ("zeroed header", "random bytes") for c in ("export", "resume")
+]
 """Every command on the truncated file (the check on open is shared), the two reading and
 writing ones on the other faults (resume once said "complete" on random bytes)."""
 
@@ -149,8 +170,14 @@ def test_a_damaged_store_is_refused_with_the_file_and_the_advice(good_store, tmp
 
     proc = tahsc(*COMMANDS[command](data, out))
 
-    assert_refused(proc, f"{data / 'study.sqlite'} is damaged", PROBLEM[fault],
-                   "restore the newest backup", ".recover", "tahsc store verify")
+    assert_refused(
+        proc,
+        f"{data / 'study.sqlite'} is damaged",
+        PROBLEM[fault],
+        "restore the newest backup",
+        ".recover",
+        "tahsc store verify",
+    )
     assert snapshot(data) == before  # nothing changed, nothing created beside the file
     assert not out.exists()
 
@@ -190,8 +217,10 @@ def test_a_store_with_no_study_is_not_exported_as_empty_tables(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.skipif(not read_only_medium_available(),
-                    reason="as root without mount namespaces nothing here can make a directory read-only")
+@pytest.mark.skipif(
+    not read_only_medium_available(),
+    reason="as root without mount namespaces nothing here can make a directory read-only",
+)
 def test_an_archived_study_on_a_read_only_medium_is_exported_and_its_status_shown(good_store, tmp_path):
     """A data directory on a read-only medium: export, status and verify work; a command that
     writes is refused plainly; nothing is written there (SQLite leaves no log or shared-memory
@@ -284,8 +313,7 @@ def test_bytes_changed_inside_a_stored_text_are_refused_when_read(good_store, tm
     db.write_bytes(raw.replace(word, b"\xff" * len(word)))
     before = snapshot(data)
     proc = tahsc("study", "status", "--data", str(data))
-    assert_refused(proc, f"{db} is damaged", "bytes inside the file were changed",
-                   "restore the newest backup")
+    assert_refused(proc, f"{db} is damaged", "bytes inside the file were changed", "restore the newest backup")
     assert "codec" not in proc.stderr and "'protocol_toml'" in proc.stderr
     # the file is as it was (a read-only reader past the check leaves SQLite's side files)
     assert {k: v for k, v in snapshot(data).items() if not k.startswith("study.sqlite-")} == before

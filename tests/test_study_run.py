@@ -14,13 +14,13 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from protocol_kit import KEY, tiny_protocol
 
 from tahsc.protocol.plan import ROLE_POLICY_ZERO, ROLE_SUBJECT, plan_slots, subject_index, subject_plan
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import plan_file
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
-from protocol_kit import KEY, tiny_protocol
 
 ROOT = Path(__file__).resolve().parents[1]
 TAHSC = str(Path(sys.executable).with_name("tahsc"))
@@ -30,8 +30,7 @@ TINY = tiny_protocol(5)
 
 
 def tahsc(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([TAHSC, *args], capture_output=True, text=True, cwd=ROOT, env=ENV,
-                          timeout=timeout)
+    return subprocess.run([TAHSC, *args], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
 
 
 def expected_slots(codes: list[str]) -> dict[tuple, str]:
@@ -58,8 +57,18 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, flo
     proto = tmp / "tiny.toml"
     proto.write_text(TINY)
     t0 = time.perf_counter()
-    r = tahsc("study", "run", "--simulated", "--subjects", "2", "--data", str(tmp / "ref"),
-              "--protocol", str(proto), "--quiet")
+    r = tahsc(
+        "study",
+        "run",
+        "--simulated",
+        "--subjects",
+        "2",
+        "--data",
+        str(tmp / "ref"),
+        "--protocol",
+        str(proto),
+        "--quiet",
+    )
     wall = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-3000:]
     assert "complete" in r.stdout
@@ -141,18 +150,30 @@ def test_export_writes_the_tidy_tables(reference: tuple[Path, Path, float], tmp_
 
 
 def test_sigkill_at_random_moments_then_resume_loses_and_duplicates_nothing(
-        reference: tuple[Path, Path, float], tmp_path: Path) -> None:
+    reference: tuple[Path, Path, float], tmp_path: Path
+) -> None:
     ref, proto, ref_wall = reference
     data = tmp_path / "killed"
     total = len(expected_slots(["S00", "S01", "S02"]))
     rng = random.Random(20240611)
     mid_study_kills = 0
-    for attempt in range(5):
+    for _attempt in range(5):
         if plan_file(data, "tiny").exists():
             cmd = [TAHSC, "study", "resume", "--data", str(data), "--quiet"]
         else:
-            cmd = [TAHSC, "study", "run", "--simulated", "--subjects", "2", "--data", str(data),
-                   "--protocol", str(proto), "--quiet"]
+            cmd = [
+                TAHSC,
+                "study",
+                "run",
+                "--simulated",
+                "--subjects",
+                "2",
+                "--data",
+                str(data),
+                "--protocol",
+                str(proto),
+                "--quiet",
+            ]
         p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         delay = rng.uniform(0.25, 0.55) * ref_wall
         try:
@@ -217,13 +238,32 @@ sys.exit(main(sys.argv[1:]))
 
 
 def test_ctrl_c_discards_the_episode_in_flight_says_how_to_resume_and_exits_130(
-        reference: tuple[Path, Path, float], tmp_path: Path) -> None:
+    reference: tuple[Path, Path, float], tmp_path: Path
+) -> None:
     ref, proto, _ = reference
     data = tmp_path / "interrupted"
-    p = subprocess.Popen([sys.executable, "-c", HELD_RUN, "study", "run", "--simulated",
-                          "--subjects", "2", "--data", str(data), "--protocol", str(proto),
-                          "--quiet"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            HELD_RUN,
+            "study",
+            "run",
+            "--simulated",
+            "--subjects",
+            "2",
+            "--data",
+            str(data),
+            "--protocol",
+            str(proto),
+            "--quiet",
+        ],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = p.stdout.readline().strip()  # the child sleeps 600 s at most, so this returns
     assert line == "HELD", (line, p.stderr.read()[-3000:] if p.poll() is not None else "")
     with Store.open(data, read_only=True) as store:  # S01 is under way, 3 episodes in
@@ -240,8 +280,7 @@ def test_ctrl_c_discards_the_episode_in_flight_says_how_to_resume_and_exits_130(
         assert [s["status"] for s in store.list_sessions()] == ["finished", "paused"]
         e = episodes_table(store)
         counts = samples_table(store).groupby("episode_id").size()
-        assert all(counts[r.episode_id] == round(r.duration_s / 0.01) for _, r in e.iterrows()
-                   if r.duration_s > 0)
+        assert all(counts[r.episode_id] == round(r.duration_s / 0.01) for _, r in e.iterrows() if r.duration_s > 0)
     assert len(completed(data)) >= before
     r = tahsc("study", "resume", "--data", str(data), "--quiet")
     assert r.returncode == 0 and "complete" in r.stdout, r.stderr[-3000:]
@@ -266,14 +305,25 @@ def test_demo_runs_end_to_end_into_data_export_and_report(reference: tuple[Path,
     else:
         assert (out / "report" / "report.html").exists() and "report:" in r.stdout
         # the summary says what it ran and lists every output
-        summary = r.stdout[r.stdout.index("demo done in"):]
+        summary = r.stdout[r.stdout.index("demo done in") :]
         assert "Subject 0 (S00) and 1 simulated subject (S01) on the simulator" in summary
-        for name in ("study.sqlite", "backups/", "episodes.csv", "samples.csv",
-                     "questionnaires.csv", "report.html", "report.pdf", "stats.csv", "figures/"):
+        for name in (
+            "study.sqlite",
+            "backups/",
+            "episodes.csv",
+            "samples.csv",
+            "questionnaires.csv",
+            "report.html",
+            "report.pdf",
+            "stats.csv",
+            "figures/",
+        ):
             assert name in summary, name
 
 
-def test_report_command_writes_the_report_of_the_stored_study(reference: tuple[Path, Path, float], tmp_path: Path) -> None:
+def test_report_command_writes_the_report_of_the_stored_study(
+    reference: tuple[Path, Path, float], tmp_path: Path
+) -> None:
     data, _, _ = reference
     out = tmp_path / "report"
     r = tahsc("report", "--data", str(data), "--out", str(out))

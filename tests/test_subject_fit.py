@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from protocol_kit import protocol_toml
 
 from tahsc.protocol.fit import (
     FIT_FORMAT,
@@ -21,18 +22,18 @@ from tahsc.protocol.fit import (
     fit_traits,
     load_fit,
     load_fitted,
-    main as fit_main,
     read_recordings,
     simulate_recordings,
     twin_check,
 )
+from tahsc.protocol.fit import main as fit_main
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import create_simulated_study, plan_around, run_simulated_study, simulated_subject
 from tahsc.rig.simulated_subject import Population, SubjectTraits
 from tahsc.study.cli import main as tahsc
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table, samples_table
-from protocol_kit import protocol_toml
+
 
 # The paper's stages, few epochs: S00 records 6 unassisted episodes (too few to fit), every other
 # subject 14 (familiarization 3 epochs, pre and post none 2 epochs each).
@@ -40,11 +41,19 @@ def _protocol_text(scale: float = 0.5, training: int = 1) -> str:
     """The fit's study: three familiarization epochs of four demos per direction, two epochs per
     test block, `training` training epochs (tested at the last), episodes at `scale`."""
     return protocol_toml(
-        "fitstudy", 5, fam_epochs=3, demos_per_direction=4, calibration_episodes=1,
-        small_networks=True, duration_scale=scale,
-        stages=(("pre", "counterbalanced", (("none", 2, 0), ("policy-zero", 2, 0))),
-                ("training", None, (("own", training, training),)),
-                ("post", "counterbalanced", (("none", 2, 0), ("own", 2, 0)))))
+        "fitstudy",
+        5,
+        fam_epochs=3,
+        demos_per_direction=4,
+        calibration_episodes=1,
+        small_networks=True,
+        duration_scale=scale,
+        stages=(
+            ("pre", "counterbalanced", (("none", 2, 0), ("policy-zero", 2, 0))),
+            ("training", None, (("own", training, training),)),
+            ("post", "counterbalanced", (("none", 2, 0), ("own", 2, 0))),
+        ),
+    )
 
 
 # ---- recovery without a store --------------------------------------------------------------------
@@ -67,8 +76,7 @@ def simulated() -> list[tuple[SubjectTraits, Recordings]]:
     # 20 training epochs: the post-test sits ~40 episodes later, where practice has built up
     protocol = parse_protocol(_protocol_text(scale=1.0, training=20))
     population = Population(seed=11)
-    return [(population.traits(i), simulate_recordings(population.traits(i), protocol, seed=11))
-            for i in (1, 2)]
+    return [(population.traits(i), simulate_recordings(population.traits(i), protocol, seed=11)) for i in (1, 2)]
 
 
 def test_known_traits_recovered_within_their_standard_errors(simulated):
@@ -77,7 +85,13 @@ def test_known_traits_recovered_within_their_standard_errors(simulated):
         true, got, se = _values(truth), _values(fit.traits), fit.standard_errors
         for trait, s in se.items():
             if s is not None and trait != "practice_episodes":
-                assert abs(got[trait] - true[trait]) <= SE_TOLERANCE * s, (truth.index, trait, got[trait], true[trait], s)
+                assert abs(got[trait] - true[trait]) <= SE_TOLERANCE * s, (
+                    truth.index,
+                    trait,
+                    got[trait],
+                    true[trait],
+                    s,
+                )
         # the gains themselves, not only within their (small) errors: within 3 %
         for trait in ("k_u", "k_s", "tremor_mm_s"):
             assert got[trait] == pytest.approx(true[trait], rel=0.03), (truth.index, trait)
@@ -110,8 +124,9 @@ def test_without_any_force_k_s_keeps_subject0s_value_and_the_fit_says_so(simulat
 def test_too_few_unassisted_episodes_refused(simulated):
     _, rec = simulated[0]
     short = replace(rec, unassisted=rec.unassisted[: MIN_UNASSISTED_EPISODES - 1])
-    with pytest.raises(ValueError, match=f"{MIN_UNASSISTED_EPISODES - 1} unassisted episodes.*at least "
-                                         f"{MIN_UNASSISTED_EPISODES}"):
+    with pytest.raises(
+        ValueError, match=f"{MIN_UNASSISTED_EPISODES - 1} unassisted episodes.*at least {MIN_UNASSISTED_EPISODES}"
+    ):
         fit_traits(short)
 
 
@@ -152,8 +167,10 @@ def _store_snapshot(data: Path) -> tuple:
 
 def test_subject_fit_writes_the_fit_and_only_the_fit(study_dir, capsys):
     before = _store_snapshot(study_dir)
-    assert tahsc(["subject", "fit", "--data", str(study_dir), "--study", "fitstudy", "--code", "S01",
-                  "--replicates", "2"]) == 0
+    assert (
+        tahsc(["subject", "fit", "--data", str(study_dir), "--study", "fitstudy", "--code", "S01", "--replicates", "2"])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "twin check" in out and "wrote" in out
     path = fit_path(study_dir, "fitstudy", "S01")
@@ -188,8 +205,23 @@ def test_practice_counts_are_the_engines(study_dir):
 
 def test_population_drawn_around_the_fitted_subject(study_dir):
     if not fit_path(study_dir, "fitstudy", "S01").exists():
-        assert tahsc(["subject", "fit", "--data", str(study_dir), "--study", "fitstudy",
-                      "--code", "S01", "--replicates", "1"]) == 0
+        assert (
+            tahsc(
+                [
+                    "subject",
+                    "fit",
+                    "--data",
+                    str(study_dir),
+                    "--study",
+                    "fitstudy",
+                    "--code",
+                    "S01",
+                    "--replicates",
+                    "1",
+                ]
+            )
+            == 0
+        )
     fitted = load_fitted(study_dir)
     assert fitted == (load_fit(fit_path(study_dir, "fitstudy", "S01")).traits,)
     assert load_fitted(study_dir / "fits" / "fitstudy") == fitted
@@ -198,8 +230,7 @@ def test_population_drawn_around_the_fitted_subject(study_dir):
     # a new simulated study drawn around the fit (--population-from): at spread 0 its S01 and S02
     # are the fitted twin, renumbered
     new = study_dir.parent / "around"
-    plan = create_simulated_study(new, study_dir.parent / "fitstudy.toml", 2, spread=0.0,
-                                  population_from=study_dir)
+    plan = create_simulated_study(new, study_dir.parent / "fitstudy.toml", 2, spread=0.0, population_from=study_dir)
     assert plan["around"] == [fitted[0].to_dict()]
     with Store.open(new) as store:  # the protocol as the study stores it: with spread 0
         protocol = parse_protocol(store.get_study(plan["study"])["protocol_toml"])
@@ -208,11 +239,17 @@ def test_population_drawn_around_the_fitted_subject(study_dir):
         assert replace(drawn, index=fitted[0].index) == fitted[0]
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--study", "fitstudy", "--code", "S00"], "has 6 unassisted episodes.*at least 8: their protocol records no more"),
-    (["--study", "nostudy", "--code", "S01"], "no study 'nostudy'.*studies there: fitstudy"),
-    (["--study", "fitstudy", "--code", "S07"], "no subject 'S07' in study 'fitstudy' \\(subjects: S00, S01\\)"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (
+            ["--study", "fitstudy", "--code", "S00"],
+            "has 6 unassisted episodes.*at least 8: their protocol records no more",
+        ),
+        (["--study", "nostudy", "--code", "S01"], "no study 'nostudy'.*studies there: fitstudy"),
+        (["--study", "fitstudy", "--code", "S07"], "no subject 'S07' in study 'fitstudy' \\(subjects: S00, S01\\)"),
+    ],
+)
 def test_refusals_say_what_to_do_and_write_nothing(study_dir, tmp_path, capsys, argv, message):
     fits_before = sorted(p.name for p in (study_dir / "fits").rglob("*")) if (study_dir / "fits").exists() else []
     assert tahsc(["subject", "fit", "--data", str(study_dir), *argv]) == 2
@@ -230,8 +267,7 @@ def test_unfinished_or_unstarted_session_refused_saying_run_it(tmp_path, capsys)
     steps = itertools.count()
     run_simulated_study(tmp_path / "data", should_stop=lambda: next(steps) > 600)  # S00 pauses
     for code, state in (("S00", "session is not finished"), ("S01", "session has not started")):
-        assert tahsc(["subject", "fit", "--data", str(tmp_path / "data"), "--study", "fitstudy",
-                      "--code", code]) == 2
+        assert tahsc(["subject", "fit", "--data", str(tmp_path / "data"), "--study", "fitstudy", "--code", code]) == 2
         err = capsys.readouterr().err
         assert f"their {state}: run it to its end (tahsc study resume, or the app)" in err, err
     assert not (tmp_path / "data" / "fits").exists()

@@ -7,8 +7,20 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "subjects"
-FORBIDDEN = {"controller", "rig", "protocol", "analysis", "study", "torch", "pickle", "dill",
-             "cloudpickle", "joblib", "shelve", "marshal"}
+FORBIDDEN = {
+    "controller",
+    "rig",
+    "protocol",
+    "analysis",
+    "study",
+    "torch",
+    "pickle",
+    "dill",
+    "cloudpickle",
+    "joblib",
+    "shelve",
+    "marshal",
+}
 
 
 def top(module: str) -> str:

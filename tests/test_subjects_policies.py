@@ -14,8 +14,8 @@ import pytest
 from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
-from tahsc.subjects import NotFoundError, PolicyChecksumError, PolicyImportError, Store, schema
 from bench.store import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import NotFoundError, PolicyChecksumError, PolicyImportError, Store, schema
 
 HYPER = {"batch_size": 64, "gamma": 0.99, "tau": 0.01, "actor_lr": 1e-3, "critic_lr": 1e-4}
 
@@ -31,8 +31,11 @@ def store(tmp_path: Path):
 
 
 def policy_files(store: Store) -> list[Path]:
-    return sorted(p for p in (store.data_dir / "policies").rglob("*") if p.is_file()) \
-        if (store.data_dir / "policies").exists() else []
+    return (
+        sorted(p for p in (store.data_dir / "policies").rglob("*") if p.is_file())
+        if (store.data_dir / "policies").exists()
+        else []
+    )
 
 
 def policy_rows(store: Store) -> int:
@@ -45,14 +48,17 @@ def policy_rows(store: Store) -> int:
 
 def test_policy_round_trip_versions_and_lineage(store: Store) -> None:
     sid = store.open_session("S01", rig="sim")
-    eids = [store.add_episode(synthetic_episode_meta(sid, epoch=1 + i // 2, episode=i % 2),
-                              synthetic_samples(10))
-            for i in range(4)]
-    v1 = store.add_policy("S01", b"weights-1", {"hyperparameters": HYPER, "code_version": "abc123",
-                                                "architecture": {"hidden": [400, 300]}},
-                          trained_on_episode_ids=eids[:2])
-    v2 = store.add_policy("S01", b"weights-2", {"hyperparameters": HYPER}, parent_id=v1,
-                          trained_on_episode_ids=eids)
+    eids = [
+        store.add_episode(synthetic_episode_meta(sid, epoch=1 + i // 2, episode=i % 2), synthetic_samples(10))
+        for i in range(4)
+    ]
+    v1 = store.add_policy(
+        "S01",
+        b"weights-1",
+        {"hyperparameters": HYPER, "code_version": "abc123", "architecture": {"hidden": [400, 300]}},
+        trained_on_episode_ids=eids[:2],
+    )
+    v2 = store.add_policy("S01", b"weights-2", {"hyperparameters": HYPER}, parent_id=v1, trained_on_episode_ids=eids)
     assert store.load_policy_bytes(v1) == b"weights-1"
     assert store.load_policy_bytes(v2) == b"weights-2"
     row = store.get_policy(v1)
@@ -116,8 +122,7 @@ def test_exactly_one_policy_zero_per_study(store: Store) -> None:
     # the database refuses a second one even if someone bypasses mark_policy_zero
     with pytest.raises(IntegrityError):
         with store._write() as conn:
-            conn.execute(update(schema.policies).where(schema.policies.c.id == a)
-                         .values(is_policy_zero=True))
+            conn.execute(update(schema.policies).where(schema.policies.c.id == a).values(is_policy_zero=True))
     # another study has its own
     store.add_study("other", "", seed=2)
     store.add_subject("other", "S00")
@@ -136,8 +141,9 @@ def test_a_tampered_policy_cannot_become_policy_zero(store: Store) -> None:
 
 def test_export_import_round_trip(store: Store, tmp_path: Path) -> None:
     parent = store.add_policy("S00", b"generic")
-    pid = store.add_policy("S00", b"policy-zero bytes", {"hyperparameters": HYPER, "code_version": "v9"},
-                           parent_id=parent)
+    pid = store.add_policy(
+        "S00", b"policy-zero bytes", {"hyperparameters": HYPER, "code_version": "v9"}, parent_id=parent
+    )
     store.mark_policy_zero(pid)
     out = store.export_policy(pid, tmp_path / "exports" / "policy-zero.zip")
     with zipfile.ZipFile(out) as zf:
@@ -165,9 +171,7 @@ def test_export_import_round_trip(store: Store, tmp_path: Path) -> None:
         assert len(other.list_policies()) == 1
 
 
-def _rewrite_export(
-    src: Path, dst: Path, *, data: bytes | None = None, meta_patch: dict | None = None
-) -> None:
+def _rewrite_export(src: Path, dst: Path, *, data: bytes | None = None, meta_patch: dict | None = None) -> None:
     with zipfile.ZipFile(src) as zf:
         meta = json.loads(zf.read("metadata.json"))
         blob = zf.read("policy.pt")
@@ -186,9 +190,7 @@ def target(tmp_path: Path):
     s.close()
 
 
-def test_import_of_tampered_bytes_is_refused_and_writes_nothing(
-    store: Store, target: Store, tmp_path: Path
-) -> None:
+def test_import_of_tampered_bytes_is_refused_and_writes_nothing(store: Store, target: Store, tmp_path: Path) -> None:
     pid = store.add_policy("S00", b"genuine")
     good = store.export_policy(pid, tmp_path / "good.zip")
     bad = tmp_path / "bad.zip"
@@ -200,9 +202,7 @@ def test_import_of_tampered_bytes_is_refused_and_writes_nothing(
     assert policy_rows(target) == 0 and policy_files(target) == []
 
 
-def test_import_of_a_corrupted_zip_is_refused_and_writes_nothing(
-    store: Store, target: Store, tmp_path: Path
-) -> None:
+def test_import_of_a_corrupted_zip_is_refused_and_writes_nothing(store: Store, target: Store, tmp_path: Path) -> None:
     pid = store.add_policy("S00", b"genuine bytes of a policy " * 20)
     raw = bytearray(store.export_policy(pid, tmp_path / "good.zip").read_bytes())
     at = raw.find(b"genuine bytes")
@@ -219,8 +219,13 @@ def test_import_of_a_corrupted_zip_is_refused_and_writes_nothing(
 def test_import_refuses_malformed_metadata(store: Store, target: Store, tmp_path: Path) -> None:
     pid = store.add_policy("S00", b"genuine")
     good = store.export_policy(pid, tmp_path / "good.zip")
-    for patch in ({"id": "../../../etc/x"}, {"format": "other"}, {"format_version": 2},
-                  {"sha256": "abc"}, {"hyperparameters": "oops"}):
+    for patch in (
+        {"id": "../../../etc/x"},
+        {"format": "other"},
+        {"format_version": 2},
+        {"sha256": "abc"},
+        {"hyperparameters": "oops"},
+    ):
         bad = tmp_path / "bad.zip"
         _rewrite_export(good, bad, meta_patch=patch)
         with pytest.raises(PolicyImportError):
@@ -274,8 +279,22 @@ def test_export_file_is_self_describing_json(store: Store, tmp_path: Path) -> No
     pid = store.add_policy("S00", b"x", {"hyperparameters": HYPER})
     with zipfile.ZipFile(store.export_policy(pid, tmp_path / "p.zip")) as zf:
         meta = json.load(io.BytesIO(zf.read("metadata.json")))
-    for key in ("id", "subject", "study", "version", "parent_id", "trained_on_episode_ids",
-                "hyperparameters", "code_version", "sha256", "created_at", "is_policy_zero",
-                "size_bytes", "meta", "format_version", "exported_at"):
+    for key in (
+        "id",
+        "subject",
+        "study",
+        "version",
+        "parent_id",
+        "trained_on_episode_ids",
+        "hyperparameters",
+        "code_version",
+        "sha256",
+        "created_at",
+        "is_policy_zero",
+        "size_bytes",
+        "meta",
+        "format_version",
+        "exported_at",
+    ):
         assert key in meta, key
     assert meta["created_at"].endswith("Z")

@@ -13,17 +13,18 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from protocol_kit import PG_ADMIN_URL
 from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
-from protocol_kit import PG_ADMIN_URL
-from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store, schema
 from bench.store import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import PolicyChecksumError, SessionConflictError, Store, schema
 from tahsc.subjects.tables import episodes_table, samples_table
 from tahsc.vocabulary import Samples
 
-pytestmark = pytest.mark.skipif(not PG_ADMIN_URL, reason="set TAHSC_TEST_PG_URL "
-                                "(make test-postgres starts a local server)")
+pytestmark = pytest.mark.skipif(
+    not PG_ADMIN_URL, reason="set TAHSC_TEST_PG_URL (make test-postgres starts a local server)"
+)
 
 
 def test_round_trip_on_postgresql(pg_url: str, tmp_path: Path) -> None:
@@ -41,14 +42,12 @@ def test_round_trip_on_postgresql(pg_url: str, tmp_path: Path) -> None:
         assert episodes_table(store)["episode_id"].tolist() == [eid]
         got = samples_table(store, [eid])
         assert len(got) == 300 and got["haptic_x_mm"].tolist() == samples[:, Samples.HAPTIC_POS][:, 0].tolist()
-        pid = store.add_policy("S00", b"weights", {"hyperparameters": {"gamma": 0.99}},
-                               trained_on_episode_ids=[eid])
+        pid = store.add_policy("S00", b"weights", {"hyperparameters": {"gamma": 0.99}}, trained_on_episode_ids=[eid])
         store.mark_policy_zero(pid)
         with pytest.raises(IntegrityError):  # the partial unique index holds on PostgreSQL too
             with store._write() as conn:
                 other = store.add_policy("S00", b"other")
-                conn.execute(update(schema.policies).where(schema.policies.c.id == other)
-                             .values(is_policy_zero=True))
+                conn.execute(update(schema.policies).where(schema.policies.c.id == other).values(is_policy_zero=True))
         (tmp_path / "policies" / "S00" / f"{pid}.pt").write_bytes(b"tampered")
         with pytest.raises(PolicyChecksumError):
             store.load_policy_bytes(pid)
@@ -67,8 +66,9 @@ def test_many_episodes_commit_whole_on_postgresql(pg_url: str, tmp_path: Path) -
         code = store.add_subject("bench")
         sid = store.open_session(code, rig="sim")
         samples = synthetic_samples(300)
-        ids = [store.add_episode(synthetic_episode_meta(sid, epoch=1 + i // 2, episode=i % 2),
-                                 samples) for i in range(30)]
+        ids = [
+            store.add_episode(synthetic_episode_meta(sid, epoch=1 + i // 2, episode=i % 2), samples) for i in range(30)
+        ]
         table = episodes_table(store)
         assert table["episode_id"].tolist() == ids
         assert table["epoch"].tolist() == [1 + i // 2 for i in range(30)]

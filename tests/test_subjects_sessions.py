@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects import (
     CheckpointChecksumError,
     SessionConflictError,
     SessionNotOwnedError,
     Store,
 )
-from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects.owner import owner_state, this_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,14 +45,14 @@ def child(script: str, *args: str, wait: bool = True) -> subprocess.Popen | subp
     cmd = [sys.executable, "-c", code, *args]
     if wait:
         return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
-    return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=ROOT, env=env)
+    return subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env
+    )
 
 
 def test_second_running_session_for_a_subject_is_refused(store: Store) -> None:
     sid = store.open_session("S01", rig="sim")
-    with pytest.raises(SessionConflictError,
-                       match=rf"S01 already has running session {sid}.*This process owns it"):
+    with pytest.raises(SessionConflictError, match=rf"S01 already has running session {sid}.*This process owns it"):
         store.open_session("S01", rig="sim")
     other = store.open_session("S02", rig="sim")  # another subject is fine
     assert other != sid
@@ -66,7 +66,9 @@ def test_the_database_itself_refuses_two_running_sessions(store: Store) -> None:
         con.execute(
             "INSERT INTO sessions (subject_id, number, status, rig, condition_order, engine_state, "
             "started_at) SELECT subject_id, 2, 'running', 'sim', '[]', '{}', started_at "
-            "FROM sessions WHERE id = ?", (sid,))
+            "FROM sessions WHERE id = ?",
+            (sid,),
+        )
     con.close()
 
 
@@ -99,12 +101,15 @@ def test_pause_and_resume_in_the_same_process(store: Store) -> None:
 
 
 def test_a_crashed_owner_s_session_is_refused_to_open_again_but_can_be_resumed(store: Store) -> None:
-    done = child("""
+    done = child(
+        """
         sid = store.open_session("S01", rig="sim", engine_state={"stage": "pre", "episode": 3})
         store.save_checkpoint(sid, b"replay buffer + nets")
         print(sid)
         # exits without finishing: the session stays 'running' with a dead owner
-    """, str(store.data_dir))
+    """,
+        str(store.data_dir),
+    )
     assert done.returncode == 0, done.stderr
     sid = int(done.stdout.strip())
     dead_pid = store.get_session(sid)["owner_pid"]
@@ -124,13 +129,17 @@ def test_a_crashed_owner_s_session_is_refused_to_open_again_but_can_be_resumed(s
 
 
 def test_a_live_owner_is_never_displaced_without_force(store: Store) -> None:
-    proc = child("""
+    proc = child(
+        """
         sid = store.open_session("S01", rig="sim")
         print(sid, flush=True)
         sys.stdin.readline()          # hold the session until the test says so
         store.finish_session(sid)
         print("finished", flush=True)
-    """, str(store.data_dir), wait=False)
+    """,
+        str(store.data_dir),
+        wait=False,
+    )
     try:
         sid = int(proc.stdout.readline())
         with pytest.raises(SessionConflictError, match="owner is alive"):
@@ -154,8 +163,7 @@ def test_a_live_owner_is_never_displaced_without_force(store: Store) -> None:
 def test_force_takes_over_and_fences_the_old_owner(store: Store) -> None:
     sid = store.open_session("S01", rig="sim")
     with store._write() as conn:  # pretend a process on another host owns it, heartbeat fresh
-        conn.exec_driver_sql(
-            "UPDATE sessions SET owner_host = 'rig-pc-2', owner_pid = 4242 WHERE id = ?", (sid,))
+        conn.exec_driver_sql("UPDATE sessions SET owner_host = 'rig-pc-2', owner_pid = 4242 WHERE id = ?", (sid,))
     with pytest.raises(SessionConflictError, match="another host"):
         store.resume_session(sid)
     assert store.resume_session(sid, force=True)["owner_host"] == socket.gethostname()
@@ -177,11 +185,21 @@ def test_engine_state_round_trip(store: Store) -> None:
     sid = store.open_session("S01", rig="sim", engine_state={"stage": "familiarization"})
     assert store.get_engine_state(sid) == {"stage": "familiarization"}
     before = store.get_session(sid)["heartbeat_at"]
-    state = {"stage": "training", "epoch": np.int64(7), "x_mm_s": np.float32(140.5),
-             "order": ("none", "own"), "gap": float("nan")}
+    state = {
+        "stage": "training",
+        "epoch": np.int64(7),
+        "x_mm_s": np.float32(140.5),
+        "order": ("none", "own"),
+        "gap": float("nan"),
+    }
     store.set_engine_state(sid, state)
-    assert store.get_engine_state(sid) == {"stage": "training", "epoch": 7, "x_mm_s": 140.5,
-                                           "order": ["none", "own"], "gap": None}
+    assert store.get_engine_state(sid) == {
+        "stage": "training",
+        "epoch": 7,
+        "x_mm_s": 140.5,
+        "order": ["none", "own"],
+        "gap": None,
+    }
     assert store.get_session(sid)["heartbeat_at"] >= before
     with pytest.raises(TypeError, match="cannot be stored as JSON"):
         store.set_engine_state(sid, {"bad": object()})
@@ -208,8 +226,7 @@ def test_a_failed_checkpoint_commit_keeps_the_previous_checkpoint(store: Store) 
     store.save_checkpoint(sid, b"good state", engine_state={"epoch": 1})
     # The database fails after the new file is on disk, when the row would switch to it.
     con = sqlite3.connect(store.data_dir / "study.sqlite")
-    con.execute("CREATE TRIGGER boom BEFORE INSERT ON checkpoints "
-                "BEGIN SELECT RAISE(ABORT, 'power cut'); END")
+    con.execute("CREATE TRIGGER boom BEFORE INSERT ON checkpoints BEGIN SELECT RAISE(ABORT, 'power cut'); END")
     con.commit()
     con.close()
     with pytest.raises(Exception, match="power cut"):

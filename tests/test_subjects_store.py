@@ -13,6 +13,7 @@ import pytest
 from sqlalchemy import text
 from sqlalchemy.exc import IntegrityError
 
+from bench.store import synthetic_episode_meta, synthetic_samples
 from tahsc.subjects import (
     SAMPLE_VALUE_COLUMNS,
     SUBJECT_CODE_RULE,
@@ -23,7 +24,6 @@ from tahsc.subjects import (
     next_subject_code,
     schema,
 )
-from bench.store import synthetic_episode_meta, synthetic_samples
 
 TLX = dict(mental=10, physical=20, temporal=30, performance=40, effort=50, frustration=60)
 
@@ -69,11 +69,29 @@ def test_open_creates_sqlite_file_in_wal_mode_with_foreign_keys(tmp_path: Path) 
 def test_foreign_keys_are_enforced(store: Store) -> None:
     with pytest.raises(IntegrityError):
         with store._write() as conn:
-            conn.execute(schema.episodes.insert().values(
-                session_id=999, stage="pre", block=0, condition="none", epoch=1, phase="test",
-                episode=0, direction=1, outcome="successful", timeout=False, duration_s=1.0,
-                reward=0.0, mean_speed_mm_s=1.0, mean_force_n=0.0, x_mm_s=1.0,
-                started_at=datetime.now(UTC), n_samples=0, info={}, created_at=datetime.now(UTC)))
+            conn.execute(
+                schema.episodes.insert().values(
+                    session_id=999,
+                    stage="pre",
+                    block=0,
+                    condition="none",
+                    epoch=1,
+                    phase="test",
+                    episode=0,
+                    direction=1,
+                    outcome="successful",
+                    timeout=False,
+                    duration_s=1.0,
+                    reward=0.0,
+                    mean_speed_mm_s=1.0,
+                    mean_force_n=0.0,
+                    x_mm_s=1.0,
+                    started_at=datetime.now(UTC),
+                    n_samples=0,
+                    info={},
+                    created_at=datetime.now(UTC),
+                )
+            )
 
 
 def test_store_accepts_sqlite_url_and_file_path(tmp_path: Path) -> None:
@@ -95,10 +113,12 @@ def test_the_schema_compiles_for_postgresql() -> None:
     from sqlalchemy.dialects import postgresql
     from sqlalchemy.schema import CreateIndex, CreateTable
 
-    ddl = [str(CreateTable(table).compile(dialect=postgresql.dialect()))
-           for table in schema.metadata.sorted_tables]
-    ddl += [str(CreateIndex(index).compile(dialect=postgresql.dialect()))
-            for table in schema.metadata.sorted_tables for index in table.indexes]
+    ddl = [str(CreateTable(table).compile(dialect=postgresql.dialect())) for table in schema.metadata.sorted_tables]
+    ddl += [
+        str(CreateIndex(index).compile(dialect=postgresql.dialect()))
+        for table in schema.metadata.sorted_tables
+        for index in table.indexes
+    ]
     assert any("WHERE status = 'running'" in d for d in ddl)
     assert any("WHERE is_policy_zero" in d for d in ddl)
     assert any("DOUBLE PRECISION" in d for d in ddl)
@@ -155,8 +175,25 @@ def test_generated_subject_codes_count_up(store: Store) -> None:
 
 @pytest.mark.parametrize(
     "code",
-    ["S 01", "../x", "a/b", "a\\b", "john.smith", "Jane Doe", ".", "..", "", "-S01", "_x",
-     "x" * 17, "S01\n", "Müller", "a:b", "CON", "nul"],
+    [
+        "S 01",
+        "../x",
+        "a/b",
+        "a\\b",
+        "john.smith",
+        "Jane Doe",
+        ".",
+        "..",
+        "",
+        "-S01",
+        "_x",
+        "x" * 17,
+        "S01\n",
+        "Müller",
+        "a:b",
+        "CON",
+        "nul",
+    ],
 )
 def test_bad_subject_codes_are_refused_naming_code_and_rule(store: Store, code: str) -> None:
     with pytest.raises(ValueError) as err:
@@ -189,38 +226,70 @@ def test_duplicate_code_refused_but_same_code_allowed_in_another_study(store: St
 
 
 def test_demographics_are_validated_and_stored(store: Store) -> None:
-    store.add_subject("pilot", "S02", age_band="25-29", handedness="left", sex="female",
-                      consent_at="2026-03-01T09:00:00Z")
+    store.add_subject(
+        "pilot", "S02", age_band="25-29", handedness="left", sex="female", consent_at="2026-03-01T09:00:00Z"
+    )
     row = store.get_subject("S02")
     assert (row["age_band"], row["handedness"], row["sex"]) == ("25-29", "left", "female")
     assert row["consent_at"] == datetime(2026, 3, 1, 9, tzinfo=UTC)
-    for kwargs in ({"age_band": "27"}, {"age_band": "30-20"}, {"handedness": "both"},
-                   {"sex": "x"}, {"consent_at": datetime(2026, 3, 1)}):
+    for kwargs in (
+        {"age_band": "27"},
+        {"age_band": "30-20"},
+        {"handedness": "both"},
+        {"sex": "x"},
+        {"consent_at": datetime(2026, 3, 1)},
+    ):
         with pytest.raises(ValueError):
             store.add_subject("pilot", "S03", **kwargs)
     assert "S03" not in [s["code"] for s in store.list_subjects()]
 
 
 def test_no_person_name_fields_in_any_table() -> None:
-    suspicious = {"name", "surname", "firstname", "lastname", "initials", "email", "phone",
-                  "birth", "dob", "address"}
-    offenders = [f"{table.name}.{c.name}" for table in schema.metadata.tables.values()
-                 for c in table.columns if suspicious & set(c.name.lower().split("_"))]
+    suspicious = {"name", "surname", "firstname", "lastname", "initials", "email", "phone", "birth", "dob", "address"}
+    offenders = [
+        f"{table.name}.{c.name}"
+        for table in schema.metadata.tables.values()
+        for c in table.columns
+        if suspicious & set(c.name.lower().split("_"))
+    ]
     assert offenders == ["studies.name"]  # the study's name, not a person's
 
 
 # ---- episodes and samples ----------------------------------------------------------------------
 def test_episode_and_samples_round_trip(store: Store, session_id: int) -> None:
     samples = synthetic_samples(300, seed=3)
-    meta = synthetic_episode_meta(session_id, stage="training", phase="train", condition="own",
-                                  epoch=4, episode=1, direction=-1, outcome="unsuccessful",
-                                  timeout=True, reward=-210.25, mean_force_n=0.42,
-                                  info={"jitter_p99_ms": np.float64(0.7), "missing": float("nan")},
-                                  first_frame_path="frames/S01/ep1.png")
+    meta = synthetic_episode_meta(
+        session_id,
+        stage="training",
+        phase="train",
+        condition="own",
+        epoch=4,
+        episode=1,
+        direction=-1,
+        outcome="unsuccessful",
+        timeout=True,
+        reward=-210.25,
+        mean_force_n=0.42,
+        info={"jitter_p99_ms": np.float64(0.7), "missing": float("nan")},
+        first_frame_path="frames/S01/ep1.png",
+    )
     eid = store.add_episode(meta, samples)
     row = store.get_episode(eid)
-    for key in ("stage", "phase", "condition", "epoch", "episode", "direction", "outcome",
-                "timeout", "reward", "mean_force_n", "duration_s", "mean_speed_mm_s", "x_mm_s"):
+    for key in (
+        "stage",
+        "phase",
+        "condition",
+        "epoch",
+        "episode",
+        "direction",
+        "outcome",
+        "timeout",
+        "reward",
+        "mean_force_n",
+        "duration_s",
+        "mean_speed_mm_s",
+        "x_mm_s",
+    ):
         assert row[key] == meta[key], key
     assert (row["study"], row["subject"], row["session"]) == ("pilot", "S01", 1)
     assert row["started_at"] == meta["started_at"]
@@ -256,11 +325,19 @@ def test_episode_named_by_subject_and_session_number(store: Store, session_id: i
 
 @pytest.mark.parametrize(
     "override, match",
-    [({"stage": "warmup"}, "stage"), ({"outcome": "ok"}, "outcome"), ({"direction": 0}, "direction"),
-     ({"episode": 2}, "episode"), ({"epoch": 0}, "epoch"), ({"reward": float("nan")}, "reward"),
-     ({"timeout": "no"}, "timeout"), ({"started_at": datetime(2026, 1, 1)}, "time zone"),
-     ({"policy_id": "abc"}, "condition 'none'"), ({"speed": 3.0}, "unknown key"),
-     ({"block": True}, "block")],
+    [
+        ({"stage": "warmup"}, "stage"),
+        ({"outcome": "ok"}, "outcome"),
+        ({"direction": 0}, "direction"),
+        ({"episode": 2}, "episode"),
+        ({"epoch": 0}, "epoch"),
+        ({"reward": float("nan")}, "reward"),
+        ({"timeout": "no"}, "timeout"),
+        ({"started_at": datetime(2026, 1, 1)}, "time zone"),
+        ({"policy_id": "abc"}, "condition 'none'"),
+        ({"speed": 3.0}, "unknown key"),
+        ({"block": True}, "block"),
+    ],
 )
 def test_bad_episode_meta_is_refused(store: Store, session_id: int, override: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -270,8 +347,7 @@ def test_bad_episode_meta_is_refused(store: Store, session_id: int, override: di
 
 def test_episode_naming_an_unknown_policy_is_refused(store: Store, session_id: int) -> None:
     with pytest.raises(NotFoundError, match="policy"):
-        store.add_episode(synthetic_episode_meta(session_id, condition="own", policy_id="f" * 32),
-                          synthetic_samples(5))
+        store.add_episode(synthetic_episode_meta(session_id, condition="own", policy_id="f" * 32), synthetic_samples(5))
 
 
 def test_episode_on_a_paused_session_is_refused(store: Store, session_id: int) -> None:
@@ -286,8 +362,9 @@ def test_wrong_shape_samples_leave_neither_episode_nor_samples(store: Store, ses
     first = store.add_episode(synthetic_episode_meta(session_id), synthetic_samples(300))
     store.set_engine_state(session_id, {"episode": 1})
     with pytest.raises(ValueError, match=r"shape \(n_steps, 14\).*got shape \(300, 13\)"):
-        store.add_episode(synthetic_episode_meta(session_id, epoch=2), synthetic_samples(300)[:, :13],
-                          engine_state={"episode": 2})
+        store.add_episode(
+            synthetic_episode_meta(session_id, epoch=2), synthetic_samples(300)[:, :13], engine_state={"episode": 2}
+        )
     assert raw_count(db, "episodes") == 1
     assert raw_count(db, "samples") == 300
     assert store.get_engine_state(session_id) == {"episode": 1}
@@ -305,20 +382,19 @@ def test_non_finite_sample_rolls_back_the_episode(store: Store, session_id: int)
     assert raw_count(db, "episodes") == 0 and raw_count(db, "samples") == 0
 
 
-def test_database_failure_halfway_through_the_samples_rolls_everything_back(
-    store: Store, session_id: int
-) -> None:
+def test_database_failure_halfway_through_the_samples_rolls_everything_back(store: Store, session_id: int) -> None:
     # A trigger makes the database itself fail on the 151st sample row, after the episode row
     # and 150 sample rows were written inside the transaction.
     db = store.data_dir / "study.sqlite"
     con = sqlite3.connect(db)
-    con.execute("CREATE TRIGGER boom BEFORE INSERT ON samples WHEN NEW.step = 150 "
-                "BEGIN SELECT RAISE(ABORT, 'disk on fire'); END")
+    con.execute(
+        "CREATE TRIGGER boom BEFORE INSERT ON samples WHEN NEW.step = 150 "
+        "BEGIN SELECT RAISE(ABORT, 'disk on fire'); END"
+    )
     con.commit()
     con.close()
     with pytest.raises(Exception, match="disk on fire"):
-        store.add_episode(synthetic_episode_meta(session_id), synthetic_samples(300),
-                          engine_state={"after": "episode"})
+        store.add_episode(synthetic_episode_meta(session_id), synthetic_samples(300), engine_state={"after": "episode"})
     assert raw_count(db, "episodes") == 0 and raw_count(db, "samples") == 0
     assert store.get_engine_state(session_id) == {}
 
@@ -356,8 +432,13 @@ def test_questionnaire_round_trip_and_validation(store: Store) -> None:
     with pytest.raises(ValueError, match="already has a NASA-TLX"):
         store.add_questionnaire("S01", "pre", "none", TLX)
     store.add_questionnaire("S01", "pre", "none", {**TLX, "effort": 80}, replace=True)
-    for bad in ({**TLX, "mental": 101}, {**TLX, "mental": -1}, {**TLX, "mental": float("nan")},
-                {k: v for k, v in TLX.items() if k != "effort"}, {**TLX, "fun": 3}):
+    for bad in (
+        {**TLX, "mental": 101},
+        {**TLX, "mental": -1},
+        {**TLX, "mental": float("nan")},
+        {k: v for k, v in TLX.items() if k != "effort"},
+        {**TLX, "fun": 3},
+    ):
         with pytest.raises(ValueError, match="NASA-TLX"):
             store.add_questionnaire("S01", "post", "own", bad)
     df = questionnaires_table(store)
@@ -371,6 +452,12 @@ def test_questionnaire_range_is_also_a_database_constraint(store: Store) -> None
         subject_id = conn.execute(text("SELECT id FROM subjects WHERE code = 'S01'")).scalar()
     with pytest.raises(IntegrityError):
         with store._write() as conn:
-            conn.execute(schema.questionnaires.insert().values(
-                subject_id=subject_id, stage="pre", condition="none", created_at=datetime.now(UTC),
-                **{**TLX, "mental": 150}))
+            conn.execute(
+                schema.questionnaires.insert().values(
+                    subject_id=subject_id,
+                    stage="pre",
+                    condition="none",
+                    created_at=datetime.now(UTC),
+                    **{**TLX, "mental": 150},
+                )
+            )

@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tahsc.subjects import SAMPLE_VALUE_COLUMNS, Store
 from bench.store import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import SAMPLE_VALUE_COLUMNS, Store
 from tahsc.subjects.tables import (
     EPISODE_COLUMNS,
     QUESTIONNAIRE_COLUMNS,
@@ -50,11 +50,13 @@ def filled(tmp_path: Path):
     sid = store.open_session("S01", rig="sim")
     t0 = datetime(2026, 5, 1, 10, 0, 0, 123456, tzinfo=UTC)
     ids = [
-        store.add_episode(synthetic_episode_meta(sid, started_at=t0, reward=-100.0),
-                          synthetic_samples(30, seed=1)),
-        store.add_episode(synthetic_episode_meta(sid, condition="policy-zero", policy_id=pz, episode=1,
-                                                 direction=-1, outcome="failed", timeout=True),
-                          synthetic_samples(20, seed=2)),
+        store.add_episode(synthetic_episode_meta(sid, started_at=t0, reward=-100.0), synthetic_samples(30, seed=1)),
+        store.add_episode(
+            synthetic_episode_meta(
+                sid, condition="policy-zero", policy_id=pz, episode=1, direction=-1, outcome="failed", timeout=True
+            ),
+            synthetic_samples(20, seed=2),
+        ),
     ]
     store.add_questionnaire("S01", "pre", "none", TLX)
     store.add_questionnaire("S01", "pre", "policy-zero", {**TLX, "effort": 20})
@@ -126,8 +128,7 @@ def test_export_csv_round_trip(filled, tmp_path: Path) -> None:
     store.decline_questionnaire("S01", "post", "own", reason="had to leave")
     paths = export_csv(store, tmp_path / "export2")
     d = pd.read_csv(paths["questionnaires_declined"])
-    assert d[["subject", "stage", "condition", "reason"]].values.tolist() == [
-        ["S01", "post", "own", "had to leave"]]
+    assert d[["subject", "stage", "condition", "reason"]].values.tolist() == [["S01", "post", "own", "had to leave"]]
     assert len(pd.read_csv(paths["questionnaires"])) == 2  # no scores for a declined one
     sidecar = json.loads(paths["samples_sidecar"].read_text())
     assert "mm/s" in sidecar["columns"]["haptic_vx_mm_s"]

@@ -10,17 +10,24 @@ from pathlib import Path
 
 import pytest
 
-from tahsc.subjects import (NotFoundError, SessionConflictError, Store, WithdrawalIncompleteError,
-                      WithdrawalRefusedError, schema)
 from bench.store import synthetic_episode_meta, synthetic_samples
+from tahsc.subjects import (
+    NotFoundError,
+    SessionConflictError,
+    Store,
+    WithdrawalIncompleteError,
+    WithdrawalRefusedError,
+    schema,
+)
 from tahsc.subjects.tables import episodes_table, export_csv, questionnaires_table
 
 TLX = {k: 40.0 for k in ("mental", "physical", "temporal", "performance", "effort", "frustration")}
 TABLES = ("subjects", "sessions", "episodes", "samples", "questionnaires", "policies", "checkpoints")
 
 
-def populate(store: Store, code: str, zero: str | None = None, parent: str | None = None,
-             *, finish: bool = True) -> dict:
+def populate(
+    store: Store, code: str, zero: str | None = None, parent: str | None = None, *, finish: bool = True
+) -> dict:
     """One session of `code`: 2 episodes (one with policy-zero if given), samples, a NASA-TLX,
     a checkpoint, a demos file named in the engine state, a task image, and an own policy."""
     sid = store.open_session(code, rig="sim", study="pilot")
@@ -33,13 +40,18 @@ def populate(store: Store, code: str, zero: str | None = None, parent: str | Non
     (root / frame).write_bytes(b"png of " + code.encode())
     e1 = store.add_episode(synthetic_episode_meta(sid, first_frame_path=frame), synthetic_samples(20))
     extra = {} if zero is None else {"condition": "policy-zero", "policy_id": zero, "mean_force_n": 0.5}
-    e2 = store.add_episode(synthetic_episode_meta(sid, episode=1, direction=-1, **extra),
-                           synthetic_samples(15, seed=1))
+    e2 = store.add_episode(synthetic_episode_meta(sid, episode=1, direction=-1, **extra), synthetic_samples(15, seed=1))
     store.set_engine_state(sid, {"cursor": 2, "demos": {"path": demos, "sha256": "x"}})
     store.save_checkpoint(sid, b"checkpoint of " + code.encode())
     store.add_questionnaire(code, "pre", "none", TLX, study="pilot")
-    pid = store.add_policy(code, b"policy of " + code.encode(), {"hyperparameters": {}},
-                           parent_id=parent, trained_on_episode_ids=[e1, e2], study="pilot")
+    pid = store.add_policy(
+        code,
+        b"policy of " + code.encode(),
+        {"hyperparameters": {}},
+        parent_id=parent,
+        trained_on_episode_ids=[e1, e2],
+        study="pilot",
+    )
     if finish:
         store.finish_session(sid)
     return {"session": sid, "policy": pid, "episodes": [e1, e2]}
@@ -51,8 +63,9 @@ def lab(tmp_path: Path):
     store.add_study("pilot", "# protocol\n", seed=1)
     store.add_study("other", "# protocol\n", seed=2)
     for code in ("S00", "S01", "S02"):
-        store.add_subject("pilot", code, age_band="25-29", handedness="left", sex="female",
-                          consent_at="2024-05-01T10:00:00Z")
+        store.add_subject(
+            "pilot", code, age_band="25-29", handedness="left", sex="female", consent_at="2024-05-01T10:00:00Z"
+        )
     store.add_subject("other", "S01")  # same code in another study: untouched
     made = {"S00": populate(store, "S00")}
     store.mark_policy_zero(made["S00"]["policy"])
@@ -69,8 +82,7 @@ def lab(tmp_path: Path):
 
 def counts(store: Store, study: str, code: str) -> dict[str, int]:
     con = sqlite3.connect(store.data_dir / "study.sqlite")
-    subj = "(SELECT s.id FROM subjects s JOIN studies st ON s.study_id = st.id " \
-           "WHERE st.name = ? AND s.code = ?)"
+    subj = "(SELECT s.id FROM subjects s JOIN studies st ON s.study_id = st.id WHERE st.name = ? AND s.code = ?)"
     sess = f"(SELECT id FROM sessions WHERE subject_id IN {subj})"
     eps = f"(SELECT id FROM episodes WHERE session_id IN {sess})"
     queries = {
@@ -90,9 +102,11 @@ def counts(store: Store, study: str, code: str) -> dict[str, int]:
 
 def files(store: Store) -> dict[str, str]:
     """Every file under the data dir but the database, with its sha256."""
-    return {p.relative_to(store.data_dir).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(store.data_dir.rglob("*"))
-            if p.is_file() and not p.name.startswith("study.sqlite")}
+    return {
+        p.relative_to(store.data_dir).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(store.data_dir.rglob("*"))
+        if p.is_file() and not p.name.startswith("study.sqlite")
+    }
 
 
 def of(code: str, names) -> set[str]:
@@ -101,11 +115,16 @@ def of(code: str, names) -> set[str]:
 
 def test_withdrawal_deletes_that_subjects_rows_and_files_and_nothing_else(lab):
     store, made = lab
-    before = {(st, c): counts(store, st, c) for st, c in
-              (("pilot", "S00"), ("pilot", "S02"), ("other", "S01"))}
-    assert counts(store, "pilot", "S01") == {"subjects": 1, "sessions": 1, "episodes": 2,
-                                             "samples": 35, "questionnaires": 1, "policies": 1,
-                                             "checkpoints": 1}
+    before = {(st, c): counts(store, st, c) for st, c in (("pilot", "S00"), ("pilot", "S02"), ("other", "S01"))}
+    assert counts(store, "pilot", "S01") == {
+        "subjects": 1,
+        "sessions": 1,
+        "episodes": 2,
+        "samples": 35,
+        "questionnaires": 1,
+        "policies": 1,
+        "checkpoints": 1,
+    }
     files_before = files(store)
     mine = of("S01", files_before)
     other_study_ckpt = {n for n in mine if "-00004-" in n}  # the other study's S01 session
@@ -114,8 +133,15 @@ def test_withdrawal_deletes_that_subjects_rows_and_files_and_nothing_else(lab):
 
     report = store.withdraw_subject("pilot", "S01", reason="asked by e-mail")
 
-    assert report["deleted"] == {"samples": 35, "episodes": 2, "checkpoints": 1,
-                                 "questionnaires": 1, "policies": 1, "sessions": 1, "subjects": 1}
+    assert report["deleted"] == {
+        "samples": 35,
+        "episodes": 2,
+        "checkpoints": 1,
+        "questionnaires": 1,
+        "policies": 1,
+        "sessions": 1,
+        "subjects": 1,
+    }
     assert sorted(report["files"]) == sorted(mine)
     assert counts(store, "pilot", "S01") == dict.fromkeys(TABLES, 0)
     for key, c in before.items():
@@ -130,7 +156,13 @@ def test_withdrawal_deletes_that_subjects_rows_and_files_and_nothing_else(lab):
     assert w["withdrawn_at"] is not None
     # the tombstone holds no data of the subject: only these columns exist
     assert [c.name for c in schema.withdrawals.c] == [
-        "id", "study_id", "code", "withdrawn_at", "reason", "pending_files"]
+        "id",
+        "study_id",
+        "code",
+        "withdrawn_at",
+        "reason",
+        "pending_files",
+    ]
     with pytest.raises(NotFoundError):
         store.get_policy(made["S01"]["policy"])
     assert [s["code"] for s in store.list_subjects("pilot")] == ["S00", "S02"]
@@ -162,8 +194,11 @@ def test_refusals_delete_nothing(lab):
     with pytest.raises(ValueError, match="refused"):
         store.withdraw_subject("pilot", "../S01")
     # Subject 0 owns policy-zero, which S01's and S02's sessions use
-    with pytest.raises(WithdrawalRefusedError, match=r"owns policy-zero.*S01, S02.*Mark another "
-                                                     r"policy as policy-zero.*whole study"):
+    with pytest.raises(
+        WithdrawalRefusedError,
+        match=r"owns policy-zero.*S01, S02.*Mark another "
+        r"policy as policy-zero.*whole study",
+    ):
         store.withdraw_subject("pilot", "S00")
     # a running session
     sid = store.open_session("S02", rig="sim", study="pilot")
@@ -184,8 +219,11 @@ def test_refusals_delete_nothing(lab):
 def test_policy_zero_used_by_others_episodes_after_a_replacement_is_still_refused(lab):
     store, made = lab
     store.mark_policy_zero(made["S02"]["policy"])  # S00 no longer owns policy-zero ...
-    with pytest.raises(WithdrawalRefusedError, match=r"episodes of subjects S01, S02 were run "
-                                                     r"with policies of S00"):
+    with pytest.raises(
+        WithdrawalRefusedError,
+        match=r"episodes of subjects S01, S02 were run "
+        r"with policies of S00",
+    ):
         store.withdraw_subject("pilot", "S00")  # ... but S01's and S02's episodes name it
 
 
@@ -197,8 +235,7 @@ def test_the_whole_study_can_withdraw_subject_zero_last(lab):
     assert report["policy_zero_deleted"] and store.policy_zero("pilot") is None
     assert store.list_subjects("pilot") == []
     assert [w["code"] for w in store.list_withdrawals("pilot")] == ["S01", "S02", "S00"]
-    assert not any(of(c, files(store)) - of("S01", {n for n in files(store) if "-00004-" in n})
-                   for c in ("S00", "S02"))
+    assert not any(of(c, files(store)) - of("S01", {n for n in files(store) if "-00004-" in n}) for c in ("S00", "S02"))
     assert len(episodes_table(store, "pilot")) == 0
     written = export_csv(store, store.data_dir / "export", study="pilot")
     assert written["episodes"].read_text().count("\n") == 1  # the header only
@@ -210,8 +247,9 @@ def test_a_failure_inside_the_transaction_deletes_nothing(lab):
     con = sqlite3.connect(store.data_dir / "study.sqlite")
     # a real SQLite failure half-way: samples, episodes, checkpoints and questionnaires are
     # already deleted in the transaction when the sessions' DELETE aborts
-    con.execute("CREATE TRIGGER no_session_delete BEFORE DELETE ON sessions "
-                "BEGIN SELECT RAISE(ABORT, 'disk says no'); END")
+    con.execute(
+        "CREATE TRIGGER no_session_delete BEFORE DELETE ON sessions BEGIN SELECT RAISE(ABORT, 'disk says no'); END"
+    )
     con.commit()
     with pytest.raises(Exception, match="disk says no"):
         store.withdraw_subject("pilot", "S01")
@@ -270,32 +308,46 @@ def test_cli_withdraw(lab, monkeypatch, capsys):
     store, _ = lab
     data = str(store.data_dir)
     plan = store.data_dir / "simulated-study-pilot.json"
-    plan.write_text(json.dumps({"format": "tahsc-simulated-study/1", "study": "pilot", "seed": 1,
-                                "subjects": ["S00", "S01", "S02"]}))
+    plan.write_text(
+        json.dumps(
+            {"format": "tahsc-simulated-study/1", "study": "pilot", "seed": 1, "subjects": ["S00", "S01", "S02"]}
+        )
+    )
     # without --yes it asks; a wrong answer deletes nothing
     monkeypatch.setattr("builtins.input", lambda prompt: "no")
     assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S02"]) == 1
     assert "nothing was deleted" in capsys.readouterr().out
     assert counts(store, "pilot", "S02")["episodes"] == 2
     monkeypatch.setattr("builtins.input", lambda prompt: "S02")
-    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S02",
-                 "--reason", "changed their mind"]) == 0
+    assert (
+        main(
+            [
+                "subject",
+                "withdraw",
+                "--data",
+                data,
+                "--study",
+                "pilot",
+                "--code",
+                "S02",
+                "--reason",
+                "changed their mind",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "subject S02 withdrew from study pilot" in out and "1 subject withdrew" in out
     assert counts(store, "pilot", "S02") == dict.fromkeys(TABLES, 0)
     assert json.loads(plan.read_text())["subjects"] == ["S00", "S01"]
     # refusals come back as errors with what to do
-    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S00",
-                 "--yes"]) == 2
+    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S00", "--yes"]) == 2
     assert "owns policy-zero" in capsys.readouterr().err
-    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S07",
-                 "--yes"]) == 2
+    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S07", "--yes"]) == 2
     assert "no subject 'S07'" in capsys.readouterr().err
-    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S01",
-                 "--yes"]) == 0
+    assert main(["subject", "withdraw", "--data", data, "--study", "pilot", "--code", "S01", "--yes"]) == 0
     assert "2 subjects withdrew" in capsys.readouterr().out
-    assert main(["export", "--data", data, "--out", str(store.data_dir / "csv"),
-                 "--study", "pilot"]) == 0
+    assert main(["export", "--data", data, "--out", str(store.data_dir / "csv"), "--study", "pilot"]) == 0
     exported = (store.data_dir / "csv" / "episodes.csv").read_text()
     assert ",S01," not in exported and ",S02," not in exported and ",S00," in exported
 

@@ -52,9 +52,7 @@ def test_noise_is_fresh_per_frame_and_appearance_held_within_an_episode():
 def test_no_jitter_gives_identical_frames():
     cam = SyntheticCamera(seed=1, width=320, height=240, jitter=0.0)
     np.testing.assert_array_equal(cam.frame(), cam.frame())
-    np.testing.assert_array_equal(
-        cam.frame(), render_scene(1, 0.0, clean_appearance(320, 240), 320, 240)
-    )
+    np.testing.assert_array_equal(cam.frame(), render_scene(1, 0.0, clean_appearance(320, 240), 320, 240))
     other = SyntheticCamera(seed=2, width=320, height=240, jitter=CameraJitter.none())
     assert other.appearance == cam.appearance
 
@@ -62,7 +60,10 @@ def test_no_jitter_gives_identical_frames():
 def test_ball_position_follows_direction_and_progress():
     w, h = 320, 240
     app = clean_appearance(w, h)
-    red = lambda img: (img[..., 2] > 150) & (img[..., 1] < 90) & (img[..., 0] < 90)  # the ball
+
+    def red(img):
+        return (img[..., 2] > 150) & (img[..., 1] < 90) & (img[..., 0] < 90)  # the ball
+
     xs = {}
     for d in (1, -1):
         for p in (0.0, 0.5, 1.0):

@@ -30,6 +30,9 @@ def test_directions_are_separable_from_random_vgg16_features():
         detector = TaskDetector(seed=0)
     train, y_train = _dataset(cam, 30, seed=1)
     test, y_test = _dataset(cam, 30, seed=2)
-    feats = lambda fs: np.array([detector.features(f) for f in fs])
+
+    def feats(fs):
+        return np.array([detector.features(f) for f in fs])
+
     acc = _ridge_accuracy(feats(train), y_train, feats(test), y_test, lam=100.0)
     assert acc > 0.9, acc

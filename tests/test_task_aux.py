@@ -126,7 +126,7 @@ def test_feature_statistics_per_feature_floor_and_global():
     # median of (s, 0, s, 0) is s/2: constant features get a tenth of it, not 0
     np.testing.assert_allclose(sd, [s, 0.05 * s + 1e-6, s, 0.05 * s + 1e-6])
     mean_g, sd_g = feature_statistics(f, "global")
-    assert np.all(sd_g == sd_g[0]) and sd_g[0] == pytest.approx(np.sqrt(2 * np.mean([1.0, 1.0, 0.0]) ) + 1e-6, rel=1e-6)
+    assert np.all(sd_g == sd_g[0]) and sd_g[0] == pytest.approx(np.sqrt(2 * np.mean([1.0, 1.0, 0.0])) + 1e-6, rel=1e-6)
     with pytest.raises(ValueError, match="task_feature_norm"):
         feature_statistics(f, "whitened")
     with pytest.raises(ValueError, match="at least 2 frames"):

@@ -137,8 +137,7 @@ def test_opens_with_device_limits_and_workspace(open_device, stub):
     np.testing.assert_allclose(device.usable_workspace.max_mm, [80, 60, 35])
     np.testing.assert_allclose(device.max_workspace.max_mm, [105, 90, 50])
     state = stub.state()
-    assert state == {"initialized": 1, "force_output": 1, "scheduler_running": 1,
-                     "callbacks_scheduled": 1}
+    assert state == {"initialized": 1, "force_output": 1, "scheduler_running": 1, "callbacks_scheduled": 1}
 
 
 def test_reads_follow_the_stylus_path_in_mm(open_device, stub):
@@ -164,8 +163,10 @@ def test_servo_callback_runs_at_1khz(open_device, stub):
     time.sleep(1.0)
     rate_hz = (stub.callback_count() - n0) / (time.perf_counter() - t0)
     status = device.status()
-    print(f"servo callback rate {rate_hz:.1f} Hz, mean {status.servo_rate_hz:.1f} Hz, "
-          f"max gap {1000 * status.max_servo_gap_s:.2f} ms")
+    print(
+        f"servo callback rate {rate_hz:.1f} Hz, mean {status.servo_rate_hz:.1f} Hz, "
+        f"max gap {1000 * status.max_servo_gap_s:.2f} ms"
+    )
     # about 1 kHz; the floor is low because a loaded 2-core machine starves the servo thread
     assert 500 < rate_hz < 1010
     assert 500 < status.servo_rate_hz < 1010
@@ -266,8 +267,10 @@ def test_watchdog_ramps_to_zero_and_stays_off_until_rearm(open_device, stub):
     first_zero = after[np.argmax(magnitude == 0.0), 0]
     latency_s = first_zero - t_last
     one_ramp_s = 0.8 / max(cfg.max_force_rate_n_s, LIMIT_N / cfg.watchdog_ramp_s)
-    print(f"watchdog: force zero {1000 * latency_s:.1f} ms after the last setpoint "
-          f"(timeout {1000 * cfg.watchdog_timeout_s:.0f} ms + ramp {1000 * one_ramp_s:.1f} ms)")
+    print(
+        f"watchdog: force zero {1000 * latency_s:.1f} ms after the last setpoint "
+        f"(timeout {1000 * cfg.watchdog_timeout_s:.0f} ms + ramp {1000 * one_ramp_s:.1f} ms)"
+    )
     assert cfg.watchdog_timeout_s <= latency_s <= cfg.watchdog_timeout_s + one_ramp_s + 0.015
     assert np.all(magnitude[after[:, 0] >= first_zero] == 0.0)  # and stays there
 
@@ -326,8 +329,7 @@ def test_init_error_is_reported_and_leaves_nothing_open(stub_path, stub):
     stub.fail_next_init(HD_DEVICE_FAULT)
     with pytest.raises(HDError, match="hdInitDevice.*Device fault.*HD_DEVICE_FAULT"):
         TouchDevice(library=stub_path)
-    assert stub.state() == {"initialized": 0, "force_output": 0, "scheduler_running": 0,
-                            "callbacks_scheduled": 0}
+    assert stub.state() == {"initialized": 0, "force_output": 0, "scheduler_running": 0, "callbacks_scheduled": 0}
 
 
 def test_second_open_names_the_holder(open_device, stub_path):
@@ -388,8 +390,7 @@ def test_close_releases_everything_and_is_idempotent(stub_path, stub):
     device = TouchDevice(library=stub_path)
     hold(device, [0.5, 0.0, 0.0], 0.05)
     device.close()
-    assert stub.state() == {"initialized": 0, "force_output": 0, "scheduler_running": 0,
-                            "callbacks_scheduled": 0}
+    assert stub.state() == {"initialized": 0, "force_output": 0, "scheduler_running": 0, "callbacks_scheduled": 0}
     np.testing.assert_array_equal(stub.last_force(), 0.0)
     device.close()
     device.zero_force()  # never raises

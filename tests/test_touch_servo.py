@@ -11,8 +11,14 @@ from tahsc.rig.touch import ServoSafety, TouchConfig, clamp_force
 DT = 0.001  # one servo tick, s
 
 
-def run(safety: ServoSafety, t0: float, seconds: float, buttons: int = 0, refresh: bool = False,
-        setpoint: tuple[float, float, float] | None = None) -> tuple[float, list]:
+def run(
+    safety: ServoSafety,
+    t0: float,
+    seconds: float,
+    buttons: int = 0,
+    refresh: bool = False,
+    setpoint: tuple[float, float, float] | None = None,
+) -> tuple[float, list]:
     """Step `safety` for `seconds` from t0; optionally refresh `setpoint` every tick."""
     outputs = []
     t = t0
@@ -131,8 +137,13 @@ def test_from_config_uses_the_smaller_limit():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("max_force_n", 0.0), ("max_force_rate_n_s", -1.0), ("watchdog_timeout_s", math.nan),
-     ("watchdog_ramp_s", math.inf), ("estop_button_mask", -1)],
+    [
+        ("max_force_n", 0.0),
+        ("max_force_rate_n_s", -1.0),
+        ("watchdog_timeout_s", math.nan),
+        ("watchdog_ramp_s", math.inf),
+        ("estop_button_mask", -1),
+    ],
 )
 def test_config_rejects_bad_values_by_name(field, value):
     with pytest.raises(ValueError, match=field):

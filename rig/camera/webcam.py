@@ -131,8 +131,11 @@ class WebcamCamera:
         self.device = device
         is_file = not isinstance(device, int) and _video_index(device) is None
         self._source: int | str = (
-            device if isinstance(device, int) else
-            _video_index(device) if _video_index(device) is not None else str(Path(device))
+            device
+            if isinstance(device, int)
+            else _video_index(device)
+            if _video_index(device) is not None
+            else str(Path(device))
         )
         self.is_file = is_file
         self.width, self.height = int(width), int(height)
@@ -242,11 +245,16 @@ class WebcamCamera:
     def info(self) -> dict:
         """What to store with a session: device, backend, asked and delivered format, losses."""
         return {
-            "device": str(self.device), "backend": _backend_name(self.backend),
-            "requested_size": (self.width, self.height), "actual_size": self.actual_size,
-            "requested_fourcc": self.fourcc, "actual_fourcc": self.actual_fourcc,
-            "source_fps": self.source_fps, "frames_read": self._frames_read,
-            "reopen_attempts": self.reopen_attempts, "reconnects": self.reconnects,
+            "device": str(self.device),
+            "backend": _backend_name(self.backend),
+            "requested_size": (self.width, self.height),
+            "actual_size": self.actual_size,
+            "requested_fourcc": self.fourcc,
+            "actual_fourcc": self.actual_fourcc,
+            "source_fps": self.source_fps,
+            "frames_read": self._frames_read,
+            "reopen_attempts": self.reopen_attempts,
+            "reconnects": self.reconnects,
         }
 
     def close(self) -> None:
@@ -308,9 +316,11 @@ class WebcamCamera:
                 size = (int(last.shape[1]), int(last.shape[0]))
             self.actual_size = size
             if size != (self.width, self.height):
-                msg = (f"{what} delivers {size[0]}x{size[1]}, not the {self.width}x{self.height} asked for "
-                       f"(format {self.actual_fourcc or '?'}); the task image is resized to 160x160 anyway, "
-                       "but a policy trained on one resolution may see another")
+                msg = (
+                    f"{what} delivers {size[0]}x{size[1]}, not the {self.width}x{self.height} asked for "
+                    f"(format {self.actual_fourcc or '?'}); the task image is resized to 160x160 anyway, "
+                    "but a policy trained on one resolution may see another"
+                )
                 if self.strict_resolution:
                     raise RigFault(msg)
                 warnings.warn(msg, CameraResolutionWarning, stacklevel=3)

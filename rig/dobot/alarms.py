@@ -125,6 +125,4 @@ def alarm_meaning(code: int) -> str:
 
 def describe_alarms(codes: Iterable[int]) -> str:
     """``PLAN_INV_LIMIT (0x12: target outside the reachable workspace ...), ...``, sorted."""
-    return ", ".join(
-        f"{alarm_name(c)} (0x{c:02X}: {alarm_meaning(c)})" for c in sorted(set(codes))
-    )
+    return ", ".join(f"{alarm_name(c)} (0x{c:02X}: {alarm_meaning(c)})" for c in sorted(set(codes)))

@@ -249,9 +249,7 @@ def cp_cmd_request(
     values = (x_mm, y_mm, z_mm, velocity_mm_s)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"SetCPCmd with a non-finite value {values}: refusing to send it")
-    return Request(
-        CommandId.CP_CMD, _CP_CMD.pack(int(mode), *map(float, values)), write=True, queued=True
-    )
+    return Request(CommandId.CP_CMD, _CP_CMD.pack(int(mode), *map(float, values)), write=True, queued=True)
 
 
 def queue_start_request() -> Request:
@@ -319,15 +317,15 @@ def decode_alarms(params: bytes) -> frozenset[int]:
     """GetAlarmsState answer: the set alarm codes (bit i of the block, LSB first in each byte).
 
     Accepts any length (firmwares differ: 16 bytes on the Magician, 32 in some documents)."""
-    return frozenset(
-        8 * i + bit for i, byte in enumerate(params) for bit in range(8) if byte & (1 << bit)
-    )
+    return frozenset(8 * i + bit for i, byte in enumerate(params) for bit in range(8) if byte & (1 << bit))
 
 
 def encode_cp_params(params: CPParams) -> bytes:
     """The SetCPParams / GetCPParams block."""
     return _CP_PARAMS.pack(
-        params.plan_acc_mm_s2, params.junction_vel_mm_s, params.acc_or_period,
+        params.plan_acc_mm_s2,
+        params.junction_vel_mm_s,
+        params.acc_or_period,
         int(params.real_time_track),
     )
 
@@ -451,8 +449,7 @@ def decode_ptp_joint_params(params: bytes) -> PTPJointParams:
 def encode_ptp_coordinate_params(p: PTPCoordinateParams) -> bytes:
     """The SetPTPCoordinateParams block: float32 xyzVelocity, rVelocity, xyzAcceleration,
     rAcceleration."""
-    return _FOUR_FLOATS.pack(p.xyz_velocity_mm_s, p.r_velocity_deg_s, p.xyz_acceleration_mm_s2,
-                             p.r_acceleration_deg_s2)
+    return _FOUR_FLOATS.pack(p.xyz_velocity_mm_s, p.r_velocity_deg_s, p.xyz_acceleration_mm_s2, p.r_acceleration_deg_s2)
 
 
 def decode_ptp_coordinate_params(params: bytes) -> PTPCoordinateParams:
@@ -524,11 +521,9 @@ def ptp_cmd_request(cmd: PTPCmd) -> Request:
 
 def ptp_coordinate_params_request(p: PTPCoordinateParams, *, queued: bool = False) -> Request:
     """SetPTPCoordinateParams (81)."""
-    return Request(CommandId.PTP_COORDINATE_PARAMS, encode_ptp_coordinate_params(p), write=True,
-                   queued=queued)
+    return Request(CommandId.PTP_COORDINATE_PARAMS, encode_ptp_coordinate_params(p), write=True, queued=queued)
 
 
 def ptp_common_params_request(p: PTPCommonParams, *, queued: bool = False) -> Request:
     """SetPTPCommonParams (83)."""
-    return Request(CommandId.PTP_COMMON_PARAMS, encode_ptp_common_params(p), write=True,
-                   queued=queued)
+    return Request(CommandId.PTP_COMMON_PARAMS, encode_ptp_common_params(p), write=True, queued=queued)

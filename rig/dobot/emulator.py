@@ -135,8 +135,10 @@ class _Entry:
 
 
 _PARAM_SIZES = {
-    CommandId.HOME_PARAMS: 16, CommandId.PTP_JOINT_PARAMS: 32,
-    CommandId.PTP_COORDINATE_PARAMS: 16, CommandId.PTP_JUMP_PARAMS: 8,
+    CommandId.HOME_PARAMS: 16,
+    CommandId.PTP_JOINT_PARAMS: 32,
+    CommandId.PTP_COORDINATE_PARAMS: 16,
+    CommandId.PTP_JUMP_PARAMS: 8,
     CommandId.PTP_COMMON_PARAMS: 8,
 }
 """Params block sizes of the set commands whose layout is a plain float32 struct."""
@@ -160,9 +162,7 @@ class DobotEmulator:
     """An emulated Dobot Magician on a pseudo-terminal. Use as a context manager or call
     `start` / `stop`."""
 
-    def __init__(
-        self, config: EmulatorConfig | None = None, *, clock: Callable[[], float] = time.perf_counter
-    ) -> None:
+    def __init__(self, config: EmulatorConfig | None = None, *, clock: Callable[[], float] = time.perf_counter) -> None:
         """config: the arm's behaviour; clock: the time base of its physics, s (an injected
         clock makes the model deterministic: see `request`)."""
         self.config = config or EmulatorConfig()
@@ -346,8 +346,9 @@ class DobotEmulator:
 
     def _record(self, t: float, frame: Frame) -> Received:
         p = self._pos
-        return Received(t, frame.cmd_id, frame.ctrl, frame.params,
-                        (float(p[0]), float(p[1]), float(p[2])), float(self._speed))
+        return Received(
+            t, frame.cmd_id, frame.ctrl, frame.params, (float(p[0]), float(p[1]), float(p[2])), float(self._speed)
+        )
 
     def advance_to(self, t: float) -> None:
         """Run the physics up to time `t` on the emulator's clock."""
@@ -489,20 +490,27 @@ class DobotEmulator:
 
     def _float_params(self, i: int, write: bool, queued: bool, p: bytes) -> bytes | None:
         """HOME params (30) and the PTP params (80-83): set (queued or not) and get."""
-        attr = {CommandId.HOME_PARAMS: "_home_params", CommandId.PTP_JOINT_PARAMS: "_ptp_joint",
-                CommandId.PTP_COORDINATE_PARAMS: "_ptp_coord",
-                CommandId.PTP_JUMP_PARAMS: "_ptp_jump",
-                CommandId.PTP_COMMON_PARAMS: "_ptp_common"}[CommandId(i)]
-        enc = {CommandId.HOME_PARAMS: lambda v: cmd.encode_home_params(*v),
-               CommandId.PTP_JOINT_PARAMS: cmd.encode_ptp_joint_params,
-               CommandId.PTP_COORDINATE_PARAMS: cmd.encode_ptp_coordinate_params,
-               CommandId.PTP_JUMP_PARAMS: cmd.encode_ptp_jump_params,
-               CommandId.PTP_COMMON_PARAMS: cmd.encode_ptp_common_params}[CommandId(i)]
-        dec = {CommandId.HOME_PARAMS: cmd.decode_home_params,
-               CommandId.PTP_JOINT_PARAMS: cmd.decode_ptp_joint_params,
-               CommandId.PTP_COORDINATE_PARAMS: cmd.decode_ptp_coordinate_params,
-               CommandId.PTP_JUMP_PARAMS: cmd.decode_ptp_jump_params,
-               CommandId.PTP_COMMON_PARAMS: cmd.decode_ptp_common_params}[CommandId(i)]
+        attr = {
+            CommandId.HOME_PARAMS: "_home_params",
+            CommandId.PTP_JOINT_PARAMS: "_ptp_joint",
+            CommandId.PTP_COORDINATE_PARAMS: "_ptp_coord",
+            CommandId.PTP_JUMP_PARAMS: "_ptp_jump",
+            CommandId.PTP_COMMON_PARAMS: "_ptp_common",
+        }[CommandId(i)]
+        enc = {
+            CommandId.HOME_PARAMS: lambda v: cmd.encode_home_params(*v),
+            CommandId.PTP_JOINT_PARAMS: cmd.encode_ptp_joint_params,
+            CommandId.PTP_COORDINATE_PARAMS: cmd.encode_ptp_coordinate_params,
+            CommandId.PTP_JUMP_PARAMS: cmd.encode_ptp_jump_params,
+            CommandId.PTP_COMMON_PARAMS: cmd.encode_ptp_common_params,
+        }[CommandId(i)]
+        dec = {
+            CommandId.HOME_PARAMS: cmd.decode_home_params,
+            CommandId.PTP_JOINT_PARAMS: cmd.decode_ptp_joint_params,
+            CommandId.PTP_COORDINATE_PARAMS: cmd.decode_ptp_coordinate_params,
+            CommandId.PTP_JUMP_PARAMS: cmd.decode_ptp_jump_params,
+            CommandId.PTP_COMMON_PARAMS: cmd.decode_ptp_common_params,
+        }[CommandId(i)]
         if not write:
             return enc(getattr(self, attr))
         value = dec(p)
@@ -536,8 +544,7 @@ class DobotEmulator:
                 self._alarms.add(alarm)
                 return self._enqueue(_Entry(0, "noop"), queued=True)
             end = forward_kinematics(joints, g)
-            j_end: tuple[float, float, float] | None = (float(joints[0]), float(joints[1]),
-                                                        float(joints[2]))
+            j_end: tuple[float, float, float] | None = (float(joints[0]), float(joints[1]), float(joints[2]))
         else:
             xyz = np.array([c.x, c.y, c.z], dtype=np.float64)
             end = start + xyz if m in (PTPMode.MOVL_INC, PTPMode.MOVJ_XYZ_INC) else xyz
@@ -546,12 +553,12 @@ class DobotEmulator:
                 self._alarms.add(alarm)  # refused: it takes a queue index but does not move
                 return self._enqueue(_Entry(0, "noop"), queued=True)
             j_end = self._joints_of(end)
-        r_end = float(c.r) + (self._r_planned() if m in (PTPMode.MOVL_INC, PTPMode.MOVJ_XYZ_INC,
-                                                        PTPMode.MOVJ_INC) else 0.0)
+        r_end = float(c.r) + (
+            self._r_planned() if m in (PTPMode.MOVL_INC, PTPMode.MOVJ_XYZ_INC, PTPMode.MOVJ_INC) else 0.0
+        )
         ratio_v = max(self._ptp_common.velocity_ratio, 1e-3) / 100.0
         ratio_a = max(self._ptp_common.acceleration_ratio, 1e-3) / 100.0
-        joint_moves = m in (PTPMode.MOVJ_XYZ, PTPMode.MOVJ_ANGLE, PTPMode.MOVJ_INC,
-                            PTPMode.MOVJ_XYZ_INC)
+        joint_moves = m in (PTPMode.MOVJ_XYZ, PTPMode.MOVJ_ANGLE, PTPMode.MOVJ_INC, PTPMode.MOVJ_XYZ_INC)
         if joint_moves and j_start is not None and j_end is not None:
             js, je = np.array(j_start), np.array(j_end)
             dj = np.abs(je - js)
@@ -591,9 +598,16 @@ class DobotEmulator:
             def path(u: float, pts=pts, legs=legs) -> np.ndarray:
                 return _polyline(pts, legs, u)
 
-        entry = _Entry(0, "path", end=np.asarray(end, dtype=np.float64).copy(), length=length,
-                       path=path, u_speed=max(u_speed, 1e-9), u_accel=max(u_accel, 1e-9),
-                       r_end=r_end)
+        entry = _Entry(
+            0,
+            "path",
+            end=np.asarray(end, dtype=np.float64).copy(),
+            length=length,
+            path=path,
+            u_speed=max(u_speed, 1e-9),
+            u_accel=max(u_accel, 1e-9),
+            r_end=r_end,
+        )
         answer = self._enqueue(entry, queued=True)
         if answer is not None:
             self._planned_end = entry.end.copy()  # type: ignore[union-attr]
@@ -607,7 +621,10 @@ class DobotEmulator:
         joints = inverse_kinematics(self._pos, self.config.geometry)
         j1, j2, j3 = joints if joints is not None else (float("nan"),) * 3
         return Pose(
-            float(self._pos[0]), float(self._pos[1]), float(self._pos[2]), self._r_deg,
+            float(self._pos[0]),
+            float(self._pos[1]),
+            float(self._pos[2]),
+            self._r_deg,
             (j1, j2, j3, self._r_deg - j1),
         )
 
@@ -662,9 +679,7 @@ class DobotEmulator:
             self._current_index = e.index
             self._current = None
         moving_cp = (e is not None and e.kind in ("cp", "path")) or self._braking
-        if dead or not moving_cp or self._speed <= 0.0 or math.isinf(
-            self.config.force_stop_decel_mm_s2
-        ):
+        if dead or not moving_cp or self._speed <= 0.0 or math.isinf(self.config.force_stop_decel_mm_s2):
             self._speed = 0.0
             self._braking = False
         else:
@@ -861,8 +876,7 @@ def serve(config: EmulatorConfig | None = None, *, out=None) -> int:
     try:
         with DobotEmulator(config) as emu:
             print(f"dobot: {emu.port}", file=out, flush=True)
-            print("(an emulated Dobot Magician: 115200 baud 8N1; Ctrl-C or SIGTERM stops it)",
-                  file=out, flush=True)
+            print("(an emulated Dobot Magician: 115200 baud 8N1; Ctrl-C or SIGTERM stops it)", file=out, flush=True)
             while not stop.wait(0.2):
                 pass
     finally:

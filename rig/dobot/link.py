@@ -153,9 +153,7 @@ class DobotLink:
         try:
             self._ser.write(b"".join(r.to_bytes() for r in requests))
         except serial.SerialTimeoutException as exc:
-            raise DobotTimeout(
-                f"writing {requests[0].name} to the Dobot on {self.port!r} timed out: {exc}"
-            ) from exc
+            raise DobotTimeout(f"writing {requests[0].name} to the Dobot on {self.port!r} timed out: {exc}") from exc
         deadline = t_send + self.reply_timeout_s
         last_rx = t_send
         missing = len(requests)
@@ -255,8 +253,13 @@ class DobotLink:
         return self._decode(req, cmd.decode_cp_params, self.request(req))
 
     def cp_cmd(
-        self, x_mm: float, y_mm: float, z_mm: float, velocity_mm_s: float,
-        *, mode: CPMode = CPMode.RELATIVE,
+        self,
+        x_mm: float,
+        y_mm: float,
+        z_mm: float,
+        velocity_mm_s: float,
+        *,
+        mode: CPMode = CPMode.RELATIVE,
     ) -> int:
         """SetCPCmd (91, queued): one continuous-path segment; returns its queued index."""
         return self._queued(cmd.cp_cmd_request(x_mm, y_mm, z_mm, velocity_mm_s, mode=mode))

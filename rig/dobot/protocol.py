@@ -74,9 +74,7 @@ def _frame_bytes(cmd_id: int, ctrl: int, params: bytes) -> bytes:
         raise ValueError(f"Dobot ctrl byte must be 0..255, got {ctrl}")
     params = bytes(params)
     if len(params) > MAX_PARAMS_LEN:
-        raise ValueError(
-            f"Dobot params for command {cmd_id} are {len(params)} bytes; at most {MAX_PARAMS_LEN}"
-        )
+        raise ValueError(f"Dobot params for command {cmd_id} are {len(params)} bytes; at most {MAX_PARAMS_LEN}")
     payload = bytes((cmd_id, ctrl)) + params
     return HEADER + bytes((len(payload),)) + payload + bytes((checksum(payload),))
 
@@ -107,9 +105,7 @@ def decode(data: bytes) -> Frame:
     data = bytes(data)
     if len(data) < 3:
         if HEADER.startswith(data[:2]):
-            raise IncompleteFrameError(
-                f"partial Dobot frame: {len(data)} bytes ({data.hex(' ')}), need at least 6"
-            )
+            raise IncompleteFrameError(f"partial Dobot frame: {len(data)} bytes ({data.hex(' ')}), need at least 6")
         raise FrameError(f"not a Dobot frame: expected header AA AA, got {data[:2].hex(' ')}")
     if data[:2] != HEADER:
         raise FrameError(f"not a Dobot frame: expected header AA AA, got {data[:2].hex(' ')}")
@@ -118,20 +114,15 @@ def decode(data: bytes) -> Frame:
         raise FrameError(f"Dobot frame length byte {length} out of range 2..{MAX_PARAMS_LEN + 2}")
     total = 3 + length + 1
     if len(data) < total:
-        raise IncompleteFrameError(
-            f"partial Dobot frame: {len(data)} of {total} bytes (length byte {length})"
-        )
+        raise IncompleteFrameError(f"partial Dobot frame: {len(data)} of {total} bytes (length byte {length})")
     if len(data) > total:
         raise FrameError(
-            f"{len(data) - total} trailing bytes after a {total}-byte Dobot frame; "
-            "use FrameParser for a byte stream"
+            f"{len(data) - total} trailing bytes after a {total}-byte Dobot frame; use FrameParser for a byte stream"
         )
     payload = data[3 : 3 + length]
     got, want = data[-1], checksum(payload)
     if got != want:
-        raise ChecksumError(
-            f"Dobot frame for command {payload[0]}: checksum 0x{got:02X}, expected 0x{want:02X}"
-        )
+        raise ChecksumError(f"Dobot frame for command {payload[0]}: checksum 0x{got:02X}, expected 0x{want:02X}")
     return Frame(cmd_id=payload[0], ctrl=payload[1], params=bytes(payload[2:]))
 
 

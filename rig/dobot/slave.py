@@ -80,9 +80,7 @@ class WorkspaceBox:
         for name in ("x_mm", "y_mm", "z_mm"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(
-                    f"WorkspaceBox.{name} must be finite with min < max, got {(lo, hi)}"
-                )
+                raise ValueError(f"WorkspaceBox.{name} must be finite with min < max, got {(lo, hi)}")
 
     @property
     def lower_mm(self) -> np.ndarray:
@@ -97,9 +95,7 @@ class WorkspaceBox:
     def contains(self, position_mm: np.ndarray, tolerance_mm: float = 1e-6) -> bool:
         """Whether a position lies inside the box (within `tolerance_mm`)."""
         p = np.asarray(position_mm, dtype=np.float64)
-        return bool(
-            np.all(p >= self.lower_mm - tolerance_mm) and np.all(p <= self.upper_mm + tolerance_mm)
-        )
+        return bool(np.all(p >= self.lower_mm - tolerance_mm) and np.all(p <= self.upper_mm + tolerance_mm))
 
     def clip(self, position_mm: np.ndarray) -> np.ndarray:
         """The nearest point of the box."""
@@ -158,8 +154,14 @@ class DobotConfig:
 
     def __post_init__(self) -> None:
         positive = (
-            "max_speed_mm_s", "segment_period_s", "command_timeout_s", "reply_timeout_s",
-            "alarm_poll_period_s", "stale_reading_s", "stop_timeout_s", "home_timeout_s",
+            "max_speed_mm_s",
+            "segment_period_s",
+            "command_timeout_s",
+            "reply_timeout_s",
+            "alarm_poll_period_s",
+            "stale_reading_s",
+            "stop_timeout_s",
+            "home_timeout_s",
             "rest_tolerance_mm",
         )
         for name in positive:
@@ -167,9 +169,7 @@ class DobotConfig:
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"DobotConfig.{name} must be a positive number, got {value}")
         if self.lookahead_segments < 1:
-            raise ValueError(
-                f"DobotConfig.lookahead_segments must be >= 1, got {self.lookahead_segments}"
-            )
+            raise ValueError(f"DobotConfig.lookahead_segments must be >= 1, got {self.lookahead_segments}")
 
 
 class DobotSlave:
@@ -384,9 +384,7 @@ class DobotSlave:
         with self._lock:
             start = self._pose.position_mm if self._pose is not None else target
         timeout = 2.0 + 2.0 * float(np.linalg.norm(target - start)) / speed
-        self._run_queued(
-            lambda: self._link.cp_cmd(*target, speed, mode=CPMode.ABSOLUTE), timeout, "move_to"
-        )
+        self._run_queued(lambda: self._link.cp_cmd(*target, speed, mode=CPMode.ABSOLUTE), timeout, "move_to")
 
     def set_suction_cup(self, on: bool) -> None:
         """Switch the suction cup pump on or off (immediately, not queued)."""
@@ -423,9 +421,7 @@ class DobotSlave:
         Called with the lock held."""
         t_end = min(now, self._velocity_time + self.config.command_timeout_s)
         if t_end > self._integrated_to:
-            self._target = self.config.workspace.step(
-                self._target, self._velocity * (t_end - self._integrated_to)
-            )
+            self._target = self.config.workspace.step(self._target, self._velocity * (t_end - self._integrated_to))
         self._integrated_to = max(self._integrated_to, now)
 
     def _target_at(self, now: float) -> np.ndarray:
@@ -433,9 +429,7 @@ class DobotSlave:
         t_end = min(now, self._velocity_time + self.config.command_timeout_s)
         if t_end <= self._integrated_to:
             return self._target.copy()
-        return self.config.workspace.step(
-            self._target, self._velocity * (t_end - self._integrated_to)
-        )
+        return self.config.workspace.step(self._target, self._velocity * (t_end - self._integrated_to))
 
     def _occupancy(self) -> int:
         """Segments sent but not finished. Called with the lock held."""
@@ -562,8 +556,7 @@ class DobotSlave:
         """One I/O cycle now, as the I/O thread runs one every `segment_period_s` (a slave made
         with threaded=False). Nothing once the arm has faulted (until `clear_fault`)."""
         if self._threaded:
-            raise RuntimeError("step() drives a DobotSlave made with threaded=False; this one has "
-                               "its I/O thread")
+            raise RuntimeError("step() drives a DobotSlave made with threaded=False; this one has its I/O thread")
         with self._lock:
             if self._fault is not None or self._closed:
                 return

@@ -38,13 +38,17 @@ class TouchConfig:
     """Device name for hdInitDevice, as configured in Touch_Setup; None = HD_DEFAULT_DEVICE."""
 
     def __post_init__(self) -> None:
-        for name in ("max_force_n", "max_force_rate_n_s", "watchdog_timeout_s", "watchdog_ramp_s",
-                     "servo_timeout_s", "start_timeout_s"):
+        for name in (
+            "max_force_n",
+            "max_force_rate_n_s",
+            "watchdog_timeout_s",
+            "watchdog_ramp_s",
+            "servo_timeout_s",
+            "start_timeout_s",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(
-                    f"TouchConfig.{name} must be a positive finite number, got {value!r}"
-                )
+                raise ValueError(f"TouchConfig.{name} must be a positive finite number, got {value!r}")
         if not isinstance(self.estop_button_mask, int) or self.estop_button_mask < 0:
             raise ValueError(
                 "TouchConfig.estop_button_mask must be a non-negative int bit mask "

@@ -145,9 +145,7 @@ class TouchDevice:
         self._handle = handle
 
         peak_n = self._get_doubles(HD_NOMINAL_MAX_FORCE, 1, "HD_NOMINAL_MAX_FORCE")[0]
-        continuous_n = self._get_doubles(
-            HD_NOMINAL_MAX_CONTINUOUS_FORCE, 1, "HD_NOMINAL_MAX_CONTINUOUS_FORCE"
-        )[0]
+        continuous_n = self._get_doubles(HD_NOMINAL_MAX_CONTINUOUS_FORCE, 1, "HD_NOMINAL_MAX_CONTINUOUS_FORCE")[0]
         plausible = math.isfinite(peak_n) and math.isfinite(continuous_n)
         if not (plausible and 0 < continuous_n <= peak_n):
             raise RigFault(
@@ -155,19 +153,15 @@ class TouchDevice:
                 f"{continuous_n} N): check the device model and calibration in Touch_Setup."
             )
         self.limits = ForceLimits(max_force_n=peak_n, max_continuous_force_n=continuous_n)
-        self.usable_workspace = self._workspace(HD_USABLE_WORKSPACE_DIMENSIONS,
-                                                "HD_USABLE_WORKSPACE_DIMENSIONS")
-        self.max_workspace = self._workspace(HD_MAX_WORKSPACE_DIMENSIONS,
-                                             "HD_MAX_WORKSPACE_DIMENSIONS")
+        self.usable_workspace = self._workspace(HD_USABLE_WORKSPACE_DIMENSIONS, "HD_USABLE_WORKSPACE_DIMENSIONS")
+        self.max_workspace = self._workspace(HD_MAX_WORKSPACE_DIMENSIONS, "HD_MAX_WORKSPACE_DIMENSIONS")
         self._safety = ServoSafety.from_config(self.config, continuous_n)
         self.force_limit_n = self._safety.limit_n
 
         hd.hdEnable(HD_FORCE_OUTPUT)
         hd.check("hdEnable(HD_FORCE_OUTPUT)")
         self._callback = HDSchedulerCallback(self._servo_callback)
-        self._sched_handle = hd.hdScheduleAsynchronous(
-            self._callback, None, HD_DEFAULT_SCHEDULER_PRIORITY
-        )
+        self._sched_handle = hd.hdScheduleAsynchronous(self._callback, None, HD_DEFAULT_SCHEDULER_PRIORITY)
         hd.check("hdScheduleAsynchronous (the servo callback)")
         hd.hdStartScheduler()
         self._scheduler_started = True
@@ -252,8 +246,7 @@ class TouchDevice:
         self._raise_servo_fault()
         if self._safety.estop:
             raise EStopPressed(
-                "e-stop: a stylus e-stop button was pressed, force is off; release it and call "
-                "rearm() to continue."
+                "e-stop: a stylus e-stop button was pressed, force is off; release it and call rearm() to continue."
             )
         if self._safety.tripped:
             raise WatchdogTripped(
@@ -289,8 +282,13 @@ class TouchDevice:
                 f"the Touch returned a non-finite reading (position {position} mm, velocity "
                 f"{velocity} mm/s): re-calibrate the device (inkwell) and restart the rig."
             )
-        return MasterReading(position_mm=position, velocity_mm_s=velocity, time_s=latest[7],
-                             buttons=latest[6], force_n=np.array(latest[8:11]))
+        return MasterReading(
+            position_mm=position,
+            velocity_mm_s=velocity,
+            time_s=latest[7],
+            buttons=latest[6],
+            force_n=np.array(latest[8:11]),
+        )
 
     def command_force(self, force_n: np.ndarray) -> None:
         """Set the assistive force f_H (N, shape (3,)), timestamped for the watchdog. Its magnitude

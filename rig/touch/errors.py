@@ -20,7 +20,13 @@ class HDError(RigFault):
     """
 
     def __init__(
-        self, operation: str, code: int, internal_code: int, handle: int, text: str, hint: str,
+        self,
+        operation: str,
+        code: int,
+        internal_code: int,
+        handle: int,
+        text: str,
+        hint: str,
         name: str = "unknown HD error",
     ) -> None:
         self.operation = operation
@@ -31,8 +37,7 @@ class HDError(RigFault):
         self.hint = hint
         self.name = name
         super().__init__(
-            f"OpenHaptics error during {operation}: {text} "
-            f"({name} = 0x{code:04x}, device code {internal_code}). {hint}"
+            f"OpenHaptics error during {operation}: {text} ({name} = 0x{code:04x}, device code {internal_code}). {hint}"
         )
 
 

@@ -46,6 +46,7 @@ def is_warning(code: int) -> bool:
     """Whether an HD error code is a warning (see `HD_WARNINGS`), not a fault."""
     return int(code) in HD_WARNINGS
 
+
 HD_CURRENT_BUTTONS = 0x2000
 HD_CURRENT_POSITION = 0x2050
 HD_CURRENT_VELOCITY = 0x2051
@@ -75,12 +76,28 @@ LIBHD_ENV = "TAHSC_LIBHD"
 _ERROR_NAMES = {
     globals()[name]: name
     for name in (
-        "HD_SUCCESS", "HD_INVALID_ENUM", "HD_INVALID_VALUE", "HD_INVALID_OPERATION",
-        "HD_INVALID_INPUT_TYPE", "HD_BAD_HANDLE", "HD_WARM_MOTORS", "HD_EXCEEDED_MAX_FORCE",
-        "HD_EXCEEDED_MAX_FORCE_IMPULSE", "HD_EXCEEDED_MAX_VELOCITY", "HD_FORCE_ERROR",
-        "HD_DEVICE_FAULT", "HD_DEVICE_ALREADY_INITIATED", "HD_COMM_ERROR", "HD_COMM_CONFIG_ERROR",
-        "HD_TIMER_ERROR", "HD_ILLEGAL_BEGIN", "HD_ILLEGAL_END", "HD_FRAME_ERROR",
-        "HD_INVALID_PRIORITY", "HD_SCHEDULER_FULL", "HD_INVALID_LICENSE",
+        "HD_SUCCESS",
+        "HD_INVALID_ENUM",
+        "HD_INVALID_VALUE",
+        "HD_INVALID_OPERATION",
+        "HD_INVALID_INPUT_TYPE",
+        "HD_BAD_HANDLE",
+        "HD_WARM_MOTORS",
+        "HD_EXCEEDED_MAX_FORCE",
+        "HD_EXCEEDED_MAX_FORCE_IMPULSE",
+        "HD_EXCEEDED_MAX_VELOCITY",
+        "HD_FORCE_ERROR",
+        "HD_DEVICE_FAULT",
+        "HD_DEVICE_ALREADY_INITIATED",
+        "HD_COMM_ERROR",
+        "HD_COMM_CONFIG_ERROR",
+        "HD_TIMER_ERROR",
+        "HD_ILLEGAL_BEGIN",
+        "HD_ILLEGAL_END",
+        "HD_FRAME_ERROR",
+        "HD_INVALID_PRIORITY",
+        "HD_SCHEDULER_FULL",
+        "HD_INVALID_LICENSE",
     )
 }
 
@@ -90,18 +107,13 @@ _HINTS = {
     HD_COMM_CONFIG_ERROR: "Run Touch_Setup and pair the device (the config file is missing or "
     "wrong), then restart the rig.",
     HD_DEVICE_FAULT: "Power-cycle the Touch and re-calibrate it (inkwell), then restart the rig.",
-    HD_DEVICE_ALREADY_INITIATED: "Another program (or another TouchDevice) holds the device: "
-    "close it first.",
-    HD_WARM_MOTORS: "The motors are hot: stop the session and let the device cool for a few "
-    "minutes.",
+    HD_DEVICE_ALREADY_INITIATED: "Another program (or another TouchDevice) holds the device: close it first.",
+    HD_WARM_MOTORS: "The motors are hot: stop the session and let the device cool for a few minutes.",
     HD_EXCEEDED_MAX_FORCE: "The device cut its forces: lower TouchConfig.max_force_n and restart.",
-    HD_EXCEEDED_MAX_FORCE_IMPULSE: "The device cut its forces: lower "
-    "TouchConfig.max_force_rate_n_s and restart.",
-    HD_EXCEEDED_MAX_VELOCITY: "The stylus moved too fast and the device cut its forces: restart "
-    "the rig.",
+    HD_EXCEEDED_MAX_FORCE_IMPULSE: "The device cut its forces: lower TouchConfig.max_force_rate_n_s and restart.",
+    HD_EXCEEDED_MAX_VELOCITY: "The stylus moved too fast and the device cut its forces: restart the rig.",
     HD_INVALID_LICENSE: "OpenHaptics reports an invalid license: reinstall OpenHaptics.",
-    HD_TIMER_ERROR: "The HD servo loop could not keep its timer: close other heavy programs and "
-    "restart the rig.",
+    HD_TIMER_ERROR: "The HD servo loop could not keep its timer: close other heavy programs and restart the rig.",
     HD_SCHEDULER_FULL: "Too many HD callbacks are scheduled: close other TouchDevice instances.",
 }
 
@@ -144,16 +156,21 @@ _SIGNATURES: dict[str, tuple[object, list[object]]] = {
     "hdSetDoublev": (None, [_HDenum, _DOUBLE_P]),
     "hdStartScheduler": (None, []),
     "hdStopScheduler": (None, []),
-    "hdScheduleAsynchronous": (
-        ctypes.c_ulong, [HDSchedulerCallback, ctypes.c_void_p, ctypes.c_ushort]
-    ),
+    "hdScheduleAsynchronous": (ctypes.c_ulong, [HDSchedulerCallback, ctypes.c_void_p, ctypes.c_ushort]),
     "hdUnschedule": (None, [ctypes.c_ulong]),
 }
 
 # Called on the servo thread inside the callback: bound through PyDLL so they keep the GIL (no
 # hand-off to other Python threads in the middle of a servo tick).
-_SERVO_FUNCTIONS = ("hdBeginFrame", "hdEndFrame", "hdGetDoublev", "hdGetIntegerv", "hdSetDoublev",
-                    "hdGetError", "hdDisable")
+_SERVO_FUNCTIONS = (
+    "hdBeginFrame",
+    "hdEndFrame",
+    "hdGetDoublev",
+    "hdGetIntegerv",
+    "hdSetDoublev",
+    "hdGetError",
+    "hdDisable",
+)
 
 
 def find_hd_library(path: str | os.PathLike[str] | None = None) -> str:
@@ -226,8 +243,15 @@ class HDLibrary:
         hint = _HINTS.get(info.errorCode, "See the OpenHaptics HDAPI reference for this code.")
         if more:
             hint += f" ({more} earlier HD error(s) were also pending.)"
-        return HDError(operation, int(info.errorCode), int(info.internalErrorCode), int(info.hHD),
-                       self.error_text(info.errorCode), hint, name=error_name(int(info.errorCode)))
+        return HDError(
+            operation,
+            int(info.errorCode),
+            int(info.internalErrorCode),
+            int(info.hHD),
+            self.error_text(info.errorCode),
+            hint,
+            name=error_name(int(info.errorCode)),
+        )
 
     def check(self, operation: str) -> None:
         """Raise HDError if OpenHaptics reported an error (during `operation`, for the message)."""
@@ -251,4 +275,3 @@ def _bind(lib: ctypes.CDLL, name: str, restype: object, argtypes: list[object], 
     fn.restype = restype
     fn.argtypes = argtypes
     return fn
-

@@ -15,13 +15,18 @@ st.title("Analysis")
 
 episodes = episodes_table(store, study)
 subjects = sorted(episodes["subject"].unique()) if len(episodes) else []
-scope = st.radio("Scope", ["study", *subjects], horizontal=True, key="analysis-scope",
-                 format_func=lambda s: f"Whole study ({len(subjects)} subjects)" if s == "study"
-                 else f"Subject {s}")
+scope = st.radio(
+    "Scope",
+    ["study", *subjects],
+    horizontal=True,
+    key="analysis-scope",
+    format_func=lambda s: f"Whole study ({len(subjects)} subjects)" if s == "study" else f"Subject {s}",
+)
 subject = None if scope == "study" else scope
 shown = episodes if subject is None else episodes[episodes["subject"] == subject]
-st.caption(f"{len(shown)} episodes ({int((shown['outcome'] == 'failed').sum())} failed, kept and "
-           "flagged) in study " f"`{study}`.")
+st.caption(
+    f"{len(shown)} episodes ({int((shown['outcome'] == 'failed').sum())} failed, kept and flagged) in study `{study}`."
+)
 if episodes.empty:
     st.info("No episodes yet: run a block on the Session page first.")
     st.stop()
@@ -44,19 +49,32 @@ if paths is None:
 else:
     st.caption(f"Report built {file_age(paths['html'])} (rebuild it after new episodes).")
     d = st.columns(4)
-    d[0].download_button("Report (HTML)", paths["html"].read_bytes(), file_name=(
-        f"report-{study}-{subject or 'all'}.html"), mime="text/html", key="dl-html")
+    d[0].download_button(
+        "Report (HTML)",
+        paths["html"].read_bytes(),
+        file_name=(f"report-{study}-{subject or 'all'}.html"),
+        mime="text/html",
+        key="dl-html",
+    )
     if "pdf" in paths:
-        d[1].download_button("Report (PDF)", paths["pdf"].read_bytes(), file_name=(
-            f"report-{study}-{subject or 'all'}.pdf"), mime="application/pdf", key="dl-pdf")
+        d[1].download_button(
+            "Report (PDF)",
+            paths["pdf"].read_bytes(),
+            file_name=(f"report-{study}-{subject or 'all'}.pdf"),
+            mime="application/pdf",
+            key="dl-pdf",
+        )
     if "stats" in paths:
-        d[2].download_button("Statistics (CSV)", paths["stats"].read_bytes(),
-                             file_name=f"stats-{study}-{subject or 'all'}.csv", mime="text/csv",
-                             key="dl-stats")
+        d[2].download_button(
+            "Statistics (CSV)",
+            paths["stats"].read_bytes(),
+            file_name=f"stats-{study}-{subject or 'all'}.csv",
+            mime="text/csv",
+            key="dl-stats",
+        )
     tabs = st.tabs(["Figures", "Statistics", "Subjects", "Epochs"])
     with tabs[0]:
-        figures = [(k.removeprefix("figure_"), v) for k, v in paths.items()
-                   if k.startswith("figure_")]
+        figures = [(k.removeprefix("figure_"), v) for k, v in paths.items() if k.startswith("figure_")]
         order = ["subject_results", "learning_curves"]
         figures.sort(key=lambda kv: (order.index(kv[0]) if kv[0] in order else 9, kv[0]))
         if figures:  # the paper's figure wide, the others two by two
@@ -83,31 +101,42 @@ else:
 with st.expander("One episode's trajectory"):
     ok = shown[shown["outcome"] != "failed"]
     if len(ok):
-        eid = st.selectbox("Episode", ok["episode_id"].tolist()[::-1], key="traj-episode",
-                           format_func=lambda i: (lambda r: f"{i}: {r.subject} {r.stage} "
-                                                  f"{r.condition} epoch {r.epoch} {r.phase}")(
-                               ok[ok.episode_id == i].iloc[0]))
+        eid = st.selectbox(
+            "Episode",
+            ok["episode_id"].tolist()[::-1],
+            key="traj-episode",
+            format_func=lambda i: (lambda r: f"{i}: {r.subject} {r.stage} {r.condition} epoch {r.epoch} {r.phase}")(
+                ok[ok.episode_id == i].iloc[0]
+            ),
+        )
         st.pyplot(fig_trajectory(samples_table(store, [eid]), eid, episodes=shown), width="content")
 
 # ---- exports ------------------------------------------------------------------------------------
 with st.container(border=True):
     st.subheader("Exports of the whole study")
-    st.caption("The study's tables, zipped: episodes.csv, samples.csv, questionnaires.csv and "
-               "questionnaires_declined.csv with JSON sidecars of their columns; or a BIDS "
-               "motion dataset.")
+    st.caption(
+        "The study's tables, zipped: episodes.csv, samples.csv, questionnaires.csv and "
+        "questionnaires_declined.csv with JSON sidecars of their columns; or a BIDS "
+        "motion dataset."
+    )
     e = st.columns(2)
     for col, fmt in zip(e, ("csv", "bids")):
         name = f"export-{study}-{fmt}"
         job = runner.job(name)
         target = ctx.data_dir / "exports" / f"{study}-{fmt}.zip"
         with col:
-            if st.button(f"Prepare the {fmt.upper()} export", key=f"prep-{fmt}",
-                         disabled=job is not None and job.running):
+            if st.button(
+                f"Prepare the {fmt.upper()} export", key=f"prep-{fmt}", disabled=job is not None and job.running
+            ):
                 runner.submit(name, lambda fmt=fmt: build_export_zip(runner.store, study, fmt))
                 st.rerun()
             job_status(runner, name, f"Preparing the {fmt.upper()} export")
             if target.is_file() and (job is None or not job.running):
-                st.download_button(f"Download {target.name}", target.read_bytes(),
-                                   file_name=target.name, mime="application/zip",
-                                   key=f"dl-{fmt}")
+                st.download_button(
+                    f"Download {target.name}",
+                    target.read_bytes(),
+                    file_name=target.name,
+                    mime="application/zip",
+                    key=f"dl-{fmt}",
+                )
                 st.caption(f"Prepared {file_age(target)}.")

@@ -27,19 +27,29 @@ if not subjects:
     st.stop()
 rigs = {o.name: o for o in rig_options()}
 left, right = st.columns([1, 3])
-subject = left.selectbox("Subject", subjects, key="session-subject",
-                         help="Each subject's session is kept in the store: choose a subject to "
-                              "see where they are; nothing starts until you press Start.")
-rig = right.radio("Rig", list(rigs), key="session-rig", horizontal=True,
-                  format_func=lambda name: rigs[name].label + ("" if rigs[name].available
-                                                               else " (unavailable)"))
+subject = left.selectbox(
+    "Subject",
+    subjects,
+    key="session-subject",
+    help="Each subject's session is kept in the store: choose a subject to "
+    "see where they are; nothing starts until you press Start.",
+)
+rig = right.radio(
+    "Rig",
+    list(rigs),
+    key="session-rig",
+    horizontal=True,
+    format_func=lambda name: rigs[name].label + ("" if rigs[name].available else " (unavailable)"),
+)
 option = rigs[rig]
 if not option.available:
     st.warning(f"The {option.label.lower()} is {option.note}. Check the devices in Settings.")
 elif rig != "simulated":
-    st.caption(f"{option.label}: {option.note}. The first block records the subject's "
-               "demonstrations (unassisted episodes) and calibrates x; the sidebar's e-stop cuts "
-               "the force and force-stops the arm at once. It does not replace the hardware stop.")
+    st.caption(
+        f"{option.label}: {option.note}. The first block records the subject's "
+        "demonstrations (unassisted episodes) and calibrates x; the sidebar's e-stop cuts "
+        "the force and force-stops the arm at once. It does not replace the hardware stop."
+    )
 simulated = rig == "simulated"
 rig_verdict = rig in ("simulated", "emulated")  # a simulated user: the rig's verdict may label
 MSG = f"session-msg-{subject}"
@@ -55,8 +65,10 @@ def _note(e: Exception) -> None:
 def _start() -> None:
     try:
         run = runner.ensure_run(study, subject, rig)
-        run.set_options(auto_label=st.session_state.get(f"auto-{subject}", False),
-                        pace=st.session_state.get(f"pace-{subject}", True))
+        run.set_options(
+            auto_label=st.session_state.get(f"auto-{subject}", False),
+            pace=st.session_state.get(f"pace-{subject}", True),
+        )
         run.start_block(tab, estopped=ctx.estop_at() is not None)
         st.session_state.pop(MSG, None)
     except Exception as e:
@@ -93,8 +105,7 @@ def _option(name: str) -> None:
 # ---- the live panel -----------------------------------------------------------------------------
 def _frame_of(samples: np.ndarray) -> pd.DataFrame:
     df = pd.DataFrame(samples, columns=list(SAMPLE_VALUE_COLUMNS))
-    df["speed_mm_s"] = np.linalg.norm(df[["haptic_vx_mm_s", "haptic_vy_mm_s",
-                                          "haptic_vz_mm_s"]].to_numpy(), axis=1)
+    df["speed_mm_s"] = np.linalg.norm(df[["haptic_vx_mm_s", "haptic_vy_mm_s", "haptic_vz_mm_s"]].to_numpy(), axis=1)
     df["force_n"] = np.linalg.norm(df[["force_x_n", "force_y_n", "force_z_n"]].to_numpy(), axis=1)
     step = max(1, len(df) // 400)
     return df.iloc[::step]
@@ -107,17 +118,26 @@ def _episode_view(samples: np.ndarray | None, title: str) -> None:
     df = _frame_of(samples)
     a, b = st.columns([3, 2])
     with a:
-        path = alt.Chart(df).mark_line(color="#333").encode(
-            x=alt.X("haptic_x_mm:Q", title="haptic tip x (mm)"),
-            y=alt.Y("haptic_z_mm:Q", title="haptic tip z (mm)"), order="time_s:Q")
-        tip = alt.Chart(df.tail(1)).mark_point(size=120, filled=True, color="#c62828").encode(
-            x="haptic_x_mm:Q", y="haptic_z_mm:Q")
+        path = (
+            alt.Chart(df)
+            .mark_line(color="#333")
+            .encode(
+                x=alt.X("haptic_x_mm:Q", title="haptic tip x (mm)"),
+                y=alt.Y("haptic_z_mm:Q", title="haptic tip z (mm)"),
+                order="time_s:Q",
+            )
+        )
+        tip = (
+            alt.Chart(df.tail(1))
+            .mark_point(size=120, filled=True, color="#c62828")
+            .encode(x="haptic_x_mm:Q", y="haptic_z_mm:Q")
+        )
         st.altair_chart((path + tip).properties(title=title, height=260), width="stretch")
     with b:
-        st.line_chart(df, x="time_s", y="force_n", x_label="time (s)", y_label="|f_H| (N)",
-                      color="#c62828", height=150)
-        st.line_chart(df, x="time_s", y="speed_mm_s", x_label="time (s)",
-                      y_label="speed (mm/s)", color="#1565c0", height=150)
+        st.line_chart(df, x="time_s", y="force_n", x_label="time (s)", y_label="|f_H| (N)", color="#c62828", height=150)
+        st.line_chart(
+            df, x="time_s", y="speed_mm_s", x_label="time (s)", y_label="speed (mm/s)", color="#1565c0", height=150
+        )
 
 
 def _where(pos: Position) -> None:
@@ -127,15 +147,18 @@ def _where(pos: Position) -> None:
     cols = st.columns(4)
     stages = [s["stage"] for s in pos.plan]
     blocks = pos.plan[nxt.stage_index]["blocks"]
-    cols[0].metric("Stage", nxt.stage, f"{nxt.stage_index + 1} of {len(stages)}",
-                   delta_color="off", delta_arrow="off")
-    cols[1].metric("Block", f"{nxt.block + 1} of {len(blocks)}", nxt.condition,
-                   delta_color="off", delta_arrow="off")
-    cols[2].metric("Epoch", f"{nxt.epoch} of {blocks[nxt.block]['epochs']}", nxt.phase,
-                   delta_color="off", delta_arrow="off")
-    cols[3].metric("Episode", f"{nxt.episode + 1} of 2",
-                   "to the goal" if nxt.episode == 0 else "back", delta_color="off",
-                   delta_arrow="off")
+    cols[0].metric("Stage", nxt.stage, f"{nxt.stage_index + 1} of {len(stages)}", delta_color="off", delta_arrow="off")
+    cols[1].metric("Block", f"{nxt.block + 1} of {len(blocks)}", nxt.condition, delta_color="off", delta_arrow="off")
+    cols[2].metric(
+        "Epoch", f"{nxt.epoch} of {blocks[nxt.block]['epochs']}", nxt.phase, delta_color="off", delta_arrow="off"
+    )
+    cols[3].metric(
+        "Episode",
+        f"{nxt.episode + 1} of 2",
+        "to the goal" if nxt.episode == 0 else "back",
+        delta_color="off",
+        delta_arrow="off",
+    )
 
 
 def panel() -> None:
@@ -156,23 +179,25 @@ def panel() -> None:
         st.rerun(scope="app")  # the rest of the page (TLX, episodes table) follows
 
     if viewer:
-        st.warning(f"Another tab drives {subject}'s session (it polled "
-                   f"{view['driver_age_s']:.0f} s ago). This tab only watches.")
+        st.warning(
+            f"Another tab drives {subject}'s session (it polled "
+            f"{view['driver_age_s']:.0f} s ago). This tab only watches."
+        )
         st.button("Take over here", key="take-over", on_click=_take_over)
     note = st.session_state.get(MSG)
     if note:
         st.error(note["text"])
         note["shown"] = True
 
-    status = pos.status if phase in ("idle", "paused", "error", "finished", "aborted") \
-        else phase.replace("_", " ")
+    status = pos.status if phase in ("idle", "paused", "error", "finished", "aborted") else phase.replace("_", " ")
     head = st.columns([2, 3])
-    head[0].markdown(f"**{subject}** · {role_label(pos)}"
-                     f" · status **{status}**"
-                     + (f" · session {pos.session} on `{pos.rig}`" if pos.session else "")
-                     + (f" · x = {pos.x_mm_s:.0f} mm/s" if pos.x_mm_s else ""))
-    head[1].progress(pos.done / max(pos.total, 1),
-                     text=f"{pos.done} of {pos.total} episodes of the plan")
+    head[0].markdown(
+        f"**{subject}** · {role_label(pos)}"
+        f" · status **{status}**"
+        + (f" · session {pos.session} on `{pos.rig}`" if pos.session else "")
+        + (f" · x = {pos.x_mm_s:.0f} mm/s" if pos.x_mm_s else "")
+    )
+    head[1].progress(pos.done / max(pos.total, 1), text=f"{pos.done} of {pos.total} episodes of the plan")
     _where(pos)
     st.caption("Next: " + describe_slot(pos.next, pos.plan))
 
@@ -194,59 +219,103 @@ def panel() -> None:
             m[2].metric("Tip speed", f"{np.linalg.norm(live[-1][4:7]):.0f} mm/s")
             m[3].metric("Steps", f"{len(live)}")
         if phase == "opening" or (not simulated and pos.x_mm_s is None):
-            st.info("Opening the session: recording the demonstrations (unassisted), then "
-                    "calibrating x…" if not simulated else
-                    "Opening the session (demonstrations, calibration of x)…")
+            st.info(
+                "Opening the session: recording the demonstrations (unassisted), then calibrating x…"
+                if not simulated
+                else "Opening the session (demonstrations, calibration of x)…"
+            )
         elif phase == "stopping":
             st.warning("Stopping…")
         _episode_view(live, "Episode in progress")
-        st.button("Pause (stops this episode; it is repeated later)", key="pause",
-                  on_click=_pause, disabled=disabled or phase != "running")
+        st.button(
+            "Pause (stops this episode; it is repeated later)",
+            key="pause",
+            on_click=_pause,
+            disabled=disabled or phase != "running",
+        )
     elif phase == "awaiting_label":
         aw = view["awaiting"]
-        verdict = ("reached the goal" if aw["rig_outcome"] == "successful" else
-                   "hit the time limit" if aw["timeout"] else aw["rig_outcome"])
+        verdict = (
+            "reached the goal"
+            if aw["rig_outcome"] == "successful"
+            else "hit the time limit"
+            if aw["timeout"]
+            else aw["rig_outcome"]
+        )
         st.subheader("How did the episode go?")
-        st.caption(f"{aw['duration_s']:.2f} s, mean speed {aw['mean_speed_mm_s']:.0f} mm/s, "
-                   f"mean force {aw['mean_force_n']:.2f} N; the {'simulator' if simulated else 'rig'}"
-                   f" says: {verdict}. Training waits for your verdict.")
+        st.caption(
+            f"{aw['duration_s']:.2f} s, mean speed {aw['mean_speed_mm_s']:.0f} mm/s, "
+            f"mean force {aw['mean_force_n']:.2f} N; the {'simulator' if simulated else 'rig'}"
+            f" says: {verdict}. Training waits for your verdict."
+        )
         b = st.columns(3)
-        b[0].button("Successful", key="label-successful", type="primary", shortcut="1",
-                    on_click=_label, args=("successful", aw["token"]), disabled=disabled,
-                    width="stretch", help="The ball reached the goal (+10, absorbing).")
-        b[1].button("Unsuccessful", key="label-unsuccessful", shortcut="2", on_click=_label,
-                    args=("unsuccessful", aw["token"]), disabled=disabled, width="stretch",
-                    help="The episode ended without reaching the goal (-10, absorbing).")
-        b[2].button("Failed: repeat", key="label-failed", shortcut="3", on_click=_label,
-                    args=("failed", aw["token"]), disabled=disabled, width="stretch",
-                    help="Ball dropped, device problem, subject distracted: kept, flagged, not "
-                         "learned from, and the episode is repeated.")
+        b[0].button(
+            "Successful",
+            key="label-successful",
+            type="primary",
+            shortcut="1",
+            on_click=_label,
+            args=("successful", aw["token"]),
+            disabled=disabled,
+            width="stretch",
+            help="The ball reached the goal (+10, absorbing).",
+        )
+        b[1].button(
+            "Unsuccessful",
+            key="label-unsuccessful",
+            shortcut="2",
+            on_click=_label,
+            args=("unsuccessful", aw["token"]),
+            disabled=disabled,
+            width="stretch",
+            help="The episode ended without reaching the goal (-10, absorbing).",
+        )
+        b[2].button(
+            "Failed: repeat",
+            key="label-failed",
+            shortcut="3",
+            on_click=_label,
+            args=("failed", aw["token"]),
+            disabled=disabled,
+            width="stretch",
+            help="Ball dropped, device problem, subject distracted: kept, flagged, not "
+            "learned from, and the episode is repeated.",
+        )
         _episode_view(view["last_samples"], "The episode just run")
     elif pos.status == "finished" or phase == "finished":
         st.success(f"{subject} has finished the protocol.")
     else:
         nxt = pos.next
-        starting = nxt is not None and nxt.epoch == 1 and nxt.episode == 0 and (
-            nxt.phase == ("train" if nxt.train_block else "test"))
+        starting = (
+            nxt is not None
+            and nxt.epoch == 1
+            and nxt.episode == 0
+            and (nxt.phase == ("train" if nxt.train_block else "test"))
+        )
         label = ("Start" if starting else "Continue") + " the block"
         if nxt is not None:
             label += f": {nxt.stage} · {nxt.condition}"
         pending = tlx_due(store, study, subject)
-        st.button(label, key="start-block", type="primary", on_click=_start,
-                  disabled=(disabled or not option.available or ctx.estop_at() is not None
-                            or bool(pending)))
+        st.button(
+            label,
+            key="start-block",
+            type="primary",
+            on_click=_start,
+            disabled=(disabled or not option.available or ctx.estop_at() is not None or bool(pending)),
+        )
         if ctx.estop_at() is not None:
             st.caption("The e-stop is latched: release it in the sidebar first.")
         if pending:
-            st.caption("The NASA-TLX of the last test block comes first: fill it in below (or "
-                       "mark it declined), then the next block can start.")
+            st.caption(
+                "The NASA-TLX of the last test block comes first: fill it in below (or "
+                "mark it declined), then the next block can start."
+            )
         backup = view["backup"] if view else None
         if backup is not None:
             if backup["error"]:
                 st.warning(f"The automatic backup after the block failed: {backup['error']}")
             else:
-                st.caption(f"The study store was backed up at "
-                           f"{backup['at'].astimezone():%H:%M:%S} after the block.")
+                st.caption(f"The study store was backed up at {backup['at'].astimezone():%H:%M:%S} after the block.")
 
 
 def _label_options(run, view, disabled: bool) -> None:
@@ -258,16 +327,25 @@ def _label_options(run, view, disabled: bool) -> None:
     st.session_state.setdefault(f"auto-{subject}", False)
     st.session_state.setdefault(f"pace-{subject}", True)
     o = st.columns(2)
-    o[0].toggle("Auto-label (simulator)" if simulated else "Auto-label (the rig's verdict)",
-                key=f"auto-{subject}",
-                on_change=_option, args=("auto_label",), disabled=disabled,
-                help="The rig's verdict (reached the goal / time limit) labels each episode, "
-                     "from the next verdict on (also in the middle of a block); off: you press "
-                     "the outcome button after each episode, as at the real rig.")
+    o[0].toggle(
+        "Auto-label (simulator)" if simulated else "Auto-label (the rig's verdict)",
+        key=f"auto-{subject}",
+        on_change=_option,
+        args=("auto_label",),
+        disabled=disabled,
+        help="The rig's verdict (reached the goal / time limit) labels each episode, "
+        "from the next verdict on (also in the middle of a block); off: you press "
+        "the outcome button after each episode, as at the real rig.",
+    )
     if simulated:
-        o[1].toggle("Real-time pace", key=f"pace-{subject}", on_change=_option,
-                    args=("pace",), disabled=disabled,
-                    help="Run the simulator at the speed of a person (else as fast as it can).")
+        o[1].toggle(
+            "Real-time pace",
+            key=f"pace-{subject}",
+            on_change=_option,
+            args=("pace",),
+            disabled=disabled,
+            help="Run the simulator at the speed of a person (else as fast as it can).",
+        )
 
 
 def safe_panel() -> None:
@@ -289,26 +367,33 @@ for stage, condition in due:
     form = f"tlx-{stage}-{condition}"
     with st.form(form, border=True):
         st.subheader(f"NASA-TLX: {stage} · {condition}")
-        st.caption("Raw TLX: the subject rates the block just done on each scale (0-100). "
-                   "Hand them the sheet or the screen. Every scale starts at 'not rated': the "
-                   "subject moves each one. The next block starts once this is saved, or marked "
-                   "declined.")
-        scores = {k: st.select_slider(text, TLX_STEPS, value=NOT_RATED, key=f"{form}-{k}")
-                  for k, text in TLX_SCALES.items()}
-        why = st.text_input("If the subject declines: why (optional; never a name)",
-                            key=f"{form}-reason", max_chars=200)
+        st.caption(
+            "Raw TLX: the subject rates the block just done on each scale (0-100). "
+            "Hand them the sheet or the screen. Every scale starts at 'not rated': the "
+            "subject moves each one. The next block starts once this is saved, or marked "
+            "declined."
+        )
+        scores = {
+            k: st.select_slider(text, TLX_STEPS, value=NOT_RATED, key=f"{form}-{k}") for k, text in TLX_SCALES.items()
+        }
+        why = st.text_input(
+            "If the subject declines: why (optional; never a name)", key=f"{form}-reason", max_chars=200
+        )
         c = st.columns(2)
         save = c[0].form_submit_button("Save the questionnaire", type="primary")
         decline = c[1].form_submit_button("The subject declines this questionnaire")
     if save:
         unrated = [k for k, v in scores.items() if v == NOT_RATED]
         if unrated:
-            st.error(f"Not saved: {', '.join(unrated)} still 'not rated'. The subject rates "
-                     "every scale, or mark the questionnaire declined.")
+            st.error(
+                f"Not saved: {', '.join(unrated)} still 'not rated'. The subject rates "
+                "every scale, or mark the questionnaire declined."
+            )
         else:
             try:
-                store.add_questionnaire(subject, stage, condition,
-                                        {k: float(v) for k, v in scores.items()}, study=study)
+                store.add_questionnaire(
+                    subject, stage, condition, {k: float(v) for k, v in scores.items()}, study=study
+                )
             except ValueError as e:
                 st.error(str(e))
             else:
@@ -316,8 +401,7 @@ for stage, condition in due:
                 st.rerun()
     if decline:
         try:
-            store.decline_questionnaire(subject, stage, condition, study=study,
-                                        reason=why.strip() or None)
+            store.decline_questionnaire(subject, stage, condition, study=study, reason=why.strip() or None)
         except ValueError as e:
             st.error(str(e))
         else:
@@ -337,9 +421,26 @@ with st.expander("Recent episodes"):
     if eps.empty:
         st.caption("No episode yet.")
     else:
-        st.dataframe(eps[["episode_id", "session", "stage", "block", "condition", "epoch",
-                          "phase", "episode", "outcome", "duration_s", "reward", "mean_speed",
-                          "mean_force"]].iloc[::-1], hide_index=True)
+        st.dataframe(
+            eps[
+                [
+                    "episode_id",
+                    "session",
+                    "stage",
+                    "block",
+                    "condition",
+                    "epoch",
+                    "phase",
+                    "episode",
+                    "outcome",
+                    "duration_s",
+                    "reward",
+                    "mean_speed",
+                    "mean_force",
+                ]
+            ].iloc[::-1],
+            hide_index=True,
+        )
 
 with st.expander("Abort the session (PIN)"):
     pos = subject_position(store, study, subject)
@@ -347,11 +448,15 @@ with st.expander("Abort the session (PIN)"):
         st.caption(f"{subject} has no running or paused session.")
     else:
         if pos.next is not None and pos.next.stage == "training":
-            st.warning("This aborts a training stage: the policy being trained is not stored, and "
-                       "a new session starts the plan over.")
+            st.warning(
+                "This aborts a training stage: the policy being trained is not stored, and "
+                "a new session starts the plan over."
+            )
         else:
-            st.caption("An aborted session cannot be continued; a new one starts the plan over. "
-                       "To stop for now, let the block end or press Pause.")
+            st.caption(
+                "An aborted session cannot be continued; a new one starts the plan over. "
+                "To stop for now, let the block end or press Pause."
+            )
         reason = st.text_input("Reason (stored with the session)", key="abort-reason")
         pin = pin_field("abort")
         if st.button("Abort the session", key="abort"):
@@ -360,7 +465,8 @@ with st.expander("Abort the session (PIN)"):
             elif pin_ok(ctx, pin):
                 try:
                     run = runner.get_run(study, subject) or runner.ensure_run(
-                        study, subject, STORE_RIGS.get(pos.rig, rig), check_rig=False)
+                        study, subject, STORE_RIGS.get(pos.rig, rig), check_rig=False
+                    )
                     run.abort(tab, reason.strip())
                     run.join(10.0)
                 except Exception as e:

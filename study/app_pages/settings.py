@@ -23,8 +23,10 @@ st.title("Settings")
 # ---- data directory ------------------------------------------------------------------------------
 with st.container(border=True):
     st.subheader("Data directory")
-    st.caption("Where the study store (study.sqlite), policies, checkpoints, demonstrations, "
-               "reports and the PIN file live. Starts as $TAHSC_DATA (default `data/`).")
+    st.caption(
+        "Where the study store (study.sqlite), policies, checkpoints, demonstrations, "
+        "reports and the PIN file live. Starts as $TAHSC_DATA (default `data/`)."
+    )
     here = ctx.data_dir
     busy = [r.subject for r in (f.runner.runs() if f.runner else []) if r.active]
     new = st.text_input("Path", value=str(here), key="data-dir-input")
@@ -46,8 +48,7 @@ with st.container(border=True):
                 flash(f"Created and using `{target}`.")
                 st.rerun()
     elif target != here:
-        if cols[0].button("Use this directory", key="data-dir-use", type="primary",
-                          disabled=bool(busy)):
+        if cols[0].button("Use this directory", key="data-dir-use", type="primary", disabled=bool(busy)):
             ctx.set_data_dir(target)
             flash(f"Using the data directory `{target}`.")
             st.rerun()
@@ -55,8 +56,7 @@ with st.container(border=True):
             st.warning(f"Sessions run in `{here}` ({', '.join(busy)}): pause them first.")
     else:
         has_store = (here / "study.sqlite").exists()
-        st.success(f"Using `{here.resolve()}`" + ("" if has_store else
-                                                  " (no study store yet: it is created now)"))
+        st.success(f"Using `{here.resolve()}`" + ("" if has_store else " (no study store yet: it is created now)"))
 
 if f.runner is None:
     if ctx.data_dir.is_dir():
@@ -66,16 +66,19 @@ if f.runner is None:
             st.error(f"Cannot open the study store in `{ctx.data_dir}`: {describe_error(e)}")
     st.stop()
 store = f.runner.store
-st.caption(f"The study's rows: {store_label(store)}"
-           + ("" if store.db_file is not None else " (from $TAHSC_DB_URL)"))
+st.caption(f"The study's rows: {store_label(store)}" + ("" if store.db_file is not None else " (from $TAHSC_DB_URL)"))
 
 # ---- study and protocol ------------------------------------------------------------------------
 with st.container(border=True):
     st.subheader("Study")
     studies = [s["name"] for s in store.list_studies()]
     if studies:
-        pick = st.selectbox("Current study", studies, index=studies.index(f.study)
-                            if f.study in studies else len(studies) - 1, key="study-pick")
+        pick = st.selectbox(
+            "Current study",
+            studies,
+            index=studies.index(f.study) if f.study in studies else len(studies) - 1,
+            key="study-pick",
+        )
         if pick != ctx.study:
             ctx.study = pick
             st.rerun()
@@ -84,9 +87,11 @@ with st.container(border=True):
         except ProtocolError as e:
             st.error(str(e))
         else:
-            st.caption(f"Protocol `{protocol.name}`: {protocol.description or 'no description'} "
-                       f"· seed {seed} · Subject 0 (trains policy-zero): "
-                       f"{protocol.policy_zero.subject}")
+            st.caption(
+                f"Protocol `{protocol.name}`: {protocol.description or 'no description'} "
+                f"· seed {seed} · Subject 0 (trains policy-zero): "
+                f"{protocol.policy_zero.subject}"
+            )
             st.dataframe(protocol_blocks(protocol), hide_index=True)
             with st.expander("Protocol file (as stored with the study)"):
                 st.code(store.get_study(ctx.study)["protocol_toml"], language="toml")
@@ -94,18 +99,24 @@ with st.container(border=True):
         st.info("No study yet: create one from a protocol file below.")
 
     st.markdown("**Create a study from a protocol file**")
-    source = st.radio("Protocol", ["shipped", "path", "upload"], horizontal=True, key="proto-src",
-                      format_func={"shipped": "A shipped protocol", "path": "A file on this computer",
-                                   "upload": "Upload a file"}.get)
+    source = st.radio(
+        "Protocol",
+        ["shipped", "path", "upload"],
+        horizontal=True,
+        key="proto-src",
+        format_func={"shipped": "A shipped protocol", "path": "A file on this computer", "upload": "Upload a file"}.get,
+    )
     path: Path | None = None
     if source == "shipped":
-        name = st.selectbox("Shipped protocol", ["quick", "paper"], key="proto-shipped",
-                            help="quick: the paper's stages with few epochs (a smoke run); "
-                                 "paper: the paper's protocol.")
+        name = st.selectbox(
+            "Shipped protocol",
+            ["quick", "paper"],
+            key="proto-shipped",
+            help="quick: the paper's stages with few epochs (a smoke run); paper: the paper's protocol.",
+        )
         path = shipped_protocol(name)
     elif source == "path":
-        typed = st.text_input("Protocol file (.toml)", key="proto-path",
-                              placeholder="protocol/protocols/paper.toml")
+        typed = st.text_input("Protocol file (.toml)", key="proto-path", placeholder="protocol/protocols/paper.toml")
         path = Path(typed.strip()).expanduser() if typed.strip() else None
     else:
         up = st.file_uploader("Protocol file (.toml)", type=["toml"], key="proto-upload")
@@ -118,42 +129,54 @@ with st.container(border=True):
         try:
             protocol = load_protocol(path)
         except ProtocolError as e:
-            st.error("The protocol file has errors; nothing was created:\n\n"
-                     + "\n".join(f"- `{line}`" for line in str(e).splitlines()))
+            st.error(
+                "The protocol file has errors; nothing was created:\n\n"
+                + "\n".join(f"- `{line}`" for line in str(e).splitlines())
+            )
         else:
             st.caption(f"`{path}` is valid: {protocol.description or protocol.name}")
     c = st.columns(2)
-    study_name = c[0].text_input("Study name", key="new-study-name",
-                                 placeholder=protocol.name if protocol else "the protocol's name")
-    seed_text = c[1].text_input("Seed", key="new-study-seed",
-                                placeholder=str(protocol.seed) if protocol else "the protocol's")
+    study_name = c[0].text_input(
+        "Study name", key="new-study-name", placeholder=protocol.name if protocol else "the protocol's name"
+    )
+    seed_text = c[1].text_input(
+        "Seed", key="new-study-seed", placeholder=str(protocol.seed) if protocol else "the protocol's"
+    )
     if st.button("Create the study", key="create-study", type="primary", disabled=protocol is None):
         wanted = study_name.strip() or (protocol.name if protocol else "")
         try:
             seed = int(seed_text) if seed_text.strip() else None
             if wanted and plan_file(ctx.data_dir, wanted).exists():
-                raise ValueError(f"This data directory already holds the study {wanted!r}: pick "
-                                 "it above as the current study, or give the new one another "
-                                 "name.")
+                raise ValueError(
+                    f"This data directory already holds the study {wanted!r}: pick "
+                    "it above as the current study, or give the new one another "
+                    "name."
+                )
             plan = create_study(store, path, 0, seed=seed, study=study_name.strip() or None)
         except ValueError as e:
-            st.error(describe_error(e) if "invalid literal" not in str(e) else
-                     f"The seed must be a whole number >= 0, got {seed_text!r}.")
+            st.error(
+                describe_error(e)
+                if "invalid literal" not in str(e)
+                else f"The seed must be a whole number >= 0, got {seed_text!r}."
+            )
         else:
             ctx.study = plan["study"]
-            flash(f"Created study {plan['study']!r} with Subject 0 ({plan['subjects'][0]}), who "
-                  "trains policy-zero. On the Subjects page: record Subject 0's consent (at the "
-                  "real rig they are a person too), then register the other subjects.")
+            flash(
+                f"Created study {plan['study']!r} with Subject 0 ({plan['subjects'][0]}), who "
+                "trains policy-zero. On the Subjects page: record Subject 0's consent (at the "
+                "real rig they are a person too), then register the other subjects."
+            )
             st.rerun()
 
 # ---- PIN -------------------------------------------------------------------------------------------
 with st.container(border=True):
     st.subheader("Experimenter PIN")
-    st.caption("Asked before destructive actions (abort a session, overwrite policy-zero). "
-               f"Stored salted and hashed (scrypt) in `{ctx.data_dir / 'app-pin.json'}`.")
+    st.caption(
+        "Asked before destructive actions (abort a session, overwrite policy-zero). "
+        f"Stored salted and hashed (scrypt) in `{ctx.data_dir / 'app-pin.json'}`."
+    )
     with st.form("pin-form", clear_on_submit=True):
-        old = st.text_input("Current PIN", type="password", key="pin-old",
-                            disabled=not pin_is_set(ctx.data_dir))
+        old = st.text_input("Current PIN", type="password", key="pin-old", disabled=not pin_is_set(ctx.data_dir))
         a = st.text_input("New PIN (at least 4 characters)", type="password", key="pin-new-a")
         b = st.text_input("The new PIN again", type="password", key="pin-new-b")
         if st.form_submit_button("Change the PIN" if pin_is_set(ctx.data_dir) else "Set the PIN"):
@@ -169,31 +192,33 @@ with st.container(border=True):
                 else:
                     st.success("PIN saved.")
 if not pin_is_set(ctx.data_dir):
-    st.warning("No PIN is set for this data directory yet: set one above (the other pages ask "
-               "for it first).")
+    st.warning("No PIN is set for this data directory yet: set one above (the other pages ask for it first).")
 
 # ---- rig and devices -------------------------------------------------------------------------
 with st.container(border=True):
     st.subheader("Rig and device checks")
-    st.caption("The rigs a session can run on here. The real rig is configured by the "
-               "environment the app was started in: `TAHSC_DOBOT_PORT` (default /dev/ttyUSB0), "
-               "`TAHSC_LIBHD` (else the system's libHD.so), `TAHSC_CAMERA` (index or /dev/videoN; "
-               "default: no camera). Availability is a presence check; the check below opens the "
-               "devices.")
-    st.dataframe(pd.DataFrame([{"rig": o.name, "available": o.available, "note": o.note}
-                               for o in rig_options()]), hide_index=True)
+    st.caption(
+        "The rigs a session can run on here. The real rig is configured by the "
+        "environment the app was started in: `TAHSC_DOBOT_PORT` (default /dev/ttyUSB0), "
+        "`TAHSC_LIBHD` (else the system's libHD.so), `TAHSC_CAMERA` (index or /dev/videoN; "
+        "default: no camera). Availability is a presence check; the check below opens the "
+        "devices."
+    )
+    st.dataframe(
+        pd.DataFrame([{"rig": o.name, "available": o.available, "note": o.note} for o in rig_options()]),
+        hide_index=True,
+    )
     if not rig_check_available():
-        st.info("This build has no `tahsc rig check` (study.rig_cmds); device checks are not "
-                "available.")
+        st.info("This build has no `tahsc rig check` (study.rig_cmds); device checks are not available.")
     else:
-        st.caption("Runs `tahsc rig check` in a child process: finds the Touch, the Dobot and "
-                   "the webcam, reports their limits, times a short loop (moves nothing).")
+        st.caption(
+            "Runs `tahsc rig check` in a child process: finds the Touch, the Dobot and "
+            "the webcam, reports their limits, times a short loop (moves nothing)."
+        )
         c = st.columns(3)
         kind = c[0].radio("Rig", ["emulated", "real"], key="check-kind", horizontal=True)
-        port = c[1].text_input("Dobot port", "/dev/ttyUSB0", key="check-port",
-                               disabled=kind != "real")
-        camera = c[2].text_input("Camera (index or /dev/videoN; empty: none)", "",
-                                 key="check-camera")
+        port = c[1].text_input("Dobot port", "/dev/ttyUSB0", key="check-port", disabled=kind != "real")
+        camera = c[2].text_input("Camera (index or /dev/videoN; empty: none)", "", key="check-camera")
         job_name = f"rig-check-{kind}"
         job = f.runner.job(job_name)
         if st.button("Check the devices", key="check-run", disabled=job is not None and job.running):
@@ -217,10 +242,16 @@ with st.container(border=True):
                 st.error(f"`{result['command']}` exited with {result['returncode']}:")
                 st.code(result["output"] or "(no output)")
                 return
-            (st.success if report.get("ok") else st.error)(
-                f"{kind} rig: {'OK' if report.get('ok') else 'NOT READY'}")
-            rows = [{"device": d.get("name"), "found": d.get("found"), "required": d.get("required"),
-                     "message": d.get("message")} for d in report.get("devices", [])]
+            (st.success if report.get("ok") else st.error)(f"{kind} rig: {'OK' if report.get('ok') else 'NOT READY'}")
+            rows = [
+                {
+                    "device": d.get("name"),
+                    "found": d.get("found"),
+                    "required": d.get("required"),
+                    "message": d.get("message"),
+                }
+                for d in report.get("devices", [])
+            ]
             st.dataframe(pd.DataFrame(rows), hide_index=True)
             with st.expander("Full report"):
                 st.code(json.dumps(report, indent=2, default=str), language="json")
@@ -230,6 +261,8 @@ with st.container(border=True):
 with st.container(border=True):
     st.subheader("About this app")
     address = st.get_option("server.address") or "(all interfaces!)"
-    st.caption(f"Listening on {address}:{st.get_option('server.port')} (localhost only by "
-               ".streamlit/config.toml; reach it from elsewhere through an SSH tunnel). "
-               f"Process {os.getpid()}.")
+    st.caption(
+        f"Listening on {address}:{st.get_option('server.port')} (localhost only by "
+        ".streamlit/config.toml; reach it from elsewhere through an SSH tunnel). "
+        f"Process {os.getpid()}."
+    )

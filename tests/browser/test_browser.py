@@ -23,16 +23,27 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--no-first-run"]
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-dev-shm-usage",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 PIN = "2468"
 
 if not Path(CHROMIUM).exists():
-    pytest.skip(f"{CHROMIUM} is missing: run tests/browser/ensure_browser.sh (apt-get install "
-                "chromium) to run the browser test", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright python package is "
-                               "not installed (pip install playwright; no `playwright install`)")
+    pytest.skip(
+        f"{CHROMIUM} is missing: run tests/browser/ensure_browser.sh (apt-get install "
+        "chromium) to run the browser test",
+        allow_module_level=True,
+    )
+sync_api = pytest.importorskip(
+    "playwright.sync_api",
+    reason="the playwright python package is not installed (pip install playwright; no `playwright install`)",
+)
 sys.path.insert(0, str(ROOT / "tests"))
 from app_kit import APP_TINY  # noqa: E402
 
@@ -48,15 +59,29 @@ def server(tmp_path):
     data = tmp_path / "data"
     data.mkdir()
     # episodes of about 2 s at the real-time pace, so the live view is seen
-    (tmp_path / "apptiny.toml").write_text(APP_TINY.replace("duration_scale = 0.5",
-                                                            "duration_scale = 1.0"))
+    (tmp_path / "apptiny.toml").write_text(APP_TINY.replace("duration_scale = 0.5", "duration_scale = 1.0"))
     port = _free_port()
     env = dict(os.environ, TAHSC_DATA=str(data), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     log = open(tmp_path / "streamlit.log", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "streamlit", "run", "study/app.py", "--server.port", str(port),
-         "--server.address", "127.0.0.1", "--server.headless", "true"],
-        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        [
+            sys.executable,
+            "-m",
+            "streamlit",
+            "run",
+            "study/app.py",
+            "--server.port",
+            str(port),
+            "--server.address",
+            "127.0.0.1",
+            "--server.headless",
+            "true",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         t0 = time.monotonic()

@@ -34,10 +34,7 @@ def build_stub(out_dir: str | os.PathLike[str], compiler: str | None = None) -> 
     """
     cc = compiler or find_c_compiler()
     if cc is None:
-        raise RuntimeError(
-            "no C compiler found to build the libHD stub: install gcc (apt-get install gcc) "
-            "or set CC."
-        )
+        raise RuntimeError("no C compiler found to build the libHD stub: install gcc (apt-get install gcc) or set CC.")
     out = Path(out_dir) / "libHD.so"
     out.parent.mkdir(parents=True, exist_ok=True)
     cmd = [cc, "-O2", "-shared", "-fPIC", "-pthread", "-o", str(out), str(STUB_SOURCE), "-lm"]
@@ -83,9 +80,7 @@ class StubControl:
     def reset(self) -> None:
         """Forget errors, log, counters and buttons. Raises RuntimeError if the device is open."""
         if self._lib.stub_reset() != 0:
-            raise RuntimeError(
-                "stub_reset: the stub device is still open; close the TouchDevice first"
-            )
+            raise RuntimeError("stub_reset: the stub device is still open; close the TouchDevice first")
 
     def now(self) -> float:
         """The stub's clock, s."""
