@@ -61,7 +61,7 @@ def test_paired_interval_covers_the_true_dz_95_percent_of_the_time():
 
 
 def test_sensitivity_figures_from_their_definitions():
-    # the smallest significant sample d_z at N = 3 (issue 15: 2.48)
+    # the smallest significant sample d_z at N = 3 (2.48)
     assert significant_dz(3) == pytest.approx(2.484, abs=1e-3)
     for n in (3, 4, 8):
         d = detectable_dz(n)
