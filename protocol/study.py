@@ -473,9 +473,7 @@ def _run_one(
             if engine.start() != "finished":
                 engine.run(on_episode=on_episode, should_stop=should_stop)
         finally:
-            close = getattr(participant, "close", None)
-            if callable(close):
-                close()  # the rig: force off, arm force-stopped and disconnected
+            participant.close()  # the rig: force off, arm force-stopped and disconnected
         statuses[code] = engine.status
         if engine.status != "finished":
             break

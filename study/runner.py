@@ -160,12 +160,12 @@ drives it (the app says "simulated"; `RigKind.parse` takes either)."""
 def _close_rig(engine: Any) -> None:
     """Close the rig of the engine's participant (force off, arm force-stopped and
     disconnected); a simulated participant has nothing to close. Never raises."""
-    close = getattr(getattr(engine, "participant", None), "close", None)
-    if callable(close):
-        try:
-            close()
-        except Exception:
-            log.exception("closing the rig failed")
+    if engine is None:
+        return
+    try:
+        engine.participant.close()
+    except Exception:
+        log.exception("closing the rig failed")
 
 
 # ---- background jobs ---------------------------------------------------------------------------
@@ -369,10 +369,9 @@ class SubjectRun:
         rig is e-stopped first (`RealRig.estop`: force off, arm force-stopped at once, latched
         until `release_estop`), whatever the worker is doing (an episode, the move to a start
         pose, the familiarization recording or the calibration of x)."""
-        estop = getattr(getattr(self._engine, "participant", None), "estop", None)
-        if callable(estop):
+        if self._engine is not None:
             try:
-                estop("e-stop from the app")
+                self._engine.participant.estop("e-stop from the app")
             except Exception:
                 log.exception("the rig's e-stop failed for %s", self.subject)
         with self._cv:
@@ -381,9 +380,8 @@ class SubjectRun:
 
     def release_estop(self) -> None:
         """Release the rig's e-stop latch (the app's latch is released by the caller)."""
-        clear = getattr(getattr(self._engine, "participant", None), "clear_estop", None)
-        if callable(clear):
-            clear()
+        if self._engine is not None:
+            self._engine.participant.clear_estop()
 
     def close_rig(self) -> None:
         """Close this run's rig (not while a worker runs: stop it first)."""
@@ -420,9 +418,8 @@ class SubjectRun:
         engine = self._engine
         if engine is None or engine.status == "aborted":
             participant = make_participant_for(self.rig, self.store, self.study, self.subject)
-            observe = getattr(participant, "observe", None)
-            if callable(observe):  # the familiarization recording: the live view, pause, e-stop
-                observe(should_stop=self._stop.is_set, on_step=self._on_step)
+            # the familiarization recording: the live view, pause, e-stop (a no-op on the simulator)
+            participant.observe(should_stop=self._stop.is_set, on_step=self._on_step)
             engine = SubjectEngine(self.store, self.study, self.subject, participant)
             self._engine = engine
         if engine.status in ("idle", "paused"):
