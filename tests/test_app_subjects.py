@@ -10,7 +10,8 @@ from app_kit import (
     copy_of,
     new_data_dir,
     no_exception,
-    s00_done,  # noqa: F401
+    s00_done,  # noqa: F401  (a fixture)
+    study_done,  # noqa: F401  (a fixture)
     texts,
 )
 

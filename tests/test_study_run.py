@@ -45,7 +45,7 @@ def expected_slots(codes: list[str]) -> dict[tuple, str]:
 
 
 def completed(data: Path) -> pd.DataFrame:
-    with Store.open(data) as store:
+    with Store.open(data, read_only=True) as store:  # a reader only: a run may be writing beside it
         e = episodes_table(store)
     return e[e.outcome != "failed"]
 
@@ -270,7 +270,12 @@ def test_ctrl_c_discards_the_episode_in_flight_says_how_to_resume_and_exits_130(
         assert (episodes_table(store).subject == "S01").sum() == 3
     before = len(completed(data))
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
+    try:
+        out, err = p.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, err = p.communicate()
+        raise AssertionError(f"no exit within 120 s of the signal; its stderr: {err[-3000:]}") from None
     assert p.returncode == 130, (out, err)
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert f"Continue with: tahsc study resume --data {data}" in err
