@@ -263,6 +263,9 @@ def test_ctrl_c_discards_the_episode_in_flight_says_how_to_resume_and_exits_130(
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C as at a terminal: a job started in the background by a shell without job control
+        # (a CI script's `cmd &`) inherits SIGINT ignored, and then Python installs no handler
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     line = p.stdout.readline().strip()  # the child sleeps 600 s at most, so this returns
     assert line == "HELD", (line, p.stderr.read()[-3000:] if p.poll() is not None else "")
