@@ -12,23 +12,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-SAMPLE_VALUE_COLUMNS: tuple[str, ...] = (
-    "time_s",
-    "haptic_x_mm",
-    "haptic_y_mm",
-    "haptic_z_mm",
-    "haptic_vx_mm_s",
-    "haptic_vy_mm_s",
-    "haptic_vz_mm_s",
-    "force_x_n",
-    "force_y_n",
-    "force_z_n",
-    "manip_x_mm",
-    "manip_y_mm",
-    "manip_z_mm",
-    "reward",
-)
-"""Column order of a samples array: one row per control step, `step` is the row index."""
+# the column order of a samples array (one row per control step, `step` is the row index),
+# defined once in the bottom layer
+from tahsc.vocabulary import SAMPLE_VALUE_COLUMNS
 
 SAMPLE_COLUMNS: tuple[str, ...] = ("episode_id", "step", *SAMPLE_VALUE_COLUMNS)
 """Columns of the stored samples and of the tidy samples table."""
