@@ -88,6 +88,17 @@ def study_protocol(store: Store, study: str) -> tuple[Protocol, int]:
 
 
 # ---- a simulated study: create, run, resume -----------------------------------------------------
+def _check_population_arguments(spread: float | None, population_from: str | Path | None) -> None:
+    """The spread and the fitted-population directory a new study is asked for."""
+    if spread is not None and not spread >= 0:
+        raise ValueError(f"--spread must be a number >= 0, got {spread}")
+    if population_from is not None and not Path(population_from).is_dir():
+        raise FileNotFoundError(
+            f"--population-from {population_from}: no such directory "
+            "(it should hold the subjects `tahsc subject fit` wrote)"
+        )
+
+
 def check_new_study(
     data_dir: str | Path,
     protocol_file: str | Path,
@@ -102,13 +113,7 @@ def check_new_study(
     """Refuse a new study's bad request (protocol file, subjects, seed, rig, spread, fitted
     population) before anything is written: a face calls it before it opens the store, which
     creates the data directory (`protocol.study.check_simulated_study`)."""
-    if spread is not None and not spread >= 0:
-        raise ValueError(f"--spread must be a number >= 0, got {spread}")
-    if population_from is not None and not Path(population_from).is_dir():
-        raise FileNotFoundError(
-            f"--population-from {population_from}: no such directory "
-            "(it should hold the subjects `tahsc subject fit` wrote)"
-        )
+    _check_population_arguments(spread, population_from)
     check_simulated_study(
         data_dir,
         protocol_file,
@@ -134,17 +139,9 @@ def create_study(
 ) -> dict[str, Any]:
     """Register a study from a protocol file in `store` with Subject 0 and `n_subjects`
     simulated subjects (the app creates one with 0: its people are registered by hand); returns
-    the plan (`protocol.study.create_simulated_study`, saved next to the store's files)."""
-    check_new_study(
-        store.data_dir,
-        protocol_file,
-        n_subjects,
-        seed=seed,
-        study=study,
-        rig=rig,
-        spread=spread,
-        population_from=population_from,
-    )
+    the plan (`protocol.study.create_simulated_study`, saved next to the store's files; it runs
+    `check_simulated_study` itself before it writes)."""
+    _check_population_arguments(spread, population_from)
     return create_simulated_study(
         store.data_dir,
         protocol_file,
