@@ -529,12 +529,16 @@ def participant(
 
 def _demo_of(result: EpisodeResult, dt: float) -> Demo | None:
     """The episode's master and arm trajectories on a uniform `dt` grid (linear interpolation
-    over the samples' measured times), or None if it is shorter than two grid points."""
+    over the samples' measured times), or None if it is shorter than two grid points. The grid
+    covers the last sample (its last point, less than `dt` after it, holds the last sample's
+    values), so a demonstration that reached the goal ends where the rig said it did: a grid
+    that stopped before the last sample would end up to `dt` of motion short of it (more after
+    a late tick on a busy machine)."""
     s = result.samples
     if len(s) < 2:
         return None
     t = s[:, Samples.TIME] - s[0, Samples.TIME]
-    n = int(np.floor(t[-1] / dt + 1e-9)) + 1
+    n = int(np.ceil(t[-1] / dt - 1e-9)) + 1
     if n < 2:
         return None
     grid = np.arange(n) * dt

@@ -140,16 +140,21 @@ def test_the_demonstrations_are_recorded_from_the_rig(session):
         assert len(rec.haptic_mm) != len(want.haptic_mm)
         assert np.linalg.norm(rec.haptic_mm[-1] - want.haptic_mm[-1]) < 15.0
         goal = _arm_goal(session, d)
-        assert np.linalg.norm(rec.manip_mm[-1] - goal) < 6.0 + 2.0  # reached it (+ the resampling)
+        # reached it: the resampled recording ends at the sample the rig judged within tolerance
+        assert np.linalg.norm(rec.manip_mm[-1] - goal) < _geometry(session).goal_tolerance_mm
     # x was calibrated on the rig (random forces, wall time): a speed the user reaches
     assert 100.0 < state["x_mm_s"] < 1000.0
 
 
-def _arm_goal(session, direction):
-    """The emulated rig's arm-side goal: from the subject's own demos, under the protocol's map."""
-
+def _geometry(session):
+    """The emulated rig's task geometry: from the subject's own demos, under the protocol's map."""
     intended = simulated_subject(session["protocol"], 3, "S00").demonstrations(1)
-    return RigGeometry.from_demos(intended).start_goal(direction)[3]
+    return RigGeometry.from_demos(intended)
+
+
+def _arm_goal(session, direction):
+    """The emulated rig's arm-side goal."""
+    return _geometry(session).start_goal(direction)[3]
 
 
 def test_an_arm_alarm_fails_that_episode_and_the_session_goes_on(session):
