@@ -14,12 +14,10 @@ other family (tier | measure | scope | kind of test).
 
 from __future__ import annotations
 
-import gc
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from statsmodels.stats.multitest import multipletests
 
 from tahsc.analysis.apa import apa
 from tahsc.analysis.design import (
@@ -35,6 +33,7 @@ from tahsc.analysis.design import (
     Measure,
 )
 from tahsc.analysis.group import cell_means, group_tests
+from tahsc.analysis.holm import holm
 from tahsc.analysis.metrics import episode_metrics, epoch_metrics
 from tahsc.analysis.models import mixed_model_rows, rm_anova_rows
 from tahsc.analysis.order import order_rows
@@ -58,27 +57,16 @@ def design_contrasts(cells: set[Cell], primary: Contrast | None = None) -> list[
     return with_roles(present, primary)
 
 
-def holm_adjust(table: pd.DataFrame, alpha: float = 0.05) -> pd.DataFrame:
-    """Fill ``p_adj`` with Holm's step-down adjustment over the finite p of each ``family``."""
+def holm_adjust(table: pd.DataFrame) -> pd.DataFrame:
+    """Fill ``p_adj`` with Holm's step-down adjustment (`analysis.holm`) over the finite p of each
+    ``family``; the rest NaN."""
     out = table.copy()
     p_all = out["p"].to_numpy(dtype=float)
     p_adj = np.full(len(out), np.nan)
-    # multipletests(method="holm") calls gc.collect() every time (statsmodels 0.14/0.15), which
-    # costs ~50 ms with scipy/pandas loaded; freezing the existing objects for the loop makes
-    # those collections trivial without changing what is collected afterwards. gc.freeze() does
-    # not nest: a heap already frozen (an open rig holds it so, rig.realtime.hold_realtime_process,
-    # while the app builds a report in the same process) is left frozen, not unfrozen here.
-    froze = gc.get_freeze_count() == 0
-    if froze:
-        gc.freeze()
-    try:
-        for index in out.groupby("family", sort=False).indices.values():
-            ran = index[np.isfinite(p_all[index])]
-            if len(ran):
-                p_adj[ran] = multipletests(p_all[ran], alpha=alpha, method="holm")[1]
-    finally:
-        if froze:
-            gc.unfreeze()
+    for index in out.groupby("family", sort=False).indices.values():
+        ran = index[np.isfinite(p_all[index])]
+        if len(ran):
+            p_adj[ran] = holm(p_all[ran])
     out["p_adj"] = p_adj
     return out
 
@@ -165,7 +153,7 @@ def stats_table(
         return pd.DataFrame(columns=STATS_COLUMNS)
     table = pd.DataFrame(rows, columns=STATS_COLUMNS)
     table = assign_families(table, primary_contrast)
-    table = holm_adjust(table, rules.alpha)
+    table = holm_adjust(table)
     table["apa"] = [apa(r, ci_level=rules.ci_level) for r in table.to_dict("records")]
     return _ordered(table, chosen, primary_contrast)
 

@@ -14,6 +14,7 @@ from statsmodels.stats.anova import AnovaRM
 from statsmodels.stats.multitest import multipletests
 
 from tahsc.analysis.checks import interval_disagreements
+from tahsc.analysis.holm import holm
 from tahsc.analysis.metrics import episode_metrics, epoch_metrics
 from tahsc.analysis.rules import StatsRules
 from tahsc.analysis.stats import stats_table
@@ -320,8 +321,15 @@ def test_holm_matches_multipletests_per_family(study):
             if len(ran) < 2:
                 continue
             expected = multipletests(ran["p"].to_numpy(), method="holm")[1]
-            np.testing.assert_allclose(ran["p_adj"].to_numpy(), expected)
+            np.testing.assert_allclose(ran["p_adj"].to_numpy(), expected, rtol=0, atol=1e-12)
             checked += 1
+        # ties, ones, a single p and long families, against the library on random draws
+        rng = np.random.default_rng(0)
+        for m in [1, 2, 3, 7, 40]:
+            for _ in range(25):
+                p = rng.choice([0.001, 0.01, 0.02, 0.04, 0.3, 1.0], m) if m > 2 else rng.uniform(0, 1, m)
+                p = np.where(rng.uniform(size=m) < 0.5, p, rng.uniform(0, 0.1, m))
+                np.testing.assert_allclose(holm(p), multipletests(p, method="holm")[1], rtol=0, atol=1e-12)
     finally:
         gc.unfreeze()
     assert checked > 20

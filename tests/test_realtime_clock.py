@@ -249,10 +249,14 @@ def test_an_open_rig_holds_a_short_switch_interval_and_a_frozen_heap_until_the_l
     assert sys.getswitchinterval() == pytest.approx(before)
 
 
-def test_a_report_built_while_a_rig_is_open_leaves_its_heap_frozen():
-    """The app builds reports in the process that holds an open rig: Holm's adjustment freezes
-    the heap for its own loop, and must not unfreeze the rig's (gc.freeze does not nest)."""
+def test_a_report_built_while_a_rig_is_open_neither_collects_nor_thaws_its_heap(monkeypatch):
+    """The app builds reports in the process that holds an open rig: Holm's adjustment must not
+    run a full collection (statsmodels' multipletests calls gc.collect() each time: a stall of
+    the loop) nor touch the rig's frozen heap (gc.freeze does not nest)."""
 
+    collections = []
+    collect = gc.collect
+    monkeypatch.setattr(gc, "collect", lambda *a: collections.append(a) or collect(*a))
     table = pd.DataFrame({"family": ["a", "a", "b", "b"], "p": [0.01, 0.04, 0.2, 0.03]})
     rig = EmulatedRig("simulated", seed=0)
     try:
@@ -263,7 +267,5 @@ def test_a_report_built_while_a_rig_is_open_leaves_its_heap_frozen():
         assert gc.get_freeze_count() > frozen // 2
     finally:
         rig.close()
-    assert gc.get_freeze_count() == 0
+    assert collections == [] and gc.get_freeze_count() == 0
     np.testing.assert_allclose(adjusted["p_adj"], [0.02, 0.04, 0.2, 0.06])
-    holm_adjust(table)  # with nothing frozen, it freezes for its loop and unfreezes after
-    assert gc.get_freeze_count() == 0
