@@ -9,6 +9,8 @@ allows it to reach p < alpha.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -18,7 +20,7 @@ from scipy import stats
 from tahsc.analysis.design import Cell, Contrast, Measure
 from tahsc.analysis.effects import cohens_dz, rank_biserial_paired, row_rng
 from tahsc.analysis.intervals import paired_dz_ci
-from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
+from tahsc.analysis.rows import RowMaker, call_noting_warnings, difference_ci, join_notes, new_row
 from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
 
 
@@ -55,6 +57,25 @@ def paired_test_name(measure: Measure) -> str:
     return "paired t (log)" if measure.log else "paired t"
 
 
+def _paired_descriptives(
+    a: np.ndarray, b: np.ndarray, measure: Measure, center: Callable[[np.ndarray], Any], names: tuple[str, str]
+) -> dict[str, Any]:
+    """The sizes, cell means and estimate of a paired row: for a log measure (`a`, `b` are log
+    values) the geometric means and exp(center(a - b)), named `names[0]`; otherwise the means and
+    center(a - b), named `names[1]` with the measure's unit."""
+    back = np.exp if measure.log else np.asarray
+    diff = a - b
+    return dict(
+        n=len(a),
+        n_a=len(a),
+        n_b=len(b),
+        mean_a=float(back(np.mean(a))) if len(a) else np.nan,
+        mean_b=float(back(np.mean(b))) if len(b) else np.nan,
+        estimate=float(back(center(diff))) if len(diff) else np.nan,
+        estimate_name=names[0] if measure.log else f"{names[1]} a - b ({measure.unit or 'unit'})",
+    )
+
+
 def paired_t_row(
     a: np.ndarray, b: np.ndarray, measure: Measure, contrast: Contrast, rules: StatsRules
 ) -> dict[str, Any]:
@@ -68,44 +89,14 @@ def paired_t_row(
     diff = a - b
     unit = measure.unit or "unit"
     test = paired_test_name(measure)
-    if measure.log:
-        common = dict(
-            n=n,
-            n_a=n,
-            n_b=n,
-            mean_a=float(np.exp(np.mean(a))) if n else np.nan,
-            mean_b=float(np.exp(np.mean(b))) if n else np.nan,
-            estimate=float(np.exp(np.mean(diff))) if n else np.nan,
-            estimate_name="ratio of geometric means a / b",
-        )
-    else:
-        common = dict(
-            n=n,
-            n_a=n,
-            n_b=n,
-            mean_a=float(np.mean(a)) if n else np.nan,
-            mean_b=float(np.mean(b)) if n else np.nan,
-            estimate=float(np.mean(diff)) if n else np.nan,
-            estimate_name=f"mean difference a - b ({unit})",
-        )
+    common = _paired_descriptives(a, b, measure, np.mean, ("ratio of geometric means a / b", "mean difference"))
+    row: RowMaker = partial(new_row, measure, "group", contrast, test, "paired t", **common)
     if n < rules.min_n_paired_t:
-        return new_row(
-            measure,
-            "group",
-            contrast,
-            test,
-            "paired t",
-            **common,
+        return row(
             note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed",
         )
     if nearly_constant(diff, scale=max(np.max(np.abs(a)), np.max(np.abs(b)), 1e-12)):
-        return new_row(
-            measure,
-            "group",
-            contrast,
-            test,
-            "paired t",
-            **common,
+        return row(
             note=f"{NOT_ENOUGH}the N={n} differences are all equal (zero variance)",
         )
     res, warned = call_noting_warnings(stats.ttest_rel, a, b)
@@ -113,13 +104,7 @@ def paired_t_row(
     es_low, es_high = paired_dz_ci(float(res.statistic), n, rules.ci_level)
     ci_low, ci_high, ci_name = difference_ci(ci, measure.log, rules.ci_level, unit)
     level = f"{rules.ci_level:.0%}"
-    return new_row(
-        measure,
-        "group",
-        contrast,
-        test,
-        "paired t",
-        **common,
+    return row(
         statistic=float(res.statistic),
         df=float(res.df),
         p=float(res.pvalue),
@@ -145,26 +130,8 @@ def wilcoxon_row(
     scale = max(np.max(np.abs(a)), np.max(np.abs(b)), 1e-12) if len(a) else 1.0
     nonzero = diff[np.abs(diff) > 1e-10 * scale]  # rounding noise counts as a zero difference
     n = len(nonzero)
-    if measure.log:  # a, b are log values: report geometric means and the median ratio
-        common = dict(
-            n=len(a),
-            n_a=len(a),
-            n_b=len(b),
-            mean_a=float(np.exp(np.mean(a))) if len(a) else np.nan,
-            mean_b=float(np.exp(np.mean(b))) if len(b) else np.nan,
-            estimate=float(np.exp(np.median(diff))) if len(diff) else np.nan,
-            estimate_name="median ratio a / b",
-        )
-    else:
-        common = dict(
-            n=len(a),
-            n_a=len(a),
-            n_b=len(b),
-            mean_a=float(np.mean(a)) if len(a) else np.nan,
-            mean_b=float(np.mean(b)) if len(b) else np.nan,
-            estimate=float(np.median(diff)) if len(diff) else np.nan,
-            estimate_name=f"median difference a - b ({measure.unit or 'unit'})",
-        )
+    # a, b are log values for a log measure: geometric means and the median ratio
+    common = _paired_descriptives(a, b, measure, np.median, ("median ratio a / b", "median difference"))
     if n < rules.min_n_wilcoxon:
         dropped = f" ({len(diff) - n} zero differences dropped)" if n < len(diff) else ""
         return new_row(

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import warnings
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -23,7 +24,7 @@ import pandas as pd
 
 from tahsc.analysis.design import TIME, Measure
 from tahsc.analysis.effects import partial_eta_squared
-from tahsc.analysis.rows import new_row
+from tahsc.analysis.rows import RowMaker, new_row
 from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, nearly_constant
 from tahsc.vocabulary import Outcome
 
@@ -82,13 +83,7 @@ def _on_scale(data: pd.DataFrame, measure: Measure) -> tuple[pd.DataFrame, str]:
 
 
 def _anova(
-    means: pd.DataFrame,
-    within: list[str],
-    measure: Measure,
-    n: int,
-    labels: dict[str, Any],
-    base: dict[str, Any],
-    scale_note: str,
+    means: pd.DataFrame, within: list[str], labels: dict[str, Any], row: RowMaker, scale_note: str
 ) -> list[dict[str, Any]]:
     from statsmodels.stats.anova import AnovaRM
 
@@ -102,29 +97,10 @@ def _anova(
             continue
         f, df1, df2, p = (float(table_.loc[effect, c]) for c in ("F Value", "Num DF", "Den DF", "Pr > F"))
         if not (np.isfinite(f) and np.isfinite(p)):
-            rows.append(
-                new_row(
-                    measure,
-                    "group",
-                    None,
-                    "RM-ANOVA",
-                    "RM-ANOVA",
-                    **base,
-                    contrast=label,
-                    df=df1,
-                    df2=df2,
-                    note=f"{NOT_ENOUGH}zero residual variance, F undefined",
-                )
-            )
+            rows.append(row(contrast=label, df=df1, df2=df2, note=f"{NOT_ENOUGH}zero residual variance, F undefined"))
             continue
         rows.append(
-            new_row(
-                measure,
-                "group",
-                None,
-                "RM-ANOVA",
-                "RM-ANOVA",
-                **base,
+            row(
                 contrast=label,
                 statistic=f,
                 df=df1,
@@ -156,35 +132,13 @@ def _anova_or_note(
     note = "; ".join(filter(None, [scale, dropped]))
     subjects = _complete_subjects(data, factors, n_cells)
     n = len(subjects)
-    base = dict(n=n, n_a=n, estimate_name="")
+    row: RowMaker = partial(new_row, measure, "group", None, "RM-ANOVA", "RM-ANOVA", n=n, n_a=n, estimate_name="")
     means = data[data["subject"].isin(subjects)].groupby(["subject", *factors])["value"].mean().reset_index()
     if n < rules.min_n_anova:
-        return [
-            new_row(
-                measure,
-                "group",
-                None,
-                "RM-ANOVA",
-                "RM-ANOVA",
-                **base,
-                contrast=contrast,
-                note=f"{NOT_ENOUGH}N={n} subjects with {cells} < {rules.min_n_anova} needed",
-            )
-        ]
+        return [row(contrast=contrast, note=f"{NOT_ENOUGH}N={n} subjects with {cells} < {rules.min_n_anova} needed")]
     if nearly_constant(means["value"]):
-        return [
-            new_row(
-                measure,
-                "group",
-                None,
-                "RM-ANOVA",
-                "RM-ANOVA",
-                **base,
-                contrast=contrast,
-                note=f"{NOT_ENOUGH}all cell means are equal (zero variance)",
-            )
-        ]
-    return _anova(means, factors, measure, n, effects, base, note)
+        return [row(contrast=contrast, note=f"{NOT_ENOUGH}all cell means are equal (zero variance)")]
+    return _anova(means, factors, effects, row, note)
 
 
 def rm_anova_rows(table: pd.DataFrame, measure: Measure, rules: StatsRules) -> list[dict[str, Any]]:
@@ -345,14 +299,10 @@ def mixed_model_rows(
         return []
     data = mixed_model_data(episodes)
     n = int(data["subject"].nunique()) if len(data) else 0
-    base = dict(n=len(data), n_a=n, n_b=len(data))
+    row: RowMaker = partial(new_row, measure, "group", None, "MixedLM", "MixedLM", n=len(data), n_a=n, n_b=len(data))
 
     def none_row(note: str) -> list[dict[str, Any]]:
-        return [
-            new_row(
-                measure, "group", None, "MixedLM", "MixedLM", **base, contrast=MIXED_LABEL, note=f"{NOT_ENOUGH}{note}"
-            )
-        ]
+        return [row(contrast=MIXED_LABEL, note=f"{NOT_ENOUGH}{note}")]
 
     if episodes is None:
         return none_row("the mixed model needs the episodes table")
@@ -380,13 +330,7 @@ def mixed_model_rows(
         b, z, p = float(fit.params[term]), float(fit.tvalues[term]), float(fit.pvalues[term])
         if not (np.isfinite(z) and np.isfinite(p)):
             rows.append(
-                new_row(
-                    measure,
-                    "group",
-                    None,
-                    "MixedLM",
-                    "MixedLM",
-                    **base,
+                row(
                     contrast=label,
                     estimate=b,
                     note=f"{NOT_ENOUGH}the coefficient's standard error is undefined ({state})",
@@ -394,13 +338,7 @@ def mixed_model_rows(
             )
             continue
         rows.append(
-            new_row(
-                measure,
-                "group",
-                None,
-                "MixedLM",
-                "MixedLM",
-                **base,
+            row(
                 contrast=label,
                 statistic=z,
                 p=p,

@@ -15,6 +15,7 @@ being the mean of its log epoch times):
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -68,114 +69,80 @@ def order_rows(tests: pd.DataFrame, rules: StatsRules) -> list[dict[str, Any]]:
         if blocks.empty or blocks["block"].nunique() < 2:
             continue
         wide = blocks.pivot(index="subject", columns="block", values="y")
-        first, last = wide.columns.min(), wide.columns.max()
-        pairs = wide[[first, last]].dropna()
-        n = len(pairs)
-        label = f"period, {stage}: last block vs first block"
-        base = dict(n=n, n_a=n, n_b=n)
-        if n < rules.min_n_paired_t:
-            rows.append(
-                new_row(
-                    TIME,
-                    "group",
-                    None,
-                    "period (paired t, log)",
-                    "order",
-                    **base,
-                    contrast=label,
-                    note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed",
-                )
-            )
-        elif nearly_constant(pairs[last] - pairs[first], scale=1.0):
-            rows.append(
-                new_row(
-                    TIME,
-                    "group",
-                    None,
-                    "period (paired t, log)",
-                    "order",
-                    **base,
-                    contrast=label,
-                    note=f"{NOT_ENOUGH}the N={n} differences are all equal",
-                )
-            )
-        else:
-            res, warned = call_noting_warnings(stats.ttest_rel, pairs[last], pairs[first])
-            ci = res.confidence_interval(confidence_level=rules.ci_level)
-            rows.append(
-                new_row(
-                    TIME,
-                    "group",
-                    None,
-                    "period (paired t, log)",
-                    "order",
-                    **base,
-                    contrast=label,
-                    statistic=float(res.statistic),
-                    df=float(res.df),
-                    p=float(res.pvalue),
-                    estimate=float(np.exp(np.mean(pairs[last] - pairs[first]))),
-                    estimate_name="ratio of geometric means last / first block",
-                    ci_low=float(np.exp(ci.low)),
-                    ci_high=float(np.exp(ci.high)),
-                    ci_name=f"{rules.ci_level:.0%} CI of the ratio",
-                    note=warned,
-                )
-            )
-        if wide.shape[1] != 2:
-            continue
-        order = blocks.groupby("subject")["condition"].agg(lambda c: ", ".join(c))
-        totals = wide.dropna().sum(axis=1)
-        groups = {o: totals[order.loc[totals.index] == o].to_numpy() for o in sorted(set(order.loc[totals.index]))}
-        label = f"carryover, {stage}: block totals by order"
-        sizes = [len(v) for v in groups.values()]
-        base = dict(n=int(sum(sizes)), n_a=sizes[0] if sizes else 0, n_b=sizes[1] if len(sizes) > 1 else 0)
-        if len(groups) != 2 or min(sizes) < 2:
-            have = "; ".join(f"{o}: {len(v)}" for o, v in groups.items()) or "none"
-            rows.append(
-                new_row(
-                    TIME,
-                    "group",
-                    None,
-                    "carryover (Student t, log)",
-                    "order",
-                    **base,
-                    contrast=label,
-                    note=f"{NOT_ENOUGH}both orders need >= 2 subjects (subjects per order: {have})",
-                )
-            )
-            continue
-        (name_a, a), (name_b, b) = groups.items()
-        if nearly_constant(a) and nearly_constant(b):
-            rows.append(
-                new_row(
-                    TIME,
-                    "group",
-                    None,
-                    "carryover (Student t, log)",
-                    "order",
-                    **base,
-                    contrast=label,
-                    note=f"{NOT_ENOUGH}zero variance in both orders",
-                )
-            )
-            continue
-        res, warned = call_noting_warnings(stats.ttest_ind, a, b, equal_var=True)
-        rows.append(
-            new_row(
-                TIME,
-                "group",
-                None,
-                "carryover (Student t, log)",
-                "order",
-                **base,
-                contrast=f"{label} ({name_a} vs {name_b})",
-                statistic=float(res.statistic),
-                df=float(res.df),
-                p=float(res.pvalue),
-                estimate=float(np.mean(a) - np.mean(b)),
-                estimate_name="difference of mean block totals (log scale)",
-                note=warned,
-            )
-        )
+        rows.append(_period_row(stage, wide, rules))
+        if wide.shape[1] == 2:
+            rows.append(_carryover_row(stage, blocks, wide))
     return rows
+
+
+def _period_row(stage: str, wide: pd.DataFrame, rules: StatsRules) -> dict[str, Any]:
+    """The last block vs the first, paired over the subjects who have both (`wide`: subject x
+    block of mean log times)."""
+    first, last = wide.columns.min(), wide.columns.max()
+    pairs = wide[[first, last]].dropna()
+    n = len(pairs)
+    row = partial(
+        new_row,
+        TIME,
+        "group",
+        None,
+        "period (paired t, log)",
+        "order",
+        n=n,
+        n_a=n,
+        n_b=n,
+        contrast=f"period, {stage}: last block vs first block",
+    )
+    if n < rules.min_n_paired_t:
+        return row(note=f"{NOT_ENOUGH}N={n} < {rules.min_n_paired_t} needed")
+    if nearly_constant(pairs[last] - pairs[first], scale=1.0):
+        return row(note=f"{NOT_ENOUGH}the N={n} differences are all equal")
+    res, warned = call_noting_warnings(stats.ttest_rel, pairs[last], pairs[first])
+    ci = res.confidence_interval(confidence_level=rules.ci_level)
+    return row(
+        statistic=float(res.statistic),
+        df=float(res.df),
+        p=float(res.pvalue),
+        estimate=float(np.exp(np.mean(pairs[last] - pairs[first]))),
+        estimate_name="ratio of geometric means last / first block",
+        ci_low=float(np.exp(ci.low)),
+        ci_high=float(np.exp(ci.high)),
+        ci_name=f"{rules.ci_level:.0%} CI of the ratio",
+        note=warned,
+    )
+
+
+def _carryover_row(stage: str, blocks: pd.DataFrame, wide: pd.DataFrame) -> dict[str, Any]:
+    """Grizzle's test: the subjects' block totals between the two orders (two blocks only)."""
+    order = blocks.groupby("subject")["condition"].agg(lambda c: ", ".join(c))
+    totals = wide.dropna().sum(axis=1)
+    groups = {o: totals[order.loc[totals.index] == o].to_numpy() for o in sorted(set(order.loc[totals.index]))}
+    label = f"carryover, {stage}: block totals by order"
+    sizes = [len(v) for v in groups.values()]
+    row = partial(
+        new_row,
+        TIME,
+        "group",
+        None,
+        "carryover (Student t, log)",
+        "order",
+        n=int(sum(sizes)),
+        n_a=sizes[0] if sizes else 0,
+        n_b=sizes[1] if len(sizes) > 1 else 0,
+    )
+    if len(groups) != 2 or min(sizes) < 2:
+        have = "; ".join(f"{o}: {len(v)}" for o, v in groups.items()) or "none"
+        return row(contrast=label, note=f"{NOT_ENOUGH}both orders need >= 2 subjects (subjects per order: {have})")
+    (name_a, a), (name_b, b) = groups.items()
+    if nearly_constant(a) and nearly_constant(b):
+        return row(contrast=label, note=f"{NOT_ENOUGH}zero variance in both orders")
+    res, warned = call_noting_warnings(stats.ttest_ind, a, b, equal_var=True)
+    return row(
+        contrast=f"{label} ({name_a} vs {name_b})",
+        statistic=float(res.statistic),
+        df=float(res.df),
+        p=float(res.pvalue),
+        estimate=float(np.mean(a) - np.mean(b)),
+        estimate_name="difference of mean block totals (log scale)",
+        note=warned,
+    )

@@ -86,6 +86,11 @@ apa: the result in APA style (the note when not run).
 T = TypeVar("T")
 
 
+RowMaker = Callable[..., dict[str, Any]]
+"""`new_row` with the arguments a group of rows shares bound (`functools.partial`): call it with
+the values that differ."""
+
+
 def new_row(
     measure: Measure, scope: str, planned: Contrast | None, test: str, kind: str, **values: object
 ) -> dict[str, Any]:

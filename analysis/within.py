@@ -23,6 +23,7 @@ noncentral-t CI is reported across subjects (`analysis.group`).
 
 from __future__ import annotations
 
+from functools import partial
 from math import comb
 from typing import Any
 
@@ -32,7 +33,7 @@ from scipy import stats
 
 from tahsc.analysis.design import Cell, Contrast, Measure
 from tahsc.analysis.effects import rank_biserial_independent, row_rng
-from tahsc.analysis.rows import call_noting_warnings, difference_ci, join_notes, new_row
+from tahsc.analysis.rows import RowMaker, call_noting_warnings, difference_ci, join_notes, new_row
 from tahsc.analysis.rules import NOT_ENOUGH, StatsRules, format_p_floor, min_exact_mannwhitney_p, nearly_constant
 
 NO_WITHIN_EFFECT_SIZE = "none: no standardized effect within one subject"
@@ -56,6 +57,30 @@ def student_test_name(measure: Measure) -> str:
     return "Student t (log)" if measure.log else "Student t"
 
 
+def _all_positive(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(len(a) and len(b) and np.all(a > 0) and np.all(b > 0))
+
+
+def _descriptives(a: np.ndarray, b: np.ndarray, measure: Measure) -> dict[str, Any]:
+    """The sizes, the cell means and the estimate a row of a vs b reports: for a log measure
+    with positive values the geometric means and their ratio a / b, otherwise the arithmetic
+    means and their difference a - b in the measure's unit (no estimate with an empty cell)."""
+    out: dict[str, Any] = dict(n=len(a) + len(b), n_a=len(a), n_b=len(b))
+    if measure.log and _all_positive(a, b):
+        mean_a, mean_b = float(np.exp(np.mean(np.log(a)))), float(np.exp(np.mean(np.log(b))))
+        return dict(
+            out, mean_a=mean_a, mean_b=mean_b, estimate=mean_a / mean_b, estimate_name="ratio of geometric means a / b"
+        )
+    out.update(
+        mean_a=float(np.mean(a)) if len(a) else np.nan,
+        mean_b=float(np.mean(b)) if len(b) else np.nan,
+        estimate_name=f"mean difference a - b ({measure.unit or 'unit'})",
+    )
+    if len(a) and len(b):
+        out["estimate"] = out["mean_a"] - out["mean_b"]
+    return out
+
+
 def student_row(
     a: np.ndarray, b: np.ndarray, measure: Measure, scope: str, contrast: Contrast, rules: StatsRules
 ) -> dict[str, Any]:
@@ -68,72 +93,20 @@ def student_row(
     """
     test = student_test_name(measure)
     unit = measure.unit or "unit"
-    no_effect = dict(effect_size_name=NO_WITHIN_EFFECT_SIZE)
-    positive = measure.log and len(a) and len(b) and np.all(a > 0) and np.all(b > 0)
-    if positive:
-        common: dict[str, Any] = dict(
-            n=len(a) + len(b),
-            n_a=len(a),
-            n_b=len(b),
-            mean_a=float(np.exp(np.mean(np.log(a)))),
-            mean_b=float(np.exp(np.mean(np.log(b)))),
-            estimate_name="ratio of geometric means a / b",
-            **no_effect,
-        )
-        common["estimate"] = common["mean_a"] / common["mean_b"]
-    else:
-        common = dict(
-            n=len(a) + len(b),
-            n_a=len(a),
-            n_b=len(b),
-            **no_effect,
-            mean_a=float(np.mean(a)) if len(a) else np.nan,
-            mean_b=float(np.mean(b)) if len(b) else np.nan,
-            estimate_name=f"mean difference a - b ({unit})",
-        )
-        if len(a) and len(b):
-            common["estimate"] = common["mean_a"] - common["mean_b"]
+    positive = _all_positive(a, b)
+    common = dict(_descriptives(a, b, measure), effect_size_name=NO_WITHIN_EFFECT_SIZE)
+    row: RowMaker = partial(new_row, measure, scope, contrast, test, "t", **common)
     if len(a) < rules.min_n_welch or len(b) < rules.min_n_welch:
-        return new_row(
-            measure,
-            scope,
-            contrast,
-            test,
-            "t",
-            **common,
-            note=f"{NOT_ENOUGH}n_a={len(a)}, n_b={len(b)} epochs (< {rules.min_n_welch} in a cell)",
-        )
+        return row(note=f"{NOT_ENOUGH}n_a={len(a)}, n_b={len(b)} epochs (< {rules.min_n_welch} in a cell)")
     if measure.log and not positive:
-        return new_row(
-            measure,
-            scope,
-            contrast,
-            test,
-            "t",
-            **common,
-            note=f"{NOT_ENOUGH}non-positive values cannot be log-transformed",
-        )
+        return row(note=f"{NOT_ENOUGH}non-positive values cannot be log-transformed")
     xa, xb = (np.log(a), np.log(b)) if measure.log else (a, b)
     if nearly_constant(xa) and nearly_constant(xb):
-        return new_row(
-            measure,
-            scope,
-            contrast,
-            test,
-            "t",
-            **common,
-            note=f"{NOT_ENOUGH}zero variance in both cells (all values equal)",
-        )
+        return row(note=f"{NOT_ENOUGH}zero variance in both cells (all values equal)")
     res, warned = call_noting_warnings(stats.ttest_ind, xa, xb, equal_var=True)
     ci = res.confidence_interval(confidence_level=rules.ci_level)
     ci_low, ci_high, ci_name = difference_ci(ci, measure.log, rules.ci_level, unit)
-    return new_row(
-        measure,
-        scope,
-        contrast,
-        test,
-        "t",
-        **common,
+    return row(
         statistic=float(res.statistic),
         df=float(res.df),
         p=float(res.pvalue),
@@ -149,24 +122,7 @@ def mannwhitney_row(
 ) -> dict[str, Any]:
     """Mann-Whitney U of a vs b: exact without ties; with ties the exact permutation p when all
     arrangements fit in `rules.n_permutations`, else the tie-corrected normal approximation."""
-    common: dict[str, Any] = dict(
-        n=len(a) + len(b),
-        n_a=len(a),
-        n_b=len(b),
-        mean_a=float(np.mean(a)) if len(a) else np.nan,
-        mean_b=float(np.mean(b)) if len(b) else np.nan,
-        estimate_name=f"mean difference a - b ({measure.unit or 'unit'})",
-    )
-    if len(a) and len(b):
-        common["estimate"] = common["mean_a"] - common["mean_b"]
-    if measure.log and len(a) and len(b) and np.all(a > 0) and np.all(b > 0):
-        # ranks are the same on the log scale; report the same geometric means as the t row
-        common.update(
-            mean_a=float(np.exp(np.mean(np.log(a)))),
-            mean_b=float(np.exp(np.mean(np.log(b)))),
-            estimate_name="ratio of geometric means a / b",
-        )
-        common["estimate"] = common["mean_a"] / common["mean_b"]
+    common = _descriptives(a, b, measure)  # ranks are the same on the log scale
     floor = min_exact_mannwhitney_p(len(a), len(b))
     if floor >= rules.alpha:
         return new_row(
