@@ -8,7 +8,7 @@ import re
 import pandas as pd
 import pytest
 
-from tahsc.analysis.bench import bench_report
+from bench.report import bench_report
 from tahsc.analysis.report import build_report
 
 try:
