@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Self
 
-from sqlalchemy import Connection, Row, func, insert, inspect, select
+from sqlalchemy import Connection, func, insert, inspect, select
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError, OperationalError
 
@@ -20,7 +20,7 @@ from tahsc.files import code_version
 from . import schema as t
 from .check import check_sqlite_file, damaged_message, is_corruption, sqlite_uri
 from .codes import validate_subject_code
-from .db import make_engine
+from .db import AnyRow, make_engine
 from .errors import NotFoundError, SchemaVersionError, StoreDamagedError, StoreError, StoreMissingError
 from .records import study_name, utc_now
 
@@ -313,13 +313,13 @@ class StoreBase:
                 )
         return True
 
-    def _study_row(self, conn: Connection, name: str) -> Row[Any]:
+    def _study_row(self, conn: Connection, name: str) -> AnyRow:
         row = conn.execute(select(t.studies).where(t.studies.c.name == study_name(name))).first()
         if row is None:
             raise NotFoundError(f"no study {name!r} in the store in {self.data_dir}")
         return row
 
-    def _subject_row(self, conn: Connection, code: str, study: str | None = None) -> Row[Any]:
+    def _subject_row(self, conn: Connection, code: str, study: str | None = None) -> AnyRow:
         """The subject with `code` (in `study`, needed only when the code is in several studies).
 
         The row has the subject's columns plus `study` (the study's name)."""

@@ -11,15 +11,27 @@ import json
 import math
 from datetime import UTC, date, datetime
 from pathlib import PurePath
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
-from sqlalchemy import DateTime, Engine, create_engine, event
+from sqlalchemy import CursorResult, DateTime, Engine, Row, create_engine, event
 from sqlalchemy.types import TypeDecorator
 
 from .errors import StoreError
 
 SYNCHRONOUS_MODES = ("OFF", "NORMAL", "FULL", "EXTRA")
+
+AnyRow: TypeAlias = Row[*tuple[Any, ...]]
+"""A row of any columns (SQLAlchemy's `Row` is generic over its columns' types; `Row[Any]` is a
+row of one column)."""
+
+
+def inserted_id(result: CursorResult[*tuple[Any, ...]], table: str) -> int:
+    """The integer primary key of the one row a single-row `insert(table)` just wrote."""
+    key = result.inserted_primary_key
+    if key is None or key[0] is None:  # not for our tables (autoincrement keys), but say so if it happens
+        raise StoreError(f"the database did not return the id of the row inserted into {table}")
+    return int(key[0])
 
 
 class UTCDateTime(TypeDecorator):

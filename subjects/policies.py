@@ -22,13 +22,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Connection, Row, func, insert, select, update
+from sqlalchemy import Connection, func, insert, select, update
 
 from tahsc.files import atomic_write, sha256_hex
 
 from . import schema as t
 from .base import StoreBase, code_version
-from .db import json_dict, jsonable
+from .db import AnyRow, json_dict, jsonable
 from .errors import NotFoundError, PolicyChecksumError, PolicyImportError
 from .records import integer, iso_utc, utc_now
 
@@ -58,7 +58,7 @@ def _as_bytes(data: object) -> bytes:
 class PolicyMethods(StoreBase):
     """Policy methods of `Store`."""
 
-    def _policy_row(self, conn: Connection, policy_id: str) -> Row[Any]:
+    def _policy_row(self, conn: Connection, policy_id: str) -> AnyRow:
         row = conn.execute(_policy_query().where(t.policies.c.id == policy_id)).first()
         if row is None:
             raise NotFoundError(f"no policy {policy_id!r} in the store")

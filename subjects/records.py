@@ -128,7 +128,7 @@ def age_band(value: object) -> str | None:
     if value is None:
         return None
     m = _AGE_BAND.fullmatch(value) if isinstance(value, str) else None
-    if not m or (m.group(1) is not None and int(m.group(1)) >= int(m.group(2))):
+    if not isinstance(value, str) or not m or (m.group(1) is not None and int(m.group(1)) >= int(m.group(2))):
         raise ValueError(f"age_band {value!r} refused: use a band such as '25-29' or '65+'")
     return value
 

@@ -17,14 +17,14 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from sqlalchemy import Connection, Row, delete, func, insert, select, update
+from sqlalchemy import Connection, delete, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from tahsc.files import atomic_write, sha256_hex
 
 from . import schema as t
 from .base import StoreBase
-from .db import json_dict
+from .db import AnyRow, inserted_id, json_dict
 from .errors import CheckpointChecksumError, NotFoundError, SessionConflictError, SessionNotOwnedError
 from .owner import owner_state, this_process
 from .records import CONDITIONS, choice, utc_now
@@ -45,13 +45,13 @@ class SessionMethods(StoreBase):
     """Session, engine-state and checkpoint methods of `Store`."""
 
     # ---- lookups -----------------------------------------------------------------------------
-    def _session_row(self, conn: Connection, session_id: int) -> Row[Any]:
+    def _session_row(self, conn: Connection, session_id: int) -> AnyRow:
         row = conn.execute(_session_query().where(t.sessions.c.id == session_id)).first()
         if row is None:
             raise NotFoundError(f"no session {session_id} in the store")
         return row
 
-    def _owned_session(self, conn: Connection, session_id: int, row: Row[Any] | None = None) -> Row[Any]:
+    def _owned_session(self, conn: Connection, session_id: int, row: AnyRow | None = None) -> AnyRow:
         """The session row (`row` if the caller just read it in this transaction), if it is
         running and owned by this process; else SessionNotOwnedError."""
         row = self._session_row(conn, session_id) if row is None else row
@@ -75,7 +75,7 @@ class SessionMethods(StoreBase):
             )
         return row
 
-    def _describe_owner(self, row: Row[Any], stale_after_s: float) -> tuple[str, str]:
+    def _describe_owner(self, row: AnyRow, stale_after_s: float) -> tuple[str, str]:
         state = owner_state(
             row.owner_host, row.owner_pid, row.owner_pid_start, row.heartbeat_at, utc_now(), stale_after_s
         )
@@ -146,7 +146,7 @@ class SessionMethods(StoreBase):
                 + 1
             )
             try:
-                return conn.execute(
+                result = conn.execute(
                     insert(t.sessions).values(
                         subject_id=subj.id,
                         number=number,
@@ -160,14 +160,15 @@ class SessionMethods(StoreBase):
                         owner_pid_start=me.start,
                         heartbeat_at=now,
                     )
-                ).inserted_primary_key[0]
+                )
             except IntegrityError as exc:  # another process won the race (PostgreSQL)
                 raise SessionConflictError(
                     f"subject {subj.code} already has a running session (opened concurrently by "
                     "another process); call active_session() to find it"
                 ) from exc
+            return inserted_id(result, "sessions")
 
-    def _conflict_message(self, row: Row[Any]) -> str:
+    def _conflict_message(self, row: AnyRow) -> str:
         state, who = self._describe_owner(row, STALE_AFTER_S)
         head = (
             f"subject {row.subject} already has running session {row.id} "

@@ -16,14 +16,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Connection, Row, insert, select, update
+from sqlalchemy import Connection, insert, select, update
 
 from tahsc.files import sha256_hex
 
 from . import records
 from . import schema as t
 from .codes import next_subject_code, validate_subject_code
-from .db import json_dict
+from .db import AnyRow, inserted_id, json_dict
 from .errors import NotFoundError
 from .policies import PolicyMethods
 from .records import (
@@ -153,7 +153,7 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
             return [dict(r._mapping) for r in conn.execute(query)]
 
     # ---- episodes ----------------------------------------------------------------------------
-    def _episode_session(self, conn: Connection, meta: Mapping[str, Any]) -> Row[Any]:
+    def _episode_session(self, conn: Connection, meta: Mapping[str, Any]) -> AnyRow:
         """The running session, owned by this process, that `meta` names."""
         if meta.get("session_id") is not None:
             row = self._session_row(conn, integer(meta["session_id"], "session_id", minimum=1))
@@ -205,14 +205,17 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
                 and conn.execute(select(t.policies.c.id).where(t.policies.c.id == fields["policy_id"])).first() is None
             ):
                 raise NotFoundError(f"episode names policy {fields['policy_id']!r}, which is not in the store")
-            episode_id = conn.execute(
-                insert(t.episodes).values(
-                    session_id=session.id,
-                    n_samples=len(samples),
-                    created_at=utc_now(),
-                    **fields,
-                )
-            ).inserted_primary_key[0]
+            episode_id = inserted_id(
+                conn.execute(
+                    insert(t.episodes).values(
+                        session_id=session.id,
+                        n_samples=len(samples),
+                        created_at=utc_now(),
+                        **fields,
+                    )
+                ),
+                "episodes",
+            )
             rows = sample_rows(episode_id, samples)
             if rows:
                 sql = insert_samples_sql(conn.dialect.paramstyle)
@@ -278,7 +281,7 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
                     )
                 conn.execute(update(q).where(q.c.id == existing).values(**values, created_at=utc_now()))
                 return int(existing)
-            return int(
+            return inserted_id(
                 conn.execute(
                     insert(q).values(
                         subject_id=subj.id,
@@ -287,7 +290,8 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
                         created_at=utc_now(),
                         **values,
                     )
-                ).inserted_primary_key[0]
+                ),
+                "questionnaires",
             )
 
     def decline_questionnaire(
@@ -322,7 +326,7 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
                 raise ValueError(
                     f"subject {subj.code} already declined the NASA-TLX for stage {stage!r}, condition {condition!r}"
                 )
-            return int(
+            return inserted_id(
                 conn.execute(
                     insert(t.questionnaire_declines).values(
                         subject_id=subj.id,
@@ -331,7 +335,8 @@ class Store(SessionMethods, PolicyMethods, WithdrawMethods):
                         reason=reason or None,
                         created_at=utc_now(),
                     )
-                ).inserted_primary_key[0]
+                ),
+                "questionnaire_declines",
             )
 
     def _declined(self, conn: Connection, subject_id: int, stage: str, condition: str) -> bool:

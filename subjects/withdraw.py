@@ -245,7 +245,7 @@ class WithdrawMethods(StoreBase):
         for pid in policy_ids:
             files |= self._globbed(f"policies/{subj.code}", f"{pid}.pt")
             files |= self._globbed(f"policies/{subj.code}", f".{pid}.pt.*.tmp")
-        pending = sorted(r for f in files if (r := self._inside(f)) is not None)
+        pending = sorted(rel for f in files if (rel := self._inside(f)) is not None)
 
         deleted: dict[str, int] = {}
         for name, table, where in (
