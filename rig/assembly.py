@@ -30,7 +30,7 @@ import numpy as np
 
 from tahsc.controller.episode import EpisodeConfig, EpisodeResult, run_episode
 from tahsc.rig.demos import Demo, DemoSet, default_demos
-from tahsc.rig.interface import RecordingStopped, rig_rng_state, set_rig_rng_state
+from tahsc.rig.interface import FaultLog, RecordingStopped, Rig, rig_rng_state, set_rig_rng_state, xyz
 from tahsc.rig.probe import (
     CAMERA_ENV,
     DEFAULT_PORT,
@@ -128,7 +128,8 @@ class RigConfig:
     def for_kind(cls, kind: RigKind | str) -> RigConfig:
         """The default configuration of a rig kind: the emulated rig with the simulated user,
         or the real rig as this computer's environment names it (`real_from_env`)."""
-        return cls.real_from_env() if RigKind.parse(kind) is RigKind.REAL else cls(kind=kind)
+        parsed = RigKind.parse(kind)
+        return cls.real_from_env() if parsed is RigKind.REAL else cls(kind=parsed)
 
     @classmethod
     def real_from_env(cls, **overrides: Any) -> RigConfig:
@@ -244,7 +245,7 @@ class RigParticipant:
         rig_seed: int = 0,
         n_intended: int = 10,
         synthetic_camera_seed: int | None = None,
-    ):
+    ) -> None:
         """episode: the protocol's episode settings (time limit, teleoperation map) for the
         recording episodes; subject: the simulated user of the emulated rig (its traits and
         demonstrations); rig_seed: the emulated rig's RNG (demo draws, tremor); n_intended: how
@@ -320,7 +321,7 @@ class RigParticipant:
             if self.subject is not None:
                 demos = self.subject.demonstrations(self.n_intended)
                 sim = replace(self.subject.sim, dt_s=c.period_s)
-            camera = None if self.synthetic_camera_seed is None else SyntheticCamera(self.synthetic_camera_seed)
+            scene = None if self.synthetic_camera_seed is None else SyntheticCamera(self.synthetic_camera_seed)
             rig = EmulatedRig(
                 c.master.value,
                 demos=demos,
@@ -328,10 +329,10 @@ class RigParticipant:
                 seed=self.rig_seed,
                 period_s=c.period_s,
                 xi=teleop.xi,
-                offset_mm=tuple(teleop.offset_mm),
+                offset_mm=xyz(teleop.offset_mm, "the teleoperation map's offset_mm"),
                 libhd=c.libhd,
                 move_speed_mm_s=c.move_speed(),
-                camera=camera,
+                camera=scene,
             )
             self._user = rig.user
             return rig
@@ -342,7 +343,9 @@ class RigParticipant:
         from tahsc.rig.touch import TouchConfig, TouchDevice
 
         ref = DemoSet.load(c.geometry_demos) if c.geometry_demos else default_demos()
-        geometry = RigGeometry.from_demos(ref, xi=teleop.xi, offset_mm=tuple(teleop.offset_mm))
+        geometry = RigGeometry.from_demos(
+            ref, xi=teleop.xi, offset_mm=xyz(teleop.offset_mm, "the teleoperation map's offset_mm")
+        )
         box = WorkspaceBox(*c.workspace_mm) if c.workspace_mm is not None else task_workspace(ref, geometry)
         touch: TouchDevice | None = None
         dobot: DobotSlave | None = None
@@ -461,8 +464,14 @@ class RigParticipant:
         subject's own demonstrations (`demos`, the recorded ones, are the session's data)."""
         return self.open()
 
-    def before_episode(self, rig: RealRig, episodes_done: int) -> dict[str, Any]:
-        info: dict[str, Any] = {"rig_faults_before": len(rig.faults)}
+    def before_episode(self, rig: Rig, episodes_done: int) -> dict[str, Any]:
+        """The episode's participant info: the rig's fault count so far, the Dobot port (real
+        rig), the simulated user's practised vigour `k_u` (emulated rig). `rig` is the one
+        `make_rig` gave (the engine's `Participant` interface types it as any `Rig`)."""
+        faults = rig.faults if isinstance(rig, FaultLog) else None
+        if faults is None:
+            raise TypeError(f"a rig participant runs episodes on its own rig (make_rig), not on a {type(rig).__name__}")
+        info: dict[str, Any] = {"rig_faults_before": len(faults)}
         if self.config.kind is RigKind.REAL:
             info["dobot_port"] = self.config.dobot_port
         user = self._user if rig is self._rig else None
@@ -472,12 +481,12 @@ class RigParticipant:
             info["k_u"] = float(k_u)
         return info
 
-    def rng_state(self, rig: RealRig | None) -> dict[str, Any] | None:
+    def rng_state(self, rig: Rig | None) -> dict[str, Any] | None:
         if self.subject is None or rig is None:
             return None  # a person has no random state to restore
         return rig_rng_state(rig)
 
-    def set_rng_state(self, rig: RealRig | None, state: dict[str, Any] | None) -> None:
+    def set_rng_state(self, rig: Rig | None, state: dict[str, Any] | None) -> None:
         if self.subject is not None and rig is not None:
             set_rig_rng_state(rig, state)
 

@@ -20,7 +20,7 @@ from tahsc.rig.camera import WebcamCamera
 from tahsc.rig.demos import DemoSet, default_demos
 from tahsc.rig.dobot import DobotConfig, DobotLink, DobotSlave, describe_alarms
 from tahsc.rig.emulated import emulated_devices
-from tahsc.rig.interface import RigFault
+from tahsc.rig.interface import RigFault, xyz
 from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RigGeometry, first_unreachable
 from tahsc.rig.realtime import RealTimeClock, hold_loop
 from tahsc.rig.touch import LIBHD_ENV, TouchConfig, TouchDevice
@@ -230,7 +230,7 @@ def task_of(
     shipped demos) under the arm map (None: `ARM_XI`, `ARM_OFFSET_MM`)."""
     demos = DemoSet.load(demos_path) if demos_path else default_demos()
     xi = ARM_XI if arm_xi is None else float(arm_xi)
-    offset = ARM_OFFSET_MM if arm_offset_mm is None else tuple(float(v) for v in arm_offset_mm)
+    offset = ARM_OFFSET_MM if arm_offset_mm is None else xyz(arm_offset_mm, "--arm-offset")
     if not xi > 0:
         raise ValueError(f"--arm-xi must be > 0, got {xi}")
     return demos, RigGeometry.from_demos(demos, arm_xi=xi, arm_offset_mm=offset)

@@ -25,19 +25,24 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tahsc.rig.demos import DemoSet, default_demos
-from tahsc.rig.dobot import DobotConfig, DobotEmulator, DobotSlave, EmulatorConfig
+from tahsc.rig.demos import Demo, DemoSet, default_demos
+from tahsc.rig.dobot import DobotConfig, DobotEmulator, DobotSlave, EmulatorConfig, WorkspaceBox
 from tahsc.rig.dobot.kinematics import MagicianGeometry
-from tahsc.rig.interface import Camera, ForceLimits, MasterReading, safe_force
+from tahsc.rig.interface import Camera, Closeable, EpisodeSetup, ForceLimits, MasterReading, MasterSide, safe_force
 from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RealRig, RigGeometry, task_workspace
-from tahsc.rig.realtime import RealTimeClock, WatchdogMaster
+from tahsc.rig.realtime import RealTimeClock, TimedClock, WatchdogMaster
 from tahsc.rig.sim import SimConfig, SimulatedUser
 
+if TYPE_CHECKING:  # the Touch driver and its stub are loaded only for master="touch-stub"
+    from tahsc.rig.touch import TouchConfig
+    from tahsc.rig.touch.stub import StubControl
 
-def emulated_arm_config(**overrides) -> EmulatorConfig:
+
+def emulated_arm_config(**overrides: Any) -> EmulatorConfig:
     """The emulator settings of the emulated rig: the real Magician's reach and joint ranges
     (no widening); `overrides` are EmulatorConfig fields."""
     geometry = overrides.pop("geometry", MagicianGeometry())
@@ -114,7 +119,7 @@ class UserPacedClock:
     def reset(self) -> None:
         self.clock.reset()
 
-    def jitter_stats(self) -> dict:
+    def jitter_stats(self) -> dict[str, float]:
         return self.clock.jitter_stats()
 
 
@@ -165,11 +170,11 @@ class EmulatedRig(RealRig):
         offset_mm: tuple[float, float, float] = (230.0, 0.0, 10.0),
         arm_xi: float = ARM_XI,
         arm_offset_mm: tuple[float, float, float] = ARM_OFFSET_MM,
-        workspace=None,
+        workspace: WorkspaceBox | None = None,
         emulator_config: EmulatorConfig | None = None,
         dobot_config: DobotConfig | None = None,
         libhd: str | None = None,
-        touch_config=None,
+        touch_config: TouchConfig | None = None,
         camera: Camera | None = None,
         watchdog_timeout_s: float = 0.05,
         watchdog_latch: bool = False,
@@ -192,12 +197,14 @@ class EmulatedRig(RealRig):
         self.workspace = workspace or task_workspace(self.demos, geometry)
         self.emulator = DobotEmulator(emulator_config or emulated_arm_config())
         self._tmpdir: str | None = None
-        self.stub = None
+        self.stub: StubControl | None = None
         """The Touch stub's StubControl (touch-stub only): press buttons, stall the servo."""
         self.user: RealTimeUser | None = None
-        self._demo = None
+        self._demo: Demo | None = None
         self.last_demo_index: int | None = None
-        dobot = touch = None
+        dobot: DobotSlave | None = None
+        touch: MasterSide | None = None
+        clock: TimedClock
         try:
             port = self.emulator.start()
             cfg = dobot_config or DobotConfig(reply_timeout_s=0.5)
@@ -219,14 +226,15 @@ class EmulatedRig(RealRig):
                 clock = rt_clock
         except BaseException:
             for dev in (touch, dobot):
-                if dev is not None:
+                if isinstance(dev, Closeable):
                     dev.close()
             self.emulator.stop()
             self._remove_tmpdir()
             raise
+        assert touch is not None and dobot is not None  # both were opened, or the try raised
         super().__init__(touch, dobot, camera, clock, geometry, move_speed_mm_s=move_speed_mm_s)
 
-    def begin_episode(self, direction: int, demo_index: int | None = None):
+    def begin_episode(self, direction: int, demo_index: int | None = None) -> EpisodeSetup:
         """As `RealRig.begin_episode`; with the simulated user, also draw its demonstration of
         `direction` (seeded; `demo_index` overrides the draw), as `SimRig` does."""
         if self.user is not None:
@@ -235,7 +243,7 @@ class EmulatedRig(RealRig):
             self._demo, self.last_demo_index = ds[k], k
         return super().begin_episode(direction)
 
-    def _before_start(self, direction: int, start_master_mm: np.ndarray, info: dict) -> None:
+    def _before_start(self, direction: int, start_master_mm: np.ndarray, info: dict[str, Any]) -> None:
         if self.user is not None and self._demo is not None:
             self.user.begin(self._demo.haptic_mm, start_master_mm, self.rng)
             info["demo_index"] = self.last_demo_index
@@ -243,7 +251,7 @@ class EmulatedRig(RealRig):
 
     def close(self) -> None:
         """Close the devices, stop the emulator, remove the stub build."""
-        watchdog = getattr(self.touch, "watchdog", None)
+        watchdog = self.touch.watchdog if isinstance(self.touch, WatchdogMaster) else None
         super().close()
         if watchdog is not None:
             watchdog.close()
@@ -257,14 +265,15 @@ class EmulatedRig(RealRig):
 
 
 @contextmanager
-def emulated_devices(touch_stub: bool = True) -> Iterator[dict]:
+def emulated_devices(touch_stub: bool = True) -> Iterator[dict[str, Any]]:
     """The emulated devices `tahsc rig check --rig emulated` checks as if they were real: a Dobot
     emulator on a pty and (if a C compiler is found) the Touch stub libHD. Yields {"port",
     "libhd" (None without a compiler), "touch_note", "dobot_config", "emulator"}."""
     from tahsc.rig.touch.stub import build_stub, find_c_compiler
 
     emu = DobotEmulator(emulated_arm_config())
-    tmp = None
+    tmp: str | None = None
+    libhd: str | None
     try:
         port = emu.start()
         libhd, note = None, "no C compiler found (install gcc) to build the Touch stub"

@@ -68,7 +68,10 @@ class ForceLimits:
 class MasterSide(Protocol):
     """Haptic device: position and velocity in, assistive force out."""
 
-    limits: ForceLimits
+    @property
+    def limits(self) -> ForceLimits:
+        """What the device can render (a plain attribute or a property)."""
+        ...
 
     def read(self) -> MasterReading: ...
 
@@ -125,11 +128,20 @@ class WarningCounter(Protocol):
     def warnings(self) -> dict[str, int]: ...
 
 
+class ServoGap(Protocol):
+    """What a `ServoStatus.status()` reports at least (`rig.touch.TouchStatus`)."""
+
+    @property
+    def max_servo_gap_s(self) -> float:
+        """Longest time between two servo ticks, s."""
+        ...
+
+
 @runtime_checkable
 class ServoStatus(Protocol):
     """A master side with its own servo loop, whose largest gap it reports (the Touch)."""
 
-    def status(self) -> Any: ...
+    def status(self) -> ServoGap: ...
 
 
 @runtime_checkable
@@ -160,7 +172,10 @@ class Clock(Protocol):
     """Paces the control loop. The simulator's clock advances the physics by one period; the
     real-time clock sleeps until the next deadline on perf_counter and counts overruns."""
 
-    period_s: float
+    @property
+    def period_s(self) -> float:
+        """The control period, s (a plain attribute or a property)."""
+        ...
 
     def tick(self) -> None:
         """Block until the next control period (and, in simulation, advance the physics)."""
@@ -181,24 +196,39 @@ class EpisodeSetup:
     goal_slave_mm: np.ndarray
     goal_tolerance_mm: float
     """The episode succeeds when the manipulator tip is this close to goal_slave_mm."""
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
     """Anything the rig wants stored with the episode (demo index, jitter figures, ...)."""
 
 
 @runtime_checkable
 class Rig(Protocol):
-    """Both sides, the camera and the clock of one teleoperation set-up."""
+    """Both sides, the camera and the clock of one teleoperation set-up. Its members are read
+    (plain attributes or properties), never replaced by the loop."""
 
-    master: MasterSide
-    slave: SlaveSide
-    clock: Clock
-    camera: Camera | None
+    @property
+    def master(self) -> MasterSide: ...
+
+    @property
+    def slave(self) -> SlaveSide: ...
+
+    @property
+    def clock(self) -> Clock: ...
+
+    @property
+    def camera(self) -> Camera | None:
+        """The scene camera whose `frame()` is the task image (the camera task source,
+        `controller.camera_task`), or None: the rig has no camera and only the given task source
+        applies. None on the simulator built without one (`SimRig(camera=None)`), on the emulated rig
+        without a synthetic camera seed and on the real rig without `RigConfig.camera`; else a
+        `rig.synthetic_camera.SyntheticCamera` (simulator, emulated rig: also a `SceneCamera` and a
+        `SeededCamera`) or the real rig's `rig.camera.WebcamCamera`. Fixed for the rig's life."""
+        ...
 
     def begin_episode(self, direction: int) -> EpisodeSetup:
         """Bring both sides to the start of an episode in `direction` and return its geometry."""
         ...
 
-    def end_episode(self) -> dict:
+    def end_episode(self) -> dict[str, Any]:
         """Zero the force, stop the arm; return per-episode diagnostics (e.g. loop jitter)."""
         ...
 
@@ -217,26 +247,58 @@ class FaultLog(Protocol):
     def estopped(self) -> bool: ...
 
 
-def rig_rng_state(rig: Any) -> dict[str, Any]:
-    """A seeded rig's random state (a `Rig` with `rng`, a numpy Generator: the simulator, the
-    emulated rig), JSON-ready; with a seeded
-    camera, `{"rig": ..., "camera": ...}` (the camera's generators too)."""
-    state: dict[str, Any] = rig.rng.bit_generator.state
-    camera = rig.camera
+@runtime_checkable
+class SeededRig(Protocol):
+    """A rig with random state: `rng`, the numpy Generator of its draws (the simulator, the
+    emulated rig; a person at the real rig has none)."""
+
+    @property
+    def rng(self) -> np.random.Generator: ...
+
+    @property
+    def camera(self) -> Camera | None: ...
+
+
+def _seeded(rig: object) -> SeededRig:
+    if not isinstance(rig, SeededRig):
+        raise TypeError(
+            f"{type(rig).__name__} has no random state to save or restore (a seeded rig has `rng`, "
+            "a numpy Generator, and `camera`: the simulator, the emulated rig)"
+        )
+    return rig
+
+
+def rig_rng_state(rig: object) -> dict[str, Any]:
+    """A seeded rig's random state (a `SeededRig`: the simulator, the emulated rig), JSON-ready;
+    with a seeded camera, `{"rig": ..., "camera": ...}` (the camera's generators too). TypeError
+    for a rig without random state."""
+    seeded = _seeded(rig)
+    state: dict[str, Any] = dict(seeded.rng.bit_generator.state)
+    camera = seeded.camera
     return {"rig": state, "camera": camera.get_state()} if isinstance(camera, SeededCamera) else state
 
 
-def set_rig_rng_state(rig: Any, state: dict[str, Any] | None) -> None:
+def set_rig_rng_state(rig: object, state: dict[str, Any] | None) -> None:
     """Restore what `rig_rng_state` gave (None: nothing to restore)."""
     if state is None:
         return
+    seeded = _seeded(rig)
     if "camera" in state and "rig" in state:
-        rig.rng.bit_generator.state = state["rig"]
-        camera = rig.camera
+        seeded.rng.bit_generator.state = state["rig"]
+        camera = seeded.camera
         if isinstance(camera, SeededCamera):
             camera.set_state(state["camera"])
     else:
-        rig.rng.bit_generator.state = state
+        seeded.rng.bit_generator.state = state
+
+
+def xyz(point: object, what: str = "a point") -> tuple[float, float, float]:
+    """A point (x, y, z), any sequence or array of three numbers, as three floats (the type of
+    the geometry's fields). ValueError naming `what` if it does not hold three numbers."""
+    values = tuple(float(v) for v in np.asarray(point, dtype=np.float64).reshape(-1))
+    if len(values) != 3:
+        raise ValueError(f"{what} must be three numbers (x, y, z), got {point!r}")
+    return values[0], values[1], values[2]
 
 
 def effective_force_limit(f_max_n: float, limits: ForceLimits) -> float:

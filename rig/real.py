@@ -35,9 +35,10 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -59,10 +60,11 @@ from tahsc.rig.interface import (
     ServoStatus,
     SlaveReading,
     WarningCounter,
+    xyz,
 )
 from tahsc.rig.realtime import (
     RIG_SWITCH_INTERVAL_S,
-    RealTimeClock,
+    TimedClock,
     WatchdogMaster,
     episode_timing_info,
     hold_realtime_process,
@@ -147,8 +149,8 @@ class RigGeometry:
             hs, hg = self.backward_start_mm, self.backward_goal_mm
         else:
             raise ValueError(f"direction must be +1 or -1, got {direction!r}")
-        hs, hg = np.array(hs, dtype=np.float64), np.array(hg, dtype=np.float64)
-        return hs, hg, self.slave_mm(hs), self.slave_mm(hg)
+        start, goal = np.array(hs, dtype=np.float64), np.array(hg, dtype=np.float64)
+        return start, goal, self.slave_mm(start), self.slave_mm(goal)
 
     @classmethod
     def from_demos(
@@ -183,17 +185,16 @@ class RigGeometry:
                         f"{demos.meta.get('offset_mm')})"
                     )
             pts[d] = (hs, hg)
-        t = lambda a: tuple(float(v) for v in a)  # noqa: E731
         return cls(
-            t(pts[1][0]),
-            t(pts[1][1]),
-            t(pts[-1][0]),
-            t(pts[-1][1]),
+            xyz(pts[1][0]),
+            xyz(pts[1][1]),
+            xyz(pts[-1][0]),
+            xyz(pts[-1][1]),
             float(xi),
-            t(offset_mm),
+            xyz(offset_mm, "offset_mm"),
             float(goal_tolerance_mm),
             float(arm_xi),
-            t(arm_offset_mm),
+            xyz(arm_offset_mm, "arm_offset_mm"),
         )
 
 
@@ -329,7 +330,8 @@ class RealRig:
             `close()` are used when it has them).
         dobot: the slave side, a `rig.dobot.DobotSlave`.
         camera: the scene camera (a `WebcamCamera`, or any `Camera`), or None for no task image.
-        clock: the loop's `RealTimeClock` (or anything with its `reset` and `jitter_stats`).
+        clock: the loop's `RealTimeClock` (or any `rig.realtime.TimedClock`: its `reset` and
+            `jitter_stats`).
         geometry: start, goal, tolerance and teleoperation map (`RigGeometry.from_demos`).
         move_speed_mm_s: speed of the arm's move to the start pose, mm/s.
         first_frame_timeout_s: how long to wait for a fresh camera frame at the start, s.
@@ -350,7 +352,7 @@ class RealRig:
         touch: MasterSide,
         dobot: DobotSlave,
         camera: Camera | None,
-        clock: RealTimeClock,
+        clock: TimedClock,
         geometry: RigGeometry,
         *,
         move_speed_mm_s: float = 50.0,
@@ -472,7 +474,7 @@ class RealRig:
             self.recover()
             self.dobot.move_to(self.geometry.to_arm(ms), self.move_speed_mm_s)
             self._raise_if_estopped()
-            info: dict = {
+            info: dict[str, Any] = {
                 "rig": self.kind,
                 "arm_xi": self.geometry.arm_xi,
                 "arm_offset_mm": list(self.geometry.arm_offset_mm),
@@ -481,7 +483,7 @@ class RealRig:
             if self.camera is not None:
                 info["first_frame"] = self._first_frame()
             if self.start_tolerance_mm is not None:
-                self._wait_for_stylus(hs)
+                self._wait_for_stylus(hs, self.start_tolerance_mm)
             self._before_start(direction, hs, info)
             self._warnings_at_start = self._master_warnings()
             self.clock.reset()
@@ -491,7 +493,7 @@ class RealRig:
             raise
         return EpisodeSetup(direction, hs, hg, ms, mg, self.geometry.goal_tolerance_mm, info)
 
-    def end_episode(self) -> dict:
+    def end_episode(self) -> dict[str, Any]:
         """Zero the force, stop the arm; return the loop timing (and device diagnostics) for the
         episode record. Never raises."""
         try:
@@ -518,8 +520,10 @@ class RealRig:
         self._closed = True
         if self._holds_process:
             release_realtime_process()
-        steps = [self.touch.zero_force, self.dobot.close]
-        steps += [dev.close for dev in (self.touch, self.camera) if isinstance(dev, Closeable)]
+        steps: list[Callable[[], None]] = [self.touch.zero_force, self.dobot.close]
+        for dev in (self.touch, self.camera):
+            if isinstance(dev, Closeable):
+                steps.append(dev.close)
         for step in steps:
             try:
                 step()
@@ -548,13 +552,14 @@ class RealRig:
         if isinstance(self.camera, SceneCamera):
             self.camera.set_scene(direction, 0.0, new_episode=True)
 
-    def _before_start(self, direction: int, start_master_mm: np.ndarray, info: dict) -> None:
+    def _before_start(self, direction: int, start_master_mm: np.ndarray, info: dict[str, Any]) -> None:
         """Called last, just before the clock restarts."""
 
     # -- internals ------------------------------------------------------------------------------
 
     def _first_frame(self) -> np.ndarray:
         cam = self.camera
+        assert cam is not None  # begin_episode asks for a first frame only from a rig with a camera
         if isinstance(cam, WebcamCamera):
             img = cam.read(fresh=True, timeout_s=self.first_frame_timeout_s).image
         else:
@@ -566,12 +571,12 @@ class RealRig:
             )
         return img
 
-    def _wait_for_stylus(self, start_mm: np.ndarray) -> None:
+    def _wait_for_stylus(self, start_mm: np.ndarray, tolerance_mm: float) -> None:
         deadline = time.perf_counter() + self.start_timeout_s
         while True:
             p = self.touch.read().position_mm
             d = float(np.linalg.norm(p - start_mm))
-            if d <= self.start_tolerance_mm:
+            if d <= tolerance_mm:
                 return
             if time.perf_counter() > deadline:
                 raise RigFault(

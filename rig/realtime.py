@@ -21,10 +21,11 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any, Protocol
 
 import numpy as np
 
-from tahsc.rig.interface import ForceLimits, MasterReading, MasterSide, Rearmable, RigFault, SlaveSide
+from tahsc.rig.interface import Clock, ForceLimits, MasterReading, MasterSide, Rearmable, RigFault, SlaveSide
 
 
 def _default_yield() -> None:
@@ -127,7 +128,7 @@ class RealTimeClock:
         """The kept per-tick jitter values, s, oldest first."""
         return np.fromiter(self._jitter_s, dtype=np.float64, count=len(self._jitter_s))
 
-    def jitter_stats(self) -> dict:
+    def jitter_stats(self) -> dict[str, float]:
         """Loop timing since the last reset: p50_ms, p99_ms, max_ms (jitter percentiles, ms),
         overruns, resyncs, ticks, period_ms. The percentiles are 0.0 before the first tick."""
         j = self.jitter_s() * 1e3
@@ -145,7 +146,17 @@ class RealTimeClock:
         }
 
 
-def episode_timing_info(stats: dict) -> dict:
+class TimedClock(Clock, Protocol):
+    """The clock a real-time rig (`rig.real.RealRig`) paces its loop with: a `Clock` that restarts
+    its deadline grid per episode and reports the loop's timing (`RealTimeClock`, and the
+    emulated rig's `UserPacedClock` around one)."""
+
+    def reset(self) -> None: ...
+
+    def jitter_stats(self) -> dict[str, float]: ...
+
+
+def episode_timing_info(stats: dict[str, float]) -> dict[str, Any]:
     """`RealTimeClock.jitter_stats()` under the names the episode record uses (flat, prefixed, so
     they sit next to the rest of `EpisodeResult.info`): loop_jitter_p50_ms, loop_jitter_p99_ms,
     loop_jitter_max_ms, loop_overruns, loop_resyncs, loop_ticks, loop_period_ms."""
@@ -310,11 +321,6 @@ class WatchdogMaster:
         self.inner.zero_force()
         self.watchdog.close()
 
-    def __getattr__(self, name: str):
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)  # anything else the wrapped master offers
-
 
 # ---- a loop that moves nothing, for checks and benchmarks ----------------------------------------
 
@@ -324,7 +330,7 @@ def hold_loop(
     seconds: float,
     master: MasterSide | None = None,
     slave: SlaveSide | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """Run the control loop's device traffic for `seconds` without moving anything: each tick reads
     both sides, commands zero force (`zero_force`) and zero velocity, then ticks, so it is safe on
     the real rig. Zero force goes through `zero_force`, which force watchdogs do not watch: a stall
@@ -387,6 +393,8 @@ def hold_realtime_process(interval_s: float | None = RIG_SWITCH_INTERVAL_S) -> b
 
 
 def release_realtime_process() -> None:
+    """Undo one `hold_realtime_process` (the last one restores the switch interval and unfreezes
+    the heap); a release without a hold does nothing."""
     global _holders, _saved_interval
     with _hold_lock:
         if _holders == 0:
@@ -407,7 +415,7 @@ def realtime_tuning(
     switch_interval_s: float | None = None,
     cpus: set[int] | None = None,
     fifo_priority: int | None = None,
-) -> Iterator[dict]:
+) -> Iterator[dict[str, Any]]:
     """Optional scheduling knobs for the control process, all off by default; restored on exit.
 
     switch_interval_s: `sys.setswitchinterval` (default 5 ms): how long a Python thread may hold
@@ -421,7 +429,7 @@ def realtime_tuning(
 
     Yields a dict of what was applied (and, under "errors", what could not be).
     """
-    applied: dict = {"errors": {}}
+    applied: dict[str, Any] = {"errors": {}}
     old_switch = sys.getswitchinterval()
     old_cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     old_policy = None

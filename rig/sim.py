@@ -12,11 +12,20 @@ Forces are in these force units (the simulator's "newtons").
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from tahsc.rig.demos import Demo, DemoSet, default_demos
-from tahsc.rig.interface import EpisodeSetup, ForceLimits, MasterReading, SlaveReading, safe_force
+from tahsc.rig.interface import (
+    Camera,
+    EpisodeSetup,
+    ForceLimits,
+    MasterReading,
+    SceneCamera,
+    SlaveReading,
+    safe_force,
+)
 
 
 @dataclass(frozen=True)
@@ -58,7 +67,7 @@ class SimConfig:
 class SimulatedUser:
     """Master side: the paper's simulated user following one demonstration (eqs. 12-16)."""
 
-    def __init__(self, config: SimConfig):
+    def __init__(self, config: SimConfig) -> None:
         self.config = config
         self.limits = ForceLimits(config.f_max_n, config.f_max_n)
         self._demo = np.zeros((2, 3))
@@ -160,7 +169,7 @@ class SimulatedArm:
 class SimClock:
     """Advances both simulated sides by one period per tick: simulated time, not wall time."""
 
-    def __init__(self, rig: SimRig, period_s: float):
+    def __init__(self, rig: SimRig, period_s: float) -> None:
         self._rig = rig
         self.period_s = period_s
         self._t = 0.0
@@ -187,8 +196,8 @@ class SimRig:
         demos: DemoSet | None = None,
         config: SimConfig | None = None,
         seed: int = 0,
-        camera=None,
-    ):
+        camera: Camera | None = None,
+    ) -> None:
         self.config = config or SimConfig()
         self.demos = demos or default_demos()
         self.user = SimulatedUser(self.config)
@@ -210,12 +219,12 @@ class SimRig:
         self.user.begin(demo.haptic_mm, hs, self.rng)
         self.arm.begin(ms)
         self.clock.reset()
-        if self.camera is not None and hasattr(self.camera, "set_scene"):
+        if isinstance(self.camera, SceneCamera):
             self.camera.set_scene(direction, 0.0, new_episode=True)
         self.last_demo_index = k
         return EpisodeSetup(direction, hs, hg, ms, mg, self.config.goal_tolerance_mm, {"demo_index": k})
 
-    def end_episode(self) -> dict:
+    def end_episode(self) -> dict[str, Any]:
         self.user.zero_force()
         self.arm.stop()
         return {}

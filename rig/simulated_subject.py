@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from tahsc.rig.demos import DemoSet, DemoStyle, generate_demos
+from tahsc.rig.interface import Camera
 from tahsc.rig.sim import SimConfig, SimRig
 
 DEFAULT_SPREAD = 1.0
@@ -205,9 +206,13 @@ _TRAIT_KINDS = {
     "stiffening": "add",
 }
 """How each drawn SubjectTraits field scales with the spread (`_scale`)."""
-_STYLE_BOUNDS = {"speed_floor": (0.05, 0.95)}
+_STYLE_BOUNDS: dict[str, tuple[float | None, float | None]] = {"speed_floor": (0.05, 0.95)}
 """Physical limits a large spread must not cross (a speed floor is a fraction of the mean speed)."""
-_TRAIT_BOUNDS = {"tremor_mm_s": (0.0, None), "practice_gain": (0.0, None), "stiffening": (0.0, None)}
+_TRAIT_BOUNDS: dict[str, tuple[float | None, float | None]] = {
+    "tremor_mm_s": (0.0, None),
+    "practice_gain": (0.0, None),
+    "stiffening": (0.0, None),
+}
 """Physical limits a large spread must not cross (noise and practice are not negative)."""
 
 
@@ -290,7 +295,7 @@ class SimulatedSubject:
 
     def __init__(
         self, traits: SubjectTraits, *, seed: int = 0, sim: SimConfig | None = None, duration_scale: float = 1.0
-    ):
+    ) -> None:
         """seed: drives the demonstrations drawn from the style (the rig has its own RNG).
         sim: simulator settings other than the traits (their k_u, k_s, tremor replace its own).
         duration_scale: multiplies the style's demo duration (short demos = short episodes)."""
@@ -316,7 +321,7 @@ class SimulatedSubject:
         seed: int | None = None,
         spread: float = DEFAULT_SPREAD,
         around: tuple[SubjectTraits, ...] = (),
-        **kwargs,
+        **kwargs: Any,
     ) -> SimulatedSubject:
         """Subject `index` of `Population(population_seed, spread, around)`; `seed` drives their
         demonstrations (default: the index)."""
@@ -336,7 +341,7 @@ class SimulatedSubject:
         )
         return demos
 
-    def make_rig(self, demos: DemoSet, seed: int, camera=None) -> PracticedSimRig:
+    def make_rig(self, demos: DemoSet, seed: int, camera: Camera | None = None) -> PracticedSimRig:
         """A simulator following these demonstrations with this subject's gains; `seed` drives
         its demo draws and tremor (`rig.rng`); `camera`: its scene camera (a `SyntheticCamera`)."""
         return PracticedSimRig(demos, self.sim, seed=seed, camera=camera)

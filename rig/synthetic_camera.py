@@ -14,6 +14,7 @@ from __future__ import annotations
 import colorsys
 import math
 from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -69,13 +70,14 @@ class CameraJitter:
     @staticmethod
     def none() -> CameraJitter:
         """No variation at all: every frame of a scene is identical."""
-        return CameraJitter(**{name: 0.0 for name in _SCALABLE} | {"noise_std": (0.0, 0.0)})
+        zeros: dict[str, Any] = {name: 0.0 for name in _SCALABLE} | {"noise_std": (0.0, 0.0)}
+        return CameraJitter(**zeros)
 
     def scaled(self, factor: float) -> CameraJitter:
         """Every amplitude times `factor` (0: none, 1: these values, 2: twice as hard)."""
         if not (math.isfinite(factor) and factor >= 0):
             raise ValueError(f"jitter factor must be a finite number >= 0, got {factor!r}")
-        changes: dict = {name: getattr(self, name) * factor for name in _SCALABLE}
+        changes: dict[str, Any] = {name: getattr(self, name) * factor for name in _SCALABLE}
         changes["noise_std"] = (self.noise_std[0] * factor, self.noise_std[1] * factor)
         return replace(self, **changes)
 
@@ -122,7 +124,7 @@ class SceneAppearance:
     noise_std: float
     table_grain_phase: float
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
@@ -219,7 +221,7 @@ def render_scene(
     if not (math.isfinite(progress) and 0.0 <= progress <= 1.0):
         raise ValueError(f"progress must be in [0, 1], got {progress!r}")
     w, h = width, height
-    img = np.empty((h, w, 3), np.uint8)
+    img: np.ndarray = np.empty((h, w, 3), np.uint8)
     lay = _layout(appearance, w, h)
 
     # Wall and table (a trapezoid: the camera looks at the table from the front, slightly down).
@@ -367,7 +369,7 @@ class SyntheticCamera:
         self._direction = direction
         self._progress = progress
 
-    def get_state(self) -> dict:
+    def get_state(self) -> dict[str, Any]:
         """The camera's random state (JSON-ready): its appearance and noise generators and the
         appearance count. Restored with `set_state` before an episode (whose `set_scene(...,
         new_episode=True)` draws its appearance), that episode's frames come out the same again."""
@@ -377,7 +379,7 @@ class SyntheticCamera:
             "episodes": self._episodes,
         }
 
-    def set_state(self, state: dict) -> None:
+    def set_state(self, state: dict[str, Any]) -> None:
         self._appearance_rng.bit_generator.state = state["appearance"]
         self._noise_rng.bit_generator.state = state["noise"]
         self._episodes = int(state["episodes"])
@@ -447,8 +449,8 @@ def _viewpoint_homography(
     similarity = np.vstack([cv2.getRotationMatrix2D(centre, rotation_deg, scale), [0.0, 0.0, 1.0]])
     similarity[0, 2] += shift_px[0]
     similarity[1, 2] += shift_px[1]
-    src = np.float32([[0, 0], [width, 0], [width, height], [0, height]])
-    dst = np.float32([[x + dx, y + dy] for (x, y), (dx, dy) in zip(src, corner_px)])
+    src = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float32)
+    dst = np.array([[x + dx, y + dy] for (x, y), (dx, dy) in zip(src, corner_px)], dtype=np.float32)
     keystone = cv2.getPerspectiveTransform(src, dst).astype(np.float64)
     return keystone @ similarity
 

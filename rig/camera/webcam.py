@@ -28,6 +28,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -53,16 +54,23 @@ class TimestampedFrame:
     """0 for the first opening, then +1 for each successful reopen."""
 
 
-def default_backend(device: int | str | os.PathLike) -> int:
+def default_backend(device: int | str | os.PathLike[str]) -> int:
     """V4L2 for a camera on Linux (an index or /dev/videoN), otherwise OpenCV's choice (CAP_ANY)."""
     if sys.platform.startswith("linux") and (isinstance(device, int) or _video_index(device) is not None):
         return cv2.CAP_V4L2
     return cv2.CAP_ANY
 
 
-def _video_index(device: int | str | os.PathLike) -> int | None:
+def _video_index(device: int | str | os.PathLike[str]) -> int | None:
     m = re.fullmatch(r"/dev/video(\d+)", str(device))
     return int(m.group(1)) if m else None
+
+
+def _open_capture(source: int | str, backend: int) -> cv2.VideoCapture:
+    """`cv2.VideoCapture(source, backend)` (the default `capture_factory`)."""
+    if isinstance(source, int):
+        return cv2.VideoCapture(source, backend)
+    return cv2.VideoCapture(source, backend)
 
 
 def _backend_name(backend: int) -> str:
@@ -104,7 +112,7 @@ class WebcamCamera:
 
     def __init__(
         self,
-        device: int | str | os.PathLike = 0,
+        device: int | str | os.PathLike[str] = 0,
         width: int = 640,
         height: int = 480,
         fourcc: str = "MJPG",
@@ -122,7 +130,7 @@ class WebcamCamera:
         read_timeout_s: float = 0.5,
         close_timeout_s: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
-        capture_factory: Callable[[int | str, int], cv2.VideoCapture] = cv2.VideoCapture,
+        capture_factory: Callable[[int | str, int], cv2.VideoCapture] = _open_capture,
     ) -> None:
         if len(fourcc) != 4:
             raise ValueError(f"fourcc must be 4 characters, e.g. 'MJPG', got {fourcc!r}")
@@ -130,12 +138,9 @@ class WebcamCamera:
             raise ValueError("warmup_frames must be >= 0, stale_timeout_s > 0, reopen_initial_delay_s >= 0")
         self.device = device
         is_file = not isinstance(device, int) and _video_index(device) is None
+        index = None if isinstance(device, int) else _video_index(device)
         self._source: int | str = (
-            device
-            if isinstance(device, int)
-            else _video_index(device)
-            if _video_index(device) is not None
-            else str(Path(device))
+            device if isinstance(device, int) else index if index is not None else str(Path(device))
         )
         self.is_file = is_file
         self.width, self.height = int(width), int(height)
@@ -177,7 +182,7 @@ class WebcamCamera:
         self.actual_fourcc = ""
         self.source_fps = 0.0
 
-        self._cap = self._open()  # raises RigFault: a camera missing at start is not retried
+        self._cap: cv2.VideoCapture | None = self._open()  # raises RigFault: a camera missing at start is not retried
         self._thread = threading.Thread(target=self._run, name=f"webcam-{device}", daemon=True)
         self._thread.start()  # from here on only the reader thread touches self._cap
 
@@ -242,7 +247,7 @@ class WebcamCamera:
     def frames_read(self) -> int:
         return self._frames_read
 
-    def info(self) -> dict:
+    def info(self) -> dict[str, Any]:
         """What to store with a session: device, backend, asked and delivered format, losses."""
         return {
             "device": str(self.device),
@@ -295,7 +300,7 @@ class WebcamCamera:
             )
         try:
             # FOURCC before the size: V4L2 picks the sizes a format offers (YUYV tops out lower).
-            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*self.fourcc))
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
             if self.fps is not None:

@@ -56,7 +56,7 @@ import tty
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -497,20 +497,22 @@ class DobotEmulator:
             CommandId.PTP_JUMP_PARAMS: "_ptp_jump",
             CommandId.PTP_COMMON_PARAMS: "_ptp_common",
         }[CommandId(i)]
-        enc = {
+        # the attribute is named by the command id, so its value (and the codec's) is typed per id
+        encoders: dict[CommandId, Callable[[Any], bytes]] = {
             CommandId.HOME_PARAMS: lambda v: cmd.encode_home_params(*v),
             CommandId.PTP_JOINT_PARAMS: cmd.encode_ptp_joint_params,
             CommandId.PTP_COORDINATE_PARAMS: cmd.encode_ptp_coordinate_params,
             CommandId.PTP_JUMP_PARAMS: cmd.encode_ptp_jump_params,
             CommandId.PTP_COMMON_PARAMS: cmd.encode_ptp_common_params,
-        }[CommandId(i)]
-        dec = {
+        }
+        decoders: dict[CommandId, Callable[[bytes], object]] = {
             CommandId.HOME_PARAMS: cmd.decode_home_params,
             CommandId.PTP_JOINT_PARAMS: cmd.decode_ptp_joint_params,
             CommandId.PTP_COORDINATE_PARAMS: cmd.decode_ptp_coordinate_params,
             CommandId.PTP_JUMP_PARAMS: cmd.decode_ptp_jump_params,
             CommandId.PTP_COMMON_PARAMS: cmd.decode_ptp_common_params,
-        }[CommandId(i)]
+        }
+        enc, dec = encoders[CommandId(i)], decoders[CommandId(i)]
         if not write:
             return enc(getattr(self, attr))
         value = dec(p)
@@ -538,7 +540,7 @@ class DobotEmulator:
                 if j_start is None:
                     self._alarms.add(Alarm.PLAN_INV_CALC)
                     return self._enqueue(_Entry(0, "noop"), queued=True)
-                joints = tuple(a + b for a, b in zip(j_start, joints))
+                joints = (j_start[0] + joints[0], j_start[1] + joints[1], j_start[2] + joints[2])
             alarm = joints_alarm(joints, g)
             if alarm is not None:
                 self._alarms.add(alarm)
@@ -559,6 +561,7 @@ class DobotEmulator:
         ratio_v = max(self._ptp_common.velocity_ratio, 1e-3) / 100.0
         ratio_a = max(self._ptp_common.acceleration_ratio, 1e-3) / 100.0
         joint_moves = m in (PTPMode.MOVJ_XYZ, PTPMode.MOVJ_ANGLE, PTPMode.MOVJ_INC, PTPMode.MOVJ_XYZ_INC)
+        path: Callable[[float], np.ndarray]
         if joint_moves and j_start is not None and j_end is not None:
             js, je = np.array(j_start), np.array(j_end)
             dj = np.abs(je - js)
@@ -568,8 +571,10 @@ class DobotEmulator:
             u_speed = float(np.min(vel[moving] / dj[moving])) if moving.any() else math.inf
             u_accel = float(np.min(acc[moving] / dj[moving])) if moving.any() else math.inf
 
-            def path(u: float, js=js, je=je) -> np.ndarray:
+            def joint_path(u: float, js: np.ndarray = js, je: np.ndarray = je) -> np.ndarray:
                 return forward_kinematics(tuple(js + u * (je - js)), g)
+
+            path = joint_path
 
             length = 0.0
             if moving.any():
@@ -595,8 +600,10 @@ class DobotEmulator:
             u_speed = v / length if length > 1e-9 else math.inf
             u_accel = a / length if length > 1e-9 else math.inf
 
-            def path(u: float, pts=pts, legs=legs) -> np.ndarray:
+            def line_path(u: float, pts: np.ndarray = pts, legs: np.ndarray = legs) -> np.ndarray:
                 return _polyline(pts, legs, u)
+
+            path = line_path
 
         entry = _Entry(
             0,
@@ -865,7 +872,7 @@ def _polyline(pts: np.ndarray, legs: np.ndarray, u: float) -> np.ndarray:
     return pts[-1].copy()
 
 
-def serve(config: EmulatorConfig | None = None, *, out=None) -> int:
+def serve(config: EmulatorConfig | None = None, *, out: TextIO | None = None) -> int:
     """Run an emulated Magician on a new pty until SIGINT or SIGTERM. The first line printed is
     ``dobot: <pty path>``; point any Dobot client at that path (115200 baud, 8N1)."""
     out = out or sys.stdout

@@ -37,7 +37,7 @@ class EmulatorPort:
     `is_open`) whose other end is `emulator.request` at the clock's time. Pass `open_port` to
     `DobotLink` / `DobotSlave`."""
 
-    def __init__(self, emulator: DobotEmulator, clock: ManualClock, *, idle_step_s: float = 0.001):
+    def __init__(self, emulator: DobotEmulator, clock: ManualClock, *, idle_step_s: float = 0.001) -> None:
         self.emulator = emulator
         self.clock = clock
         self.idle_step_s = float(idle_step_s)

@@ -384,7 +384,9 @@ class DobotSlave:
         with self._lock:
             start = self._pose.position_mm if self._pose is not None else target
         timeout = 2.0 + 2.0 * float(np.linalg.norm(target - start)) / speed
-        self._run_queued(lambda: self._link.cp_cmd(*target, speed, mode=CPMode.ABSOLUTE), timeout, "move_to")
+        self._run_queued(
+            lambda: self._link.cp_cmd(target[0], target[1], target[2], speed, mode=CPMode.ABSOLUTE), timeout, "move_to"
+        )
 
     def set_suction_cup(self, on: bool) -> None:
         """Switch the suction cup pump on or off (immediately, not queued)."""
@@ -649,7 +651,7 @@ class DobotSlave:
         if segment is not None:
             dist = float(np.linalg.norm(segment))
             speed = min(max(dist / max(self._cycle_s, 1e-3), 0.5), cfg.max_speed_mm_s)
-            requests.append(cmd.cp_cmd_request(*segment, speed))
+            requests.append(cmd.cp_cmd_request(segment[0], segment[1], segment[2], speed))
         if poll_alarms:
             requests += [cmd.get_alarms_request(), cmd.left_space_request()]
         t0 = self._clock()

@@ -12,6 +12,7 @@ import ctypes
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,7 +115,9 @@ class TouchDevice:
         self._scheduler_started = False
         self._closed = False
         self._closing = False
-        self._latest: tuple[float, float, float, float, float, float, int, float] | None = None
+        # the servo's newest sample: position x, y, z (mm), velocity x, y, z (mm/s), buttons,
+        # time (s, perf_counter), rendered force x, y, z (N)
+        self._latest: tuple[float, float, float, float, float, float, int, float, float, float, float] | None = None
         self._servo_error: tuple[int, int, int] | None = None
         self._warnings: dict[int, int] = {}  # HD warning code -> times seen (servo thread)
         self._servo_exception: BaseException | None = None
@@ -369,7 +372,7 @@ class TouchDevice:
                 time.sleep(0.001)
         failures: list[HDError] = []
 
-        def step(operation: str, call) -> None:
+        def step(operation: str, call: Callable[[], None]) -> None:
             call()
             errors = hd.pop_errors()
             if errors:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util  # find_library runs ldconfig when called, not on import
 import os
+from collections.abc import Callable
 
 from tahsc.rig.touch.errors import HDError, TouchUnavailable
 
@@ -193,12 +194,48 @@ def find_hd_library(path: str | os.PathLike[str] | None = None) -> str:
     )
 
 
+_Doubles = ctypes.Array[ctypes.c_double]
+"""A ctypes double buffer, `(ctypes.c_double * n)()`."""
+
+
+class _Functions:
+    """The functions called inside the servo callback, bound through PyDLL (`HDLibrary.servo`)."""
+
+    hdBeginFrame: Callable[[int], None]
+    hdEndFrame: Callable[[int], None]
+    hdGetDoublev: Callable[[int, _Doubles], None]
+    hdGetIntegerv: Callable[[int, object], None]
+    """(pname, a pointer to a c_int: `ctypes.byref(c_int)`)"""
+    hdSetDoublev: Callable[[int, _Doubles], None]
+    hdGetError: Callable[[], HDErrorInfo]
+    hdDisable: Callable[[int], None]
+
+
 class HDLibrary:
     """The libHD functions the Touch driver uses, with OpenHaptics' C signatures.
 
-    Attributes named like the C functions (`hd.hdInitDevice(None)`). Those in `servo` are the same
-    functions bound so that they keep the GIL, for use inside the servo callback only.
+    Attributes named like the C functions (`hd.hdInitDevice(None)`), declared below with the
+    Python types ctypes converts their arguments from and results to (`_SIGNATURES`). Those in
+    `servo` are the same functions bound so that they keep the GIL, for use inside the servo
+    callback only.
     """
+
+    hdInitDevice: Callable[[bytes | None], int]
+    hdDisableDevice: Callable[[int], None]
+    hdBeginFrame: Callable[[int], None]
+    hdEndFrame: Callable[[int], None]
+    hdGetError: Callable[[], HDErrorInfo]
+    hdGetErrorString: Callable[[int], bytes | None]
+    hdEnable: Callable[[int], None]
+    hdDisable: Callable[[int], None]
+    hdGetDoublev: Callable[[int, _Doubles], None]
+    hdGetIntegerv: Callable[[int, object], None]
+    hdSetDoublev: Callable[[int, _Doubles], None]
+    hdStartScheduler: Callable[[], None]
+    hdStopScheduler: Callable[[], None]
+    hdScheduleAsynchronous: Callable[[object, int | None, int], int]
+    """(an `HDSchedulerCallback`, user data, priority) -> the schedule's handle"""
+    hdUnschedule: Callable[[int], None]
 
     def __init__(self, path: str) -> None:
         """Load libHD from `path` (a file path or a soname). Raises TouchUnavailable."""
@@ -225,14 +262,14 @@ class HDLibrary:
 
     def error_text(self, code: int) -> str:
         """hdGetErrorString for `code`, as str."""
-        raw = self.hdGetErrorString(code)  # type: ignore[attr-defined]
+        raw = self.hdGetErrorString(code)
         return raw.decode("utf-8", "replace") if raw else "no description"
 
     def pop_errors(self, limit: int = 16) -> list[HDErrorInfo]:
         """Drain the HD error stack (most recent first), up to `limit` entries."""
-        errors = []
+        errors: list[HDErrorInfo] = []
         for _ in range(limit):
-            info = self.hdGetError()  # type: ignore[attr-defined]
+            info = self.hdGetError()
             if info.errorCode == HD_SUCCESS:
                 break
             errors.append(info)
@@ -260,11 +297,7 @@ class HDLibrary:
             raise self.make_error(operation, errors[0], more=len(errors) - 1)
 
 
-class _Functions:
-    """A plain namespace for bound C functions."""
-
-
-def _bind(lib: ctypes.CDLL, name: str, restype: object, argtypes: list[object], path: str):
+def _bind(lib: ctypes.CDLL, name: str, restype: object, argtypes: list[object], path: str) -> object:
     try:
         fn = getattr(lib, name)
     except AttributeError:
