@@ -46,11 +46,12 @@ def detector_identity(detector: TaskDetector) -> dict[str, Any]:
     and the VGG16 weights: `{"source": "random", "seed": s}` or `{"source": "file", "sha256": h}`
     (never the file's path, which differs between computers)."""
     info = detector.weights_info
-    weights = (
-        {"source": "random", "seed": int(info["seed"])}
-        if info["source"] == "random"
-        else {"source": "file", "sha256": str(info["sha256"])}
-    )
+    if info["source"] == "random":
+        seed = info["seed"]
+        assert isinstance(seed, int)  # random weights: the detector records the int seed it drew them with
+        weights: dict[str, Any] = {"source": "random", "seed": int(seed)}
+    else:
+        weights = {"source": "file", "sha256": str(info["sha256"])}
     return {
         "mode": detector.mode,
         "feature_dim": int(detector.feature_dim),
@@ -216,7 +217,13 @@ class EngineCamera:
         def task(info: dict) -> np.ndarray:  # called once per episode, at its start
             frame = info.get("first_frame")
             if frame is None:
-                frame = self.ctx.rig.camera.frame()
+                camera = self.ctx.rig.camera
+                if camera is None:  # open() refuses a camera study on a rig without one
+                    raise EngineError(
+                        f"{self.ctx.subject}: the camera task source needs the episode's first "
+                        f"frame, and the {self.ctx.participant.rig_name} rig has no camera"
+                    )
+                frame = camera.frame()
             feats = source.episode_features(("engine-episode", next(_TASK_KEYS)), frame)
             self.task_frame = (np.asarray(frame), feats)
             return np.asarray(feats, dtype=np.float64)
@@ -288,8 +295,10 @@ class EngineCamera:
         agent, config = ctrl.agent, ctrl.config
         if from_policy_zero:
             ti = agent.actor.task_input
+            assert ti is not None  # a camera study's controller has a task input (feature_dim > 0)
             agent.set_feature_statistics(ti.feat_mean.numpy(), ti.feat_std.numpy())
             for net in (agent.critic, agent.critic_target):
+                assert net.task_input is not None  # as the actor's
                 net.task_input.head.load_state_dict(ti.head.state_dict())
         else:
             if len(feats) < 2:

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from tahsc.controller.episode import EpisodeConfig, run_episode
+from tahsc.controller.episode import EpisodeConfig, Policy, run_episode
 from tahsc.protocol.schema import Protocol, load_protocol
 from tahsc.protocol.seeds import derive_seed
 from tahsc.rig.demos import DemoSet
@@ -69,7 +69,7 @@ class PathField:
         n = float(np.linalg.norm(t))
         return t / n if n > 0 else np.zeros(3)
 
-    def policy(self, direction: int, omega_mm: float):
+    def policy(self, direction: int, omega_mm: float) -> Policy:
         """The field as an episode policy: observation -> action (the haptic tip is obs[3:6])."""
         return lambda obs: self.action(direction, np.asarray(obs[3:6]) * omega_mm)
 
@@ -109,7 +109,7 @@ def episodes_before_post(protocol: Protocol) -> int:
         if stage.name == "post":
             break
         for b in stage.blocks:
-            tests = b.epochs // b.test_every if getattr(b, "train", False) and b.test_every else 0
+            tests = b.epochs // b.test_every if b.train and b.test_every else 0
             n += 2 * (b.epochs + tests)
     return n
 
@@ -156,8 +156,7 @@ def ceiling_table(
     if isinstance(epochs, bool) or not isinstance(epochs, (int, np.integer)) or epochs < 1:
         raise ValueError(f"the ceiling needs at least 1 epoch per assistance, got {epochs!r}")
     if spread is None:  # the protocol's [simulation] spread, as protocol.study.protocol_spread
-        spread = getattr(protocol.simulation, "spread", None)
-        spread = DEFAULT_SPREAD if spread is None else spread
+        spread = DEFAULT_SPREAD if protocol.simulation.spread is None else protocol.simulation.spread
     population = Population(seed=int(seed), spread=spread, around=tuple(around))
     episode = protocol.train_config().episode
     n_demos = protocol.familiarization.demos_per_direction
@@ -213,7 +212,7 @@ def ceiling_figure(table: pd.DataFrame) -> Figure:
         ax.bar(x + (k - 1) * width, table[col], width, label=labels[col], color=colours[col])
     top = float(table[list(labels)].to_numpy().max()) if len(table) else 1.0
     for xi, gain in zip(x, table["personal_gain_s"]):
-        ax.text(xi, top * 1.03, f"{gain:+.2f}", ha="center", va="bottom", fontsize=8)
+        ax.text(float(xi), top * 1.03, f"{gain:+.2f}", ha="center", va="bottom", fontsize=8)
     ax.set_ylim(0, top * 1.18)
     ax.set_xticks(x, table["subject"])
     ax.set_ylabel("mean epoch time (s)")

@@ -56,8 +56,18 @@ class Checkpoint:
 
 
 def global_rng_states() -> tuple[list[Any], list[Any]]:
-    """numpy's and python's global RNG states as JSON-ready lists."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    """numpy's and python's global RNG states as JSON-ready lists (numpy's global generator must
+    be its legacy MT19937: another one has no legacy state tuple to record)."""
+    generator = np.random.get_bit_generator()  # type: ignore[attr-defined]  # numpy's stub imports it, leaves it out of __all__
+    if not isinstance(generator, np.random.MT19937):
+        raise CheckpointError(
+            f"numpy's global random generator is {type(generator).__name__}, not the legacy "
+            "MT19937 whose state the engine's checkpoint records (np.random.set_bit_generator "
+            "replaced it): leave numpy's global generator as numpy starts it"
+        )
+    numpy_state = np.random.get_state()
+    assert isinstance(numpy_state, tuple)  # MT19937's legacy state (a dict is another generator's)
+    kind, keys, pos, has_gauss, cached = numpy_state
     version, internal, gauss = random.getstate()
     return [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)], [version, list(internal), gauss]
 

@@ -257,13 +257,14 @@ class SubjectEngine:
                 )
         if active is None:
             finished = [
-                s
+                (s["id"], state)
                 for s in store.list_sessions(self.subject, study=self.study)
-                if s["status"] == "finished" and s["engine_state"].get("finished")
+                if s["status"] == "finished"
+                and (state := self._stored_state(s["id"], s["engine_state"])) is not None
+                and state.finished
             ]
             if finished:
-                ctx.session_id = finished[-1]["id"]
-                ctx.state = self._load_state(ctx.session_id, finished[-1]["engine_state"])
+                ctx.session_id, ctx.state = finished[-1]
                 ctx.slots = plan_slots(ctx.state.plan)
                 self.status = EngineStatus.FINISHED
                 return self.status
@@ -309,6 +310,13 @@ class SubjectEngine:
             )
         try:
             return EngineState.from_dict(stored, f"session {sid} of {self.subject}")
+        except EngineStateError as e:
+            raise EngineError(str(e)) from e
+
+    def _stored_state(self, sid: int, stored: dict[str, Any]) -> EngineState | None:
+        """A session's stored state, None for a session this engine did not start."""
+        try:
+            return EngineState.read_stored(stored, f"session {sid} of {self.subject}")
         except EngineStateError as e:
             raise EngineError(str(e)) from e
 
@@ -426,9 +434,10 @@ class SubjectEngine:
                     self.pause()
                     break
                 result = self.next_episode(should_stop=should_stop, on_step=on_step)
-                if self.status == EngineStatus.AWAITING_LABEL:
+                after = self._current_status()
+                if after == EngineStatus.AWAITING_LABEL:
                     self.submit_label(labeller(result))
-                elif result.info.get("stopped") and self.status == EngineStatus.READY:
+                elif result.info.get("stopped") and after == EngineStatus.READY:
                     if on_episode is not None and self.last_record is not None:
                         on_episode(self.last_record)
                     self.pause()
@@ -439,6 +448,11 @@ class SubjectEngine:
             if self.status in (EngineStatus.READY, EngineStatus.AWAITING_LABEL):
                 self.pause()
             raise
+        return self.status
+
+    def _current_status(self) -> EngineStatus:
+        """`status` as it is now, for a check after a call that moved the state machine (a type
+        checker keeps `self.status` narrowed by the loop's check across such a call)."""
         return self.status
 
     # ---- state -------------------------------------------------------------------------------

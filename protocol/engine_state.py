@@ -247,6 +247,16 @@ class EngineState:
                 "restore the store from a backup, or abort the session"
             ) from e
 
+    @classmethod
+    def read_stored(cls, d: dict[str, Any], where: str = "engine state") -> EngineState | None:
+        """A session's stored state (`Store.get_engine_state`, a session row's `engine_state`)
+        as `from_dict` reads it, or None for a session this engine did not start (no
+        `engine: tahsc-engine/1` key, e.g. the empty state of a session opened through the store
+        alone). A damaged or newer state of this engine's is refused (`from_dict`)."""
+        if d.get("engine") != ENGINE_FORMAT:
+            return None
+        return cls.from_dict(d, where)
+
     def with_changes(self, **changes: Any) -> EngineState:
         """A copy with `changes` (dataclasses.replace)."""
         return replace(self, **changes)

@@ -30,7 +30,6 @@ The fit reads the store (never writes it) and is stored as DIR/fits/<study>/<cod
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import sys
@@ -47,7 +46,8 @@ from scipy import optimize, stats
 
 from tahsc.controller.episode import EpisodeConfig, run_episode
 from tahsc.controller.noise import ARProcess
-from tahsc.files import atomic_write, code_version
+from tahsc.files import atomic_write, code_version, sha256_hex
+from tahsc.protocol.engine_state import DemosRef, EngineState
 from tahsc.protocol.plan import ROLE_SUBJECT, plan_slots, subject_index, subject_plan
 from tahsc.protocol.schema import Protocol, load_protocol, parse_protocol, shipped_protocol
 from tahsc.rig.demos import DemoSet, DemoStyle, TaskGeometry, speed_profile
@@ -55,6 +55,7 @@ from tahsc.rig.sim import SimConfig
 from tahsc.rig.simulated_subject import Population, SimulatedSubject, SubjectTraits
 from tahsc.subjects import NotFoundError, Store, open_store
 from tahsc.subjects.tables import episodes_table, samples_table
+from tahsc.vocabulary import Samples
 
 FIT_FORMAT = "tahsc-subject-fit/1"
 FITS_DIR = "fits"
@@ -737,10 +738,10 @@ def twin_check(
 
 
 # ---- reading the store ---------------------------------------------------------------------------
-def _load_demos(store: Store, ref: dict[str, Any], code: str) -> DemoSet:
-    path = store.data_dir / ref["path"]
+def _load_demos(store: Store, ref: DemosRef, code: str) -> DemoSet:
+    path = store.data_dir / ref.path
     data = path.read_bytes() if path.exists() else b""
-    if hashlib.sha256(data).hexdigest() != ref["sha256"]:
+    if sha256_hex(data) != ref.sha256:
         raise RuntimeError(
             f"demonstrations file {path} of {code} is missing or does not match its "
             "recorded sha256; restore it from a backup, then fit again"
@@ -790,21 +791,24 @@ def read_recordings(store: Store, study: str, code: str) -> tuple[Recordings, li
             f"{todo}"
         )
     pushed = ok[ok["mean_force"] > 0.0]
-    demo_sets, paths, set_of = [], [], {}
+    demo_sets: list[DemoSet] = []
+    paths: list[str] = []
+    set_of: dict[int, int] = {}
+    states: dict[int, EngineState | None] = {}
     for number in sorted(set(free["session"]) | set(pushed["session"])):
-        state = store.get_engine_state(sessions[number]["id"])
-        ref = state.get("demos")
-        if not ref:
+        sid = sessions[number]["id"]
+        states[number] = state = EngineState.read_stored(store.get_engine_state(sid), f"session {sid} of {code}")
+        ref = None if state is None else state.demos
+        if ref is None:
             raise ValueError(
                 f"session {number} of {code} recorded no demonstrations; a fit needs "
                 "the familiarization's demonstrations"
             )
         set_of[number] = len(demo_sets)
         demo_sets.append(_load_demos(store, ref, code))
-        paths.append(str(ref["path"]))
-    simulated = bool(
-        store.get_engine_state(sessions[int(free["session"].iloc[0])]["id"]).get("participant", {}).get("simulated")
-    )
+        paths.append(ref.path)
+    first = states[int(free["session"].iloc[0])]
+    simulated = first is not None and bool(first.participant.get("simulated"))
     samples = samples_table(store, list(free["episode_id"]) + list(pushed["episode_id"]))
     by_id = {eid: g for eid, g in samples.groupby("episode_id")}
 
@@ -932,7 +936,9 @@ def simulate_recordings(
     rig = subject.make_rig(demos, seed=_twin_seed(seed, traits.index, 3))
     noise = ARProcess(config.ar_order, config.ar_alpha, 3, seed=_twin_seed(seed, traits.index, 4))
     plan = subject_plan(protocol, ROLE_SUBJECT, traits.index, seed)
-    free, pushed, done = [], [], 0
+    free: list[Recording] = []
+    pushed: list[Recording] = []
+    done = 0
     for slot in plan_slots(plan):
         if slot.train_block and not simulate_training:
             done += 1
@@ -953,9 +959,9 @@ def simulate_recordings(
                 slot.direction,
                 done,
                 0,
-                s[:, 1:4].copy(),
-                s[:, 4:7].copy(),
-                s[:, 7:10].copy(),
+                s[:, Samples.HAPTIC_POS].copy(),
+                s[:, Samples.HAPTIC_VEL].copy(),
+                s[:, Samples.FORCE].copy(),
                 r.duration_s,
                 (1, slot.stage, slot.block, slot.epoch),
             )

@@ -31,11 +31,15 @@ class Participant(Protocol):
     `describe` are what the engine and the operator's app call on every participant; a
     participant without a device (the simulator) implements them as no-ops."""
 
-    rig_name: str
-    """Stored with the session: `sim`, `emulated` or `real` (a `RigKind` value)."""
+    @property
+    def rig_name(self) -> str:
+        """Stored with the session: `sim`, `emulated` or `real` (a `RigKind` value)."""
+        ...
 
-    has_camera: bool
-    """The rig has a scene camera (the camera task source needs one)."""
+    @property
+    def has_camera(self) -> bool:
+        """The rig has a scene camera (the camera task source needs one)."""
+        ...
 
     should_stop: Callable[[], bool] | None
     """The familiarization recording's stop test (the app's pause), set by `observe`."""

@@ -173,10 +173,10 @@ class Policies:
             pid = ctx.s.policy_zero_id or self.policy_zero_id()
             ctx.update(policy_zero_id=pid)
             return self.load(pid), pid, None
-        pid = ctx.s.own_policy_id
-        if pid is None:
+        own = ctx.s.own_policy_id
+        if own is None:
             raise EngineError(f"{ctx.subject} has no policy of their own yet (training not done)")
-        return self.load(pid), pid, None
+        return self.load(own), own, None
 
     # ---- the training controller -------------------------------------------------------------
     def block(self, slot: Slot) -> dict[str, Any]:

@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from queue import Queue
 
 import numpy as np
 import pandas as pd
@@ -249,7 +250,7 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _run_shard(args: tuple[str, str, object]) -> dict[str, object]:
+def _run_shard(args: tuple[str, str, Queue[tuple[str, int]] | None]) -> dict[str, object]:
     """Worker: run (or continue) one shard, reporting its slots done on the queue."""
     data, name, queue = args
     _one_thread()

@@ -15,16 +15,17 @@ import typing
 from dataclasses import fields, is_dataclass, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic_core import ErrorDetails
 
 from tahsc.controller.training import TrainConfig
 from tahsc.rig.sim import SimConfig
 from tahsc.subjects import SUBJECT_CODE_RULE, validate_subject_code
 from tahsc.vocabulary import TaskSource
 
-FORMAT = "tahsc-protocol/1"
+FORMAT: Final = "tahsc-protocol/1"
 CONDITIONS = ("none", "policy-zero", "own")
 TEST_STAGES = ("pre", "post")
 STAGE_ORDER = ("pre", "training", "post")
@@ -213,7 +214,7 @@ def _dotted(loc: tuple[Any, ...]) -> str:
     return out or "(top level)"
 
 
-def _problem(err: dict[str, Any]) -> str:
+def _problem(err: ErrorDetails) -> str:
     kind, ctx, got = err["type"], err.get("ctx") or {}, err.get("input")
     if kind == "extra_forbidden":
         return "unknown field (check the spelling; see protocol/protocols/paper.toml for the fields)"

@@ -24,8 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from tahsc.files import atomic_write
-from tahsc.protocol.engine import EpisodeRecord, SubjectEngine
-from tahsc.protocol.participant import SimulatedParticipant
+from tahsc.protocol.engine import EngineStatus, EpisodeRecord, SubjectEngine
+from tahsc.protocol.engine_state import EngineState
+from tahsc.protocol.participant import Participant, SimulatedParticipant
 from tahsc.protocol.plan import (
     ROLE_POLICY_ZERO,
     ROLE_SUBJECT,
@@ -59,7 +60,7 @@ class StudySummary:
     study: str
     subjects: list[str]
     """Subject 0, then the simulated subjects, in run order."""
-    statuses: dict[str, str]
+    statuses: dict[str, EngineStatus]
     """Each subject's engine status after the run (subjects after an unfinished one: absent)."""
     rig: RigKind
     complete: bool
@@ -384,7 +385,9 @@ def study_progress(store: Store, study: str, codes: list[str]) -> tuple[int, int
         except NotFoundError:
             sessions = []
         if sessions:
-            done += min(int(sessions[-1]["engine_state"].get("cursor", 0)), n)
+            last = sessions[-1]
+            state = EngineState.read_stored(last["engine_state"], f"session {last['id']} of {code}")
+            done += 0 if state is None else min(state.cursor, n)
     return done, total
 
 
@@ -447,7 +450,7 @@ def _run_one(
     if progress is not None:
         progress("", None, done, total)
     t0 = time.perf_counter()
-    statuses = {}
+    statuses: dict[str, EngineStatus] = {}
     try:
         rig = RigKind.parse(plan.get("rig", RigKind.SIMULATOR))
     except ValueError:
@@ -457,7 +460,7 @@ def _run_one(
     around = plan_around(plan)
     for code in codes:
         if rig == RigKind.SIMULATOR:
-            participant: Any = make_participant(protocol, int(row["seed"]), code, around=around)
+            participant: Participant = make_participant(protocol, int(row["seed"]), code, around=around)
         else:
             participant = make_rig_participant(protocol, int(row["seed"]), code, RigConfig(kind=rig), around=around)
         engine = SubjectEngine(store, name, code, participant)
