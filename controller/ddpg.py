@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from tahsc.controller.networks import Actor, Critic
+from tahsc.controller.networks import Actor, Critic, TaskInput
 from tahsc.controller.replay import ReplayBuffer
 
 
@@ -65,14 +66,30 @@ class DDPGConfig:
     'separate': actor and critic each train their own head with their own loss."""
 
 
+def task_input_of(net: Actor | Critic) -> TaskInput:
+    """A network's camera task input (its features' standardisation and task head); a clear error
+    for a network without camera features (feature_dim 0, the given task source)."""
+    if net.task_input is None:
+        raise ValueError(
+            "this DDPG learner has no camera features (feature_dim 0, the given task source): "
+            "it has no task head or feature statistics; build it with feature_dim > 0 for the camera task source"
+        )
+    return net.task_input
+
+
+SnapshotTask = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""An `ActorSnapshot`'s task input: (positions' length, feature mean, feature std, the task head's
+weight transposed, its bias)."""
+
+
 class ActorSnapshot:
     """The actor's weights copied into numpy for single-observation inference: a 400-300 MLP on one
     observation is faster in plain numpy than through torch's dispatcher. Refreshed whenever the
     actor changes (after each episode's updates)."""
 
-    def __init__(self, actor: Actor):
+    def __init__(self, actor: Actor) -> None:
         sd = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in actor.state_dict().items()}
-        self.task = None
+        self.task: SnapshotTask | None = None
         if actor.task_input is not None:
             ti = actor.task_input
             self.task = (
@@ -96,8 +113,8 @@ class ActorSnapshot:
         u = h @ self.w3 + self.b3
         if self.squash == "tanh":
             return np.tanh(u)
-        n = float(np.sqrt(u @ u))
-        return u * (np.tanh(n) / max(n, 1e-6))
+        norm = float(np.sqrt(u @ u))
+        return u * (np.tanh(norm) / max(norm, 1e-6))
 
 
 class DDPG:
@@ -111,7 +128,7 @@ class DDPG:
         seed: int = 0,
         feature_dim: int = 0,
         task_dim: int = 1,
-    ):
+    ) -> None:
         """feature_dim > 0: the last feature_dim entries of the observation are camera features,
         turned into the task code by a dense task head in each network (trained by its loss)."""
         self.config = c = config or DDPGConfig()
@@ -122,11 +139,12 @@ class DDPG:
         self.critic = Critic(obs_dim, act_dim, c.hidden, feature_dim, task_dim)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self._shared_head = None
-        actor_train = list(self.actor.parameters())
+        # (the actor's task head, the critic's): the actor's copy follows the critic's head
+        self._shared_head: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
+        actor_train: list[torch.Tensor] = list(self.actor.parameters())
         if feature_dim > 0 and c.task_head_owner == "critic":
-            head_a = list(self.actor.task_input.head.parameters())
-            self._shared_head = (head_a, list(self.critic.task_input.head.parameters()))
+            head_a: list[torch.Tensor] = list(task_input_of(self.actor).head.parameters())
+            self._shared_head = (head_a, list(task_input_of(self.critic).head.parameters()))
             ids = {id(p) for p in head_a}
             actor_train = [p for p in actor_train if id(p) not in ids]
             with torch.no_grad():
@@ -134,10 +152,10 @@ class DDPG:
         elif feature_dim > 0 and c.task_head_owner != "separate":
             raise ValueError(f"task_head_owner must be 'critic' or 'separate', not {c.task_head_owner!r}")
         self.actor_opt = torch.optim.Adam(actor_train, lr=c.actor_lr, fused=True)
-        self.head_opt = None
+        self.head_opt: torch.optim.AdamW | None = None
         if feature_dim > 0:
             # the critic's task head has an optimizer of its own (its own kind and learning rate)
-            head = list(self.critic.task_input.head.parameters())
+            head = list(task_input_of(self.critic).head.parameters())
             head_ids = {id(p) for p in head}
             self.critic_opt = torch.optim.Adam(
                 [p for p in self.critic.parameters() if id(p) not in head_ids], lr=c.critic_lr, fused=True
@@ -146,19 +164,22 @@ class DDPG:
             self.head_opt = torch.optim.AdamW(head, lr=lr, weight_decay=c.task_head_weight_decay, fused=True)
         else:
             self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr, fused=True)
-        self._critic_opts = [self.critic_opt] + ([self.head_opt] if self.head_opt is not None else [])
+        self._critic_opts: list[torch.optim.Optimizer] = [self.critic_opt]
+        if self.head_opt is not None:
+            self._critic_opts.append(self.head_opt)
         self.buffer = ReplayBuffer(obs_dim, act_dim, c.buffer_size, seed=seed, feature_dim=feature_dim)
         self._actor_params = actor_train
-        self._critic_params = list(self.critic.parameters())
+        self._critic_params: list[torch.Tensor] = list(self.critic.parameters())
         self.task_aux = feature_dim > 0 and c.task_aux_weight > 0
         if self.task_aux:
             self._aux_feats = torch.zeros(0, feature_dim)
             self._aux_targets = torch.zeros(0, 3)
             self._aux_codes = torch.zeros(0, task_dim)
             self._aux_gen = torch.Generator().manual_seed(seed + 30_000)
-        self._pairs = (
-            list(self.actor_target.parameters()) + list(self.critic_target.parameters()),
-            list(self.actor.parameters()) + self._critic_params,
+        # (target parameters, online parameters), for the soft update
+        self._pairs: tuple[list[torch.Tensor], list[torch.Tensor]] = (
+            [*self.actor_target.parameters(), *self.critic_target.parameters()],
+            [*self.actor.parameters(), *self._critic_params],
         )
         self.updates = 0
         self.snapshot = ActorSnapshot(self.actor)
@@ -168,8 +189,9 @@ class DDPG:
         m = torch.as_tensor(mean, dtype=torch.float32)
         s = torch.as_tensor(np.maximum(std, 1e-6), dtype=torch.float32)
         for net in (self.actor, self.critic, self.actor_target, self.critic_target):
-            net.task_input.feat_mean.copy_(m)
-            net.task_input.feat_std.copy_(s)
+            ti = task_input_of(net)
+            ti.feat_mean.copy_(m)
+            ti.feat_std.copy_(s)
         self.refresh_snapshot()
 
     def add_task_example(self, features: np.ndarray, displacement: np.ndarray) -> None:
@@ -197,18 +219,23 @@ class DDPG:
         the unassisted episodes seen so far); the actor's copy follows."""
         if not self.task_aux or len(self._aux_feats) < 2:
             return
+        head_opt = self.head_opt
+        assert head_opt is not None  # task_aux implies camera features, which have the head's optimizer
         for _ in range(steps):
-            loss = self._aux_loss()
-            self.head_opt.zero_grad(set_to_none=True)
-            loss.backward(inputs=list(self.critic.task_input.head.parameters()))
-            self.head_opt.step()
+            loss = self._aux_minibatch_loss()
+            head_opt.zero_grad(set_to_none=True)
+            loss.backward(inputs=list(task_input_of(self.critic).head.parameters()))
+            head_opt.step()
         if self._shared_head is not None:
             with torch.no_grad():
                 torch._foreach_copy_(*self._shared_head)
-        heads = [(self.actor_target, self.actor), (self.critic_target, self.critic)]
+        heads: list[tuple[Actor | Critic, Actor | Critic]] = [
+            (self.actor_target, self.actor),
+            (self.critic_target, self.critic),
+        ]
         with torch.no_grad():
             for target, online in heads:
-                target.task_input.head.load_state_dict(online.task_input.head.state_dict())
+                task_input_of(target).head.load_state_dict(task_input_of(online).head.state_dict())
         self.refresh_snapshot()
 
     def _aux_loss(self) -> torch.Tensor | float:
@@ -216,10 +243,14 @@ class DDPG:
         code (`_code_targets`: where the user went in that episode)."""
         if not self.task_aux or len(self._aux_feats) < 2:
             return 0.0
+        return self._aux_minibatch_loss()
+
+    def _aux_minibatch_loss(self) -> torch.Tensor:
+        """`_aux_loss` on one minibatch of the episodes so far (task_aux, and at least 2 of them)."""
         target = self._aux_codes
         n = len(self._aux_feats)
         idx = torch.randint(n, (min(self.config.task_aux_batch, n),), generator=self._aux_gen)
-        ti = self.critic.task_input
+        ti = task_input_of(self.critic)
         code = ti.head((self._aux_feats[idx] - ti.feat_mean) / ti.feat_std)
         return self.config.task_aux_weight * F.mse_loss(code, target[idx])
 
@@ -228,6 +259,7 @@ class DDPG:
         return self.snapshot(obs)
 
     def refresh_snapshot(self) -> None:
+        """Copy the actor's current weights into the numpy snapshot `act` uses."""
         self.snapshot = ActorSnapshot(self.actor)
 
     def update(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -278,7 +310,9 @@ class DDPG:
         excess = (torch.linalg.vector_norm(u, dim=-1) if c.squash == "radial" else u.abs()) - c.preactivation_limit
         return c.preactivation_penalty * torch.relu(excess).square().mean()
 
-    def _losses_simultaneous(self, s, a, y):
+    def _losses_simultaneous(
+        self, s: torch.Tensor, a: torch.Tensor, y: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Critic and actor losses from one pass of the critic's state pathway (pre-step critic)."""
         cr = self.critic
         obs = cr.task_input(s) if cr.task_input is not None else s
@@ -299,7 +333,8 @@ class DDPG:
         self.refresh_snapshot()
 
     # --- checkpoints: everything needed to continue exactly where training stopped
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
+        """The checkpoint: networks, targets, optimizers, replay buffer, counters, RNG states."""
         return {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
@@ -322,7 +357,8 @@ class DDPG:
             ),
         }
 
-    def load_state_dict(self, sd: dict) -> None:
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        """Continue exactly where the checkpoint `state_dict` gave stopped."""
         self.actor.load_state_dict(sd["actor"])
         self.critic.load_state_dict(sd["critic"])
         self.actor_target.load_state_dict(sd["actor_target"])
@@ -341,5 +377,6 @@ class DDPG:
         torch.set_rng_state(sd["torch_rng"])
         self.refresh_snapshot()
 
-    def hyperparameters(self) -> dict:
+    def hyperparameters(self) -> dict[str, Any]:
+        """The `DDPGConfig` as a dict (stored with a policy)."""
         return asdict(self.config)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from tahsc.vocabulary import OUTCOMES, SAMPLE_VALUE_COLUMNS, Outcome, Samples
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps one observation to an action in the unit ball (force / f_max)."""
 
-TaskFn = Callable[[dict], np.ndarray]
+TaskFn = Callable[[dict[str, Any]], np.ndarray]
 """A task source: called once at an episode's start with the rig's setup info, returns the task
 code (e.g. the camera features of the episode's first frame)."""
 
@@ -67,21 +68,26 @@ class EpisodeResult:
     samples: np.ndarray
     """(steps, len(SAMPLE_VALUE_COLUMNS)) in `tahsc.vocabulary.SAMPLE_VALUE_COLUMNS` order (the store's
     samples table takes it as is); columns by name with `tahsc.vocabulary.Samples`."""
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+    """The rig's setup info (arrays left out), its end-of-episode diagnostics, and why the episode
+    stopped (stopped, fault, fault_on_stop) or which force limit it used (f_max_effective_n)."""
     labelled: bool = False
 
     @property
     def episode_return(self) -> float:
+        """The sum of the episode's rewards."""
         return float(self.rew.sum())
 
     @property
     def mean_speed_mm_s(self) -> float:
+        """The mean haptic tip speed |v_H| over the episode's samples."""
         if self.steps == 0:
             return 0.0
         return float(np.linalg.norm(self.samples[:, Samples.HAPTIC_VEL], axis=1).mean())
 
     @property
     def mean_force_n(self) -> float:
+        """The mean assistive force magnitude |f_H| (as felt) over the episode's samples."""
         if self.steps == 0:
             return 0.0
         return float(np.linalg.norm(self.samples[:, Samples.FORCE], axis=1).mean())
@@ -123,7 +129,7 @@ def run_episode(
     noise: ARProcess | None = None,
     should_stop: Callable[[], bool | str | None] | None = None,
     on_step: Callable[[int, np.ndarray], None] | None = None,
-    begin_kwargs: dict | None = None,
+    begin_kwargs: dict[str, Any] | None = None,
 ) -> EpisodeResult:
     """Run one episode until the manipulator reaches the goal, the time limit, or a fault.
 
@@ -145,9 +151,15 @@ def run_episode(
     """
     max_steps = int(round(config.time_limit_s / rig.clock.period_s))
     n_obs_hint = 7
-    obs_l, act_l, rew_l, nobs_l, samp_l = [], [], [], [], []
+    obs_l: list[np.ndarray] = []
+    act_l: list[np.ndarray] = []
+    rew_l: list[float] = []
+    nobs_l: list[np.ndarray] = []
+    samp_l: list[np.ndarray] = []
     tel = config.teleop
-    outcome, timeout, info = Outcome.UNSUCCESSFUL.value, False, {}
+    outcome: str = Outcome.UNSUCCESSFUL.value
+    timeout = False
+    info: dict[str, Any] = {}
     f_max = effective_force_limit(config.f_max_n, rig.master.limits)
     if f_max != config.f_max_n:
         info["f_max_effective_n"] = f_max

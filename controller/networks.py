@@ -17,7 +17,7 @@ def radial_squash(u: torch.Tensor) -> torch.Tensor:
     """a = u tanh(|u|) / |u|: smooth, direction-preserving, |a| < 1 (docs/decisions.md, "Force limiting")."""
     n = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
     # tanh(n)/n -> 1 as n -> 0; the clamp keeps the gradient finite at u = 0
-    return u * (torch.tanh(n) / n.clamp_min(1e-6))
+    return torch.mul(u, torch.tanh(n) / n.clamp_min(1e-6))
 
 
 def _final_init(layer: nn.Linear, bound: float = 3e-3) -> None:
@@ -32,7 +32,12 @@ class TaskInput(nn.Module):
     code by the dense task head trained with the DDPG networks, so the state the MLP sees is
     [p_M / omega, p_H / omega, task] as in the paper."""
 
-    def __init__(self, n_pos: int, feature_dim: int, task_dim: int = 1):
+    feat_mean: torch.Tensor
+    """The features' standardisation (buffers, saved with the network): set once by
+    `controller.ddpg.DDPG.set_feature_statistics`."""
+    feat_std: torch.Tensor
+
+    def __init__(self, n_pos: int, feature_dim: int, task_dim: int = 1) -> None:
         super().__init__()
         self.n_pos = n_pos
         self.head = TaskHead(feature_dim, task_dim)
@@ -49,7 +54,7 @@ class TaskInput(nn.Module):
         return torch.cat([pos, self.head((feats - self.feat_mean) / self.feat_std)], dim=-1)
 
 
-def _state_input(obs_dim: int, feature_dim: int, task_dim: int) -> tuple[nn.Module | None, int]:
+def _state_input(obs_dim: int, feature_dim: int, task_dim: int) -> tuple[TaskInput | None, int]:
     if feature_dim <= 0:
         return None, obs_dim
     n_pos = obs_dim - feature_dim
@@ -57,6 +62,9 @@ def _state_input(obs_dim: int, feature_dim: int, task_dim: int) -> tuple[nn.Modu
 
 
 class Actor(nn.Module):
+    """mu(s): obs -> 400 ReLU -> 300 ReLU -> act_dim, squashed (radial or tanh); with camera
+    features (feature_dim > 0) the state first goes through its `TaskInput`."""
+
     def __init__(
         self,
         obs_dim: int,
@@ -65,7 +73,7 @@ class Actor(nn.Module):
         squash: str = "radial",
         feature_dim: int = 0,
         task_dim: int = 1,
-    ):
+    ) -> None:
         super().__init__()
         if squash not in ("radial", "tanh"):
             raise ValueError(f"actor squash must be 'radial' or 'tanh', got {squash!r}")
@@ -81,9 +89,11 @@ class Actor(nn.Module):
         """u, the output before the squash."""
         if self.task_input is not None:
             obs = self.task_input(obs)
-        return self.l3(torch.relu(self.l2(torch.relu(self.l1(obs)))))
+        u: torch.Tensor = self.l3(torch.relu(self.l2(torch.relu(self.l1(obs)))))
+        return u
 
     def squash_(self, u: torch.Tensor) -> torch.Tensor:
+        """The squash of a pre-activation u into the unit ball (radial) or cube (tanh)."""
         return radial_squash(u) if self.squash == "radial" else torch.tanh(u)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -102,6 +112,9 @@ def _uninitialised_linear(in_features: int, out_features: int, bias: bool = True
 
 
 class Critic(nn.Module):
+    """Q(s, a): obs -> 400 ReLU; [hidden, a] -> 300 ReLU -> 1; with camera features the state
+    first goes through its own `TaskInput`."""
+
     def __init__(
         self,
         obs_dim: int,
@@ -109,7 +122,7 @@ class Critic(nn.Module):
         hidden: tuple[int, int] = (400, 300),
         feature_dim: int = 0,
         task_dim: int = 1,
-    ):
+    ) -> None:
         super().__init__()
         self.task_input, in_dim = _state_input(obs_dim, feature_dim, task_dim)
         self.l1 = nn.Linear(in_dim, hidden[0])
@@ -131,4 +144,5 @@ class Critic(nn.Module):
             obs = self.task_input(obs)
         h = torch.relu(self.l1(obs))
         h = torch.relu(self.l2(h) + self.l2_action(act))  # = relu(W [h; a] + b)
-        return self.l3(h)
+        q: torch.Tensor = self.l3(h)
+        return q

@@ -8,6 +8,7 @@ stationary variance 1; each episode starts from the stationary distribution.
 from __future__ import annotations
 
 from math import comb
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -37,7 +38,7 @@ def stationary_autocovariance(phi: np.ndarray, sigma_z: float, lags: int) -> np.
 class ARProcess:
     """Vector AR-p noise, independent per dimension, unit stationary variance."""
 
-    def __init__(self, order: int, alpha: float, dim: int, seed: int | None = None):
+    def __init__(self, order: int, alpha: float, dim: int, seed: int | None = None) -> None:
         if order < 1:
             raise ValueError(f"AR-p order must be >= 1, got {order}")
         if not 0.0 <= alpha < 1.0:
@@ -65,9 +66,11 @@ class ARProcess:
         self._hist[0] = x
         return x
 
-    def get_state(self) -> dict:
+    def get_state(self) -> dict[str, Any]:
+        """The history and the generator's state, JSON-ready (a checkpoint's part)."""
         return {"hist": self._hist.tolist(), "rng": self.rng.bit_generator.state}
 
-    def set_state(self, state: dict) -> None:
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what `get_state` gave."""
         self._hist = np.array(state["hist"], dtype=np.float64)
         self.rng.bit_generator.state = state["rng"]

@@ -11,6 +11,8 @@ order and the same RNG draws as a buffer of full observations."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -19,8 +21,15 @@ FEATURE_FORMAT = "tahsc-replay-features/1"
 buffer without one (feature_dim == 0) writes the original keys and no format."""
 
 
+Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+"""A minibatch (s, a, r, s', A), one row per transition."""
+
+
 class ReplayBuffer:
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int, seed: int = 0, feature_dim: int = 0):
+    """`capacity` transitions in a ring; `sample` draws a minibatch uniformly, on its own seeded
+    generator."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, seed: int = 0, feature_dim: int = 0) -> None:
         if not 0 <= feature_dim <= obs_dim:
             raise ValueError(f"feature_dim must be in [0, obs_dim={obs_dim}], not {feature_dim}")
         self.capacity = capacity
@@ -29,7 +38,7 @@ class ReplayBuffer:
         # features), so a minibatch is one gather
         o, a = obs_dim - feature_dim, act_dim
         self._data = torch.zeros((capacity, 2 * o + act_dim + 2))
-        self._split = (o, a, 1, o, 1)
+        self._split = [o, a, 1, o, 1]
         self.obs = self._data[:, :o]
         self.act = self._data[:, o : o + a]
         self.rew = self._data[:, o + a : o + a + 1]
@@ -91,7 +100,9 @@ class ReplayBuffer:
         rows = np.array([self._row_of(u) for u in uniq], dtype=np.int64)
         return rows[inverse.reshape(-1)]
 
-    def add_batch(self, obs, act, rew, next_obs, absorbing) -> None:
+    def add_batch(
+        self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, absorbing: np.ndarray
+    ) -> None:
         """Append a whole episode's transitions (numpy arrays, first axis = time)."""
         if self.feature_dim == 0:
             n = len(obs)
@@ -144,16 +155,18 @@ class ReplayBuffer:
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
-    def sample(self, batch_size: int):
+    def sample(self, batch_size: int) -> Batch:
+        """`batch_size` transitions drawn uniformly (with replacement) from those in the buffer."""
         i = torch.randint(0, self.size, (batch_size,), generator=self.gen)
-        if self.feature_dim == 0:
-            return torch.split(self._data[i], self._split, dim=1)
         s, a, r, s2, absorbing = torch.split(self._data[i], self._split, dim=1)
+        if self.feature_dim == 0:
+            return s, a, r, s2, absorbing
         f = self.features.index_select(0, self.feature_index.index_select(0, i).view(-1)).view(batch_size, 2, -1)
         return torch.cat([s, f[:, 0]], dim=1), a, r, torch.cat([s2, f[:, 1]], dim=1), absorbing
 
     # --- checkpoints
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
+        """The transitions in the buffer, its position and its generator's state (a checkpoint's part)."""
         n = self.size
         if self.feature_dim == 0:
             return {
@@ -183,7 +196,7 @@ class ReplayBuffer:
             "gen": self.gen.get_state(),
         }
 
-    def load_state_dict(self, sd: dict) -> None:
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
         """Also loads the previous format of a buffer with features (full observations per
         transition, no "format" key): it is converted, with the same sampled values."""
         fmt = sd.get("format")
@@ -218,7 +231,7 @@ class ReplayBuffer:
                 f"replay buffer state holds {n} transitions ({what}), more than the capacity {self.capacity}"
             )
 
-    def _load_full(self, sd: dict) -> None:
+    def _load_full(self, sd: dict[str, Any]) -> None:
         n = len(sd["obs"])
         self._check_rows(n, "full-observation format")
         for k, w in (("obs", self.obs_dim), ("next_obs", self.obs_dim)):
@@ -230,7 +243,7 @@ class ReplayBuffer:
             sd["obs"].numpy(), sd["act"].numpy(), sd["rew"].numpy(), sd["next_obs"].numpy(), sd["absorbing"].numpy()
         )
 
-    def _load_table(self, sd: dict) -> None:
+    def _load_table(self, sd: dict[str, Any]) -> None:
         n = len(sd["obs_positions"])
         self._check_rows(n, FEATURE_FORMAT)
         feats, index = sd["features"], sd["feature_index"]
@@ -250,17 +263,17 @@ class ReplayBuffer:
         if index.dtype != torch.int64 or (n and (int(index.min()) < 0 or int(index.max()) >= len(feats))):
             raise ValueError("replay buffer state: feature_index does not index its feature table")
         self._clear_features()
-        k = len(feats)
-        self.features = torch.zeros((max(16, k), self.feature_dim))
-        self.features[:k] = feats
+        n_feats = len(feats)
+        self.features = torch.zeros((max(16, n_feats), self.feature_dim))
+        self.features[:n_feats] = feats
         self._refs = np.bincount(index.reshape(-1).numpy(), minlength=len(self.features)).astype(np.int64)
-        bits = self.features[:k].numpy().view(np.uint32)
-        for row in range(k):
+        bits = self.features[:n_feats].numpy().view(np.uint32)
+        for row in range(n_feats):
             key = bits[row].tobytes()
             if key in self._rows or self._refs[row] == 0:
                 raise ValueError("replay buffer state: its feature table has a repeated or unused row")
             self._rows[key] = row
-        self._free = list(range(len(self.features) - 1, k - 1, -1))
+        self._free = list(range(len(self.features) - 1, n_feats - 1, -1))
         for name, k_ in (
             ("obs", "obs_positions"),
             ("act", "act"),

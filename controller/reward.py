@@ -5,12 +5,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 SUCCESS_REWARD = 10.0
 UNSUCCESS_REWARD = -10.0
 
 
-def assistive_reward(force, velocity, *, x: float, f_max: float) -> float:
+def assistive_reward(force: ArrayLike, velocity: ArrayLike, *, x: float, f_max: float) -> float:
     """The non-absorbing step reward r_F = phi r1 + (1 - phi) r0, with c = f_max.
 
     force: the assistive force f_H (as rendered); velocity: the haptic tip velocity v_H;

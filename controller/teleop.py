@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 @dataclass(frozen=True)
@@ -19,7 +20,7 @@ class TeleopConfig:
     """Proportional gain from tracking error to manipulator velocity, 1/s (eq. 3)."""
 
 
-def manipulator_velocity(p_h, p_m, *, xi: float, offset, k_m: float) -> np.ndarray:
+def manipulator_velocity(p_h: ArrayLike, p_m: ArrayLike, *, xi: float, offset: ArrayLike, k_m: float) -> np.ndarray:
     """v_M = k_M (xi p_H + p_offset - p_M), mm/s from mm (eqs. 1-3)."""
     p_md = xi * np.asarray(p_h, dtype=np.float64) + np.asarray(offset, dtype=np.float64)  # eq. 2
     e = p_md - np.asarray(p_m, dtype=np.float64)  # eq. 1

@@ -60,7 +60,7 @@ def check_policy_file(
         seed,
     )
     task: CameraTask | None = None
-    if camera:
+    if detector_seed is not None:  # a camera policy
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RandomFeaturesWarning)  # the metadata says which weights
             task = CameraTask(rig, None, detector_seed)
