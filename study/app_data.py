@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -263,7 +264,8 @@ def policies_overview(store: Store, study: str, episodes: pd.DataFrame | None = 
     by_id = {p["id"]: p for p in policies}
     rows = []
     for p in policies:
-        chain, parent = [], p["parent_id"]
+        chain: list[str] = []
+        parent = p["parent_id"]
         while parent is not None and parent in by_id and len(chain) < 20:
             chain.append(policy_label(by_id[parent]))
             parent = by_id[parent]["parent_id"]
@@ -375,7 +377,24 @@ def report_dir(data_dir: str | os.PathLike[str], study: str, subject: str | None
     return Path(data_dir) / "reports" / study / (subject or "all-subjects")
 
 
-def build_study_report(store: Store, study: str, subject: str | None = None) -> dict[str, Path]:
+@dataclass(frozen=True)
+class ReportFiles:
+    """The files of a report built for one scope (the study, or one subject); None: not there."""
+
+    html: Path
+    pdf: Path | None
+    stats: Path | None
+    """stats.csv: the planned tests."""
+    epochs: Path | None
+    """epochs.csv: one row per epoch."""
+    summary: Path | None
+    """subject_summary.csv: one row per subject."""
+    figures_dir: Path | None
+    figures: tuple[tuple[str, Path], ...]
+    """(name, PNG) of each figure, in the order of their file names."""
+
+
+def build_study_report(store: Store, study: str, subject: str | None = None) -> ReportFiles | None:
     """The study's report (or one subject's: `study.services.write_study_report`, as `tahsc
     report`) into `report_dir(...)` of the store's data directory, replaced whole when done."""
     out = report_dir(store.data_dir, study, subject)
@@ -384,25 +403,27 @@ def build_study_report(store: Store, study: str, subject: str | None = None) -> 
     write_study_report(store, tmp, study, subject=subject, require_episodes=True)
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
-    return existing_report(store.data_dir, study, subject) or {}
+    return existing_report(store.data_dir, study, subject)
 
 
-def existing_report(data_dir: str | os.PathLike[str], study: str, subject: str | None) -> dict[str, Path] | None:
+def existing_report(data_dir: str | os.PathLike[str], study: str, subject: str | None) -> ReportFiles | None:
     """The report files built earlier for this scope, or None."""
     out = report_dir(data_dir, study, subject)
     if not (out / "report.html").is_file():
         return None
-    paths = {
-        "html": out / "report.html",
-        "pdf": out / "report.pdf",
-        "stats": out / "stats.csv",
-        "epochs": out / "epochs.csv",
-        "summary": out / "subject_summary.csv",
-        "figures_dir": out / "figures",
-    }
-    for png in sorted((out / "figures").glob("*.png")):
-        paths[f"figure_{png.stem}"] = png
-    return {k: v for k, v in paths.items() if v.exists()}
+
+    def there(path: Path) -> Path | None:
+        return path if path.exists() else None
+
+    return ReportFiles(
+        html=out / "report.html",
+        pdf=there(out / "report.pdf"),
+        stats=there(out / "stats.csv"),
+        epochs=there(out / "epochs.csv"),
+        summary=there(out / "subject_summary.csv"),
+        figures_dir=there(out / "figures"),
+        figures=tuple((png.stem, png) for png in sorted((out / "figures").glob("*.png"))),
+    )
 
 
 def build_export_zip(store: Store, study: str, fmt: str) -> Path:
@@ -435,12 +456,22 @@ def rig_check_available() -> bool:
     return importlib.util.find_spec("tahsc.study.rig_cmds") is not None
 
 
-def rig_check(
-    kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = None, seconds: float = 1.0
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class RigCheckRun:
+    """What `tahsc rig check --json` did in its child process."""
+
+    returncode: int
+    report: dict[str, Any] | None
+    """Its JSON report (`rig.check`: ok, devices, ...), or None when it printed none."""
+    output: str
+    """What it printed (stdout and stderr)."""
+    command: str
+    """The command line, from `-m` on."""
+
+
+def rig_check(kind: str, *, port: str = "/dev/ttyUSB0", camera: str | None = None, seconds: float = 1.0) -> RigCheckRun:
     """`tahsc rig check --rig <kind> --json` in a child process (a device library that crashes
-    takes the child down, not the app). Returns {"returncode", "report" (the JSON, or None),
-    "output" (what it printed)}."""
+    takes the child down, not the app)."""
     if kind not in ("emulated", "real"):
         raise ValueError(f"rig must be emulated or real, got {kind!r}")
     cmd = [
@@ -465,18 +496,20 @@ def rig_check(
         report = json.loads(proc.stdout) if proc.stdout.strip().startswith("{") else None
     except json.JSONDecodeError:
         report = None
-    return {
-        "returncode": proc.returncode,
-        "report": report,
-        "output": (proc.stdout + proc.stderr).strip(),
-        "command": " ".join(cmd[1:]),
-    }
+    return RigCheckRun(
+        returncode=proc.returncode,
+        report=report,
+        output=(proc.stdout + proc.stderr).strip(),
+        command=" ".join(cmd[1:]),
+    )
 
 
 __all__ = [
     "AGE_BANDS",
     "STATUS_COLUMNS",
     "TLX_SCALES",
+    "ReportFiles",
+    "RigCheckRun",
     "build_export_zip",
     "build_study_report",
     "compare_policies",

@@ -11,12 +11,12 @@ import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 import streamlit as st
 
 from tahsc.study.pin import PinError, check_pin, pin_is_set, set_pin
-from tahsc.study.runner import AppContext, Runner, operator_message
+from tahsc.study.runner import AppContext, JobStatus, Runner, operator_message
+from tahsc.subjects import Store
 
 log = logging.getLogger("tahsc.app")
 DEFAULT_DATA = "data"
@@ -48,7 +48,8 @@ def tab_id() -> str:
     """This browser tab's id (a refresh is a new tab)."""
     if "_tab_id" not in st.session_state:
         st.session_state["_tab_id"] = uuid.uuid4().hex
-    return st.session_state["_tab_id"]
+    tab: str = st.session_state["_tab_id"]
+    return tab
 
 
 # ---- errors: said on the page, never as a traceback ------------------------------------------------
@@ -66,7 +67,10 @@ def land_unknown_addresses_on_the_start_page(known: set[str]) -> None:
     try:
         from streamlit.runtime.scriptrunner import get_script_run_ctx
 
-        manager = get_script_run_ctx().pages_manager
+        script = get_script_run_ctx()
+        if script is None:  # not inside a script run (a bare import): nothing to redirect
+            return
+        manager = script.pages_manager
         name = manager.intended_page_name
         if name and name not in known and not manager.intended_page_script_hash:
             manager.set_script_intent("", "")
@@ -90,20 +94,32 @@ def show_flash() -> None:
 
 
 # ---- the frame of every page --------------------------------------------------------------------
-@dataclass
+@dataclass(frozen=True)
 class Frame:
+    """What a page works on once `frame()`'s checks passed: the store opened, a PIN is set, the
+    current study exists."""
+
     ctx: AppContext
-    runner: Runner | None
-    study: str | None
+    runner: Runner
+    study: str
 
     @property
-    def store(self) -> Any:
-        assert self.runner is not None
+    def store(self) -> Store:
         return self.runner.store
 
     @property
-    def data_dir(self) -> Any:
+    def data_dir(self) -> Path:
         return self.ctx.data_dir
+
+
+@dataclass(frozen=True)
+class UncheckedFrame:
+    """What Settings works on (`unchecked_frame()`): the runner and the study when the data
+    directory's store opens and holds one, else None (Settings is where that is fixed)."""
+
+    ctx: AppContext
+    runner: Runner | None
+    study: str | None
 
 
 def _estop() -> None:
@@ -166,9 +182,8 @@ def _first_start_pin(ctx: AppContext) -> None:
                     st.rerun()
 
 
-def frame(*, needs_study: bool = True, needs_store: bool = True) -> Frame:
-    """Draw the sidebar and check, in order: the data directory exists, the store opens, a PIN
-    is set, a study exists. A failed check shows what is wrong and stops the page."""
+def _frame_start() -> AppContext:
+    """The sidebar and the flash messages every page starts with."""
     ctx = context()
     try:
         _pick_study(ctx, ctx.runner() if ctx.data_dir.is_dir() else None)
@@ -176,13 +191,25 @@ def frame(*, needs_study: bool = True, needs_store: bool = True) -> Frame:
         pass  # said below, in the page
     sidebar(ctx)
     show_flash()
-    if not needs_store:
+    return ctx
+
+
+def unchecked_frame() -> UncheckedFrame:
+    """Draw the sidebar; no check stops the page (Settings: where a missing data directory, a
+    store that does not open or a missing study is put right)."""
+    ctx = _frame_start()
+    runner = None
+    try:
+        runner = ctx.runner() if ctx.data_dir.is_dir() else None
+    except Exception:
         runner = None
-        try:
-            runner = ctx.runner() if ctx.data_dir.is_dir() else None
-        except Exception:
-            runner = None
-        return Frame(ctx, runner, _pick_study(ctx, runner))
+    return UncheckedFrame(ctx, runner, _pick_study(ctx, runner))
+
+
+def frame() -> Frame:
+    """Draw the sidebar and check, in order: the data directory exists, the store opens, a PIN
+    is set, a study exists. A failed check shows what is wrong and stops the page."""
+    ctx = _frame_start()
     if not ctx.data_dir.is_dir():
         what = "is a file, not a directory" if ctx.data_dir.exists() else "does not exist"
         st.error(
@@ -202,7 +229,7 @@ def frame(*, needs_study: bool = True, needs_store: bool = True) -> Frame:
         _first_start_pin(ctx)
         st.stop()
     study = _pick_study(ctx, runner)
-    if needs_study and study is None:
+    if study is None:
         st.info("This data directory holds no study yet: create one from a protocol file in Settings.")
         st.page_link(SETTINGS_PAGE, label="Go to Settings", icon=":material/settings:")
         st.stop()
@@ -246,7 +273,7 @@ def job_status(runner: Runner, name: str, what: str) -> None:
         job = runner.job(name)
         if job is not None and job.running:
             st.info(f"{what} (started {job.started_at.astimezone():%H:%M:%S})…")
-        elif job is not None and job.status == "failed":
+        elif job is not None and job.status == JobStatus.FAILED:
             st.error(f"{what} failed: {job.error}")
         if running and (job is None or not job.running):
             st.rerun(scope="app")
@@ -260,6 +287,7 @@ def utc_stamp(when: datetime | None = None) -> str:
 
 __all__ = [
     "Frame",
+    "UncheckedFrame",
     "context",
     "describe_error",
     "flash",
@@ -271,5 +299,6 @@ __all__ = [
     "show_error",
     "show_flash",
     "tab_id",
+    "unchecked_frame",
     "utc_stamp",
 ]

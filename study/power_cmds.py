@@ -7,10 +7,14 @@ import argparse
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
 from tahsc.study.cli_groups import command_group, protocol_path
+
+if TYPE_CHECKING:
+    from tahsc.protocol.power import PowerResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -82,7 +86,8 @@ class _Bars:
     """tqdm bars: one over a pool's episode slots, one over the drawn studies."""
 
     def __init__(self, quiet: bool):
-        self.quiet, self.bars = quiet, {}
+        self.quiet = quiet
+        self.bars: dict[str, tqdm] = {}
 
     def update(self, key: str, desc: str, unit: str, done: int, total: int) -> None:
         if self.quiet:
@@ -133,7 +138,7 @@ def _cmd_study_power(args: argparse.Namespace) -> int:
     return 0
 
 
-def describe(result) -> str:
+def describe(result: PowerResult) -> str:
     """The printed summary of a `protocol.power.PowerResult`."""
     lines = []
     table = result.table

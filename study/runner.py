@@ -13,8 +13,10 @@ worker thread; pages call the small methods below, which set flags and return at
     run = ctx.runner().ensure_run("quick", "S01", "simulated")
     run.claim(tab_id)
     run.start_block(tab_id)           # worker: engine.start() (or resume), then the block
-    run.view()["phase"]               # "running", then "awaiting_label"
-    run.label(tab_id, "successful", run.view()["awaiting"]["token"])
+    run.view().phase                  # RunPhase.RUNNING, then RunPhase.AWAITING_LABEL
+    run.label(tab_id, "successful", run.view().awaiting.token)
+
+What the pages read is `run.view()`, a frozen `study.run_view.RunView`.
 """
 
 from __future__ import annotations
@@ -25,27 +27,41 @@ import threading
 import time
 import traceback
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar, cast
 
 import numpy as np
 import torch
 
-from tahsc.protocol.engine import EngineError, SubjectEngine, simulator_label
+from tahsc.controller.episode import EpisodeResult
+from tahsc.protocol.commits import EpisodeRecord
+from tahsc.protocol.engine import EngineError, EngineStatus, SubjectEngine, simulator_label
+from tahsc.protocol.participant import Participant
+from tahsc.protocol.plan import Slot
 from tahsc.protocol.schema import ProtocolError, parse_protocol
 from tahsc.protocol.study import make_participant, make_rig_participant
 from tahsc.rig.assembly import RigConfig
 from tahsc.rig.interface import RecordingStopped
 from tahsc.study.pin import PinError
+from tahsc.study.run_view import (
+    AwaitingLabel,
+    BlockBackup,
+    BlockInfo,
+    EngineSnapshot,
+    EpisodeSummary,
+    RunPhase,
+    RunView,
+)
 from tahsc.study.services import block_refusal
-from tahsc.subjects import StoreError, database_url, open_store
-from tahsc.subjects.backup import backup_store
+from tahsc.subjects import Store, StoreError, database_url, open_store
+from tahsc.subjects.backup import BackupInfo, backup_store
 from tahsc.subjects.check import medium_read_only
 from tahsc.subjects.errors import StoreDamagedError
-from tahsc.vocabulary import OUTCOMES, RigKind
+from tahsc.vocabulary import OUTCOMES, Outcome, RigKind
 
 log = logging.getLogger("tahsc.app")
 
@@ -102,7 +118,7 @@ def rig_options() -> list[RigOption]:
     (`RigConfig.real_from_env`: $TAHSC_DOBOT_PORT, $TAHSC_LIBHD, $TAHSC_CAMERA); available only
     when the presence probes find the devices, else listed with what is missing."""
 
-    emulated = RigConfig(kind="emulated").problems()
+    emulated = RigConfig(kind=RigKind.EMULATED).problems()
     real_config = RigConfig.real_from_env()
     real = real_config.problems()
     return [
@@ -133,7 +149,7 @@ def rig_options() -> list[RigOption]:
     ]
 
 
-def make_participant_for(rig: str, store: Any, study: str, subject: str) -> Any:
+def make_participant_for(rig: str, store: Store, study: str, subject: str) -> Participant:
     """The engine's participant for `subject` at `rig`: the simulated subject on the simulator
     (`protocol.study.make_participant`, as the CLI builds it), or a `RigParticipant` on the
     emulated rig (the same simulated subject) or the real rig (the person at the Touch)."""
@@ -152,12 +168,12 @@ def make_participant_for(rig: str, store: Any, study: str, subject: str) -> Any:
     return make_rig_participant(protocol, int(row["seed"]), subject, config)
 
 
-STORE_RIGS = {RigKind.SIMULATOR: "simulated", RigKind.EMULATED: "emulated", RigKind.REAL: "real"}
+STORE_RIGS: Mapping[str, str] = {RigKind.SIMULATOR: "simulated", RigKind.EMULATED: "emulated", RigKind.REAL: "real"}
 """The rig kind a session is stored with (`RigKind`: "sim", ...) -> the app's rig option that
 drives it (the app says "simulated"; `RigKind.parse` takes either)."""
 
 
-def _close_rig(engine: Any) -> None:
+def _close_rig(engine: SubjectEngine | None) -> None:
     """Close the rig of the engine's participant (force off, arm force-stopped and
     disconnected); a simulated participant has nothing to close. Never raises."""
     if engine is None:
@@ -169,40 +185,50 @@ def _close_rig(engine: Any) -> None:
 
 
 # ---- background jobs ---------------------------------------------------------------------------
-class Job:
-    """One background call (a report, an export, a device check): its status and result."""
+T = TypeVar("T")
 
-    def __init__(self, name: str, fn: Callable[[], Any]):
+
+class JobStatus(StrEnum):
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+
+
+class Job(Generic[T]):
+    """One background call (a report, an export, a device check): its status and result
+    (`fn`'s return; None until it is done)."""
+
+    def __init__(self, name: str, fn: Callable[[], T]):
         self.name = name
-        self.status = "running"
-        self.result: Any = None
+        self.status = JobStatus.RUNNING
+        self.result: T | None = None
         self.error: str | None = None
         self.started_at = datetime.now(UTC)
         self.finished_at: datetime | None = None
         self._thread = threading.Thread(target=self._main, args=(fn,), name=f"job-{name}", daemon=True)
         self._thread.start()
 
-    def _main(self, fn: Callable[[], Any]) -> None:
+    def _main(self, fn: Callable[[], T]) -> None:
         try:
             self.result = fn()
-            self.status = "done"
+            self.status = JobStatus.DONE
         except Exception as e:  # shown on the page; the traceback goes to the log
             log.exception("job %s failed", self.name)
             self.error = operator_message(e)
-            self.status = "failed"
+            self.status = JobStatus.FAILED
         self.finished_at = datetime.now(UTC)
 
     @property
     def running(self) -> bool:
-        return self.status == "running"
+        return self.status == JobStatus.RUNNING
 
-    def wait(self, timeout: float | None = None) -> Job:
+    def wait(self, timeout: float | None = None) -> Job[T]:
         self._thread.join(timeout)
         return self
 
 
 # ---- one subject's session -------------------------------------------------------------------
-def _block_key(slot: Any) -> tuple[int, int] | None:
+def _block_key(slot: Slot | None) -> tuple[int, int] | None:
     return None if slot is None else (slot.stage_index, slot.block)
 
 
@@ -214,26 +240,28 @@ class SubjectRun:
     or after pause / e-stop), `finished`, `aborted`, `error`.
     """
 
-    def __init__(self, store: Any, study: str, subject: str, rig: str):
+    def __init__(self, store: Store, study: str, subject: str, rig: str):
+        """rig: the app's rig option (`rig_options`: simulated, emulated, real)."""
         self.store, self.study, self.subject, self.rig = store, study, subject, rig
+        self.kind = RigKind.parse(rig)
         self._lock = threading.RLock()
         self._cv = threading.Condition(self._lock)
         self._thread: threading.Thread | None = None
         self.torch_threads: int | None = None
         """torch's intra-op threads in the session's worker (set to one when it starts)."""
-        self._engine: Any = None
+        self._engine: SubjectEngine | None = None
         self._stop = threading.Event()
         self._stop_reason: str | None = None
         self._abort_reason: str | None = None
         self._label: str | None = None
         self._block: tuple[int, int] | None = None
-        self.phase = "idle"
+        self.phase = RunPhase.IDLE
         self.message = ""
         self.error: str | None = None
-        self.snapshot: dict[str, Any] = {}
-        self.block: dict[str, Any] | None = None
-        self.awaiting: dict[str, Any] | None = None
-        self.history: list[dict[str, Any]] = []
+        self.snapshot: EngineSnapshot | None = None
+        self.block: BlockInfo | None = None
+        self.awaiting: AwaitingLabel | None = None
+        self.history: list[EpisodeSummary] = []
         self.live: list[np.ndarray] = []
         self.last_samples: np.ndarray | None = None
         self.episode_started: float | None = None
@@ -241,8 +269,8 @@ class SubjectRun:
         self.pace = True
         self.driver: str | None = None
         self._driver_seen = 0.0
-        self.backup: dict[str, Any] | None = None
-        """The last automatic backup at a block's end: path, at (UTC), error (None if it worked)."""
+        self.backup: BlockBackup | None = None
+        """The last automatic backup at a block's end."""
         self._backup_thread: threading.Thread | None = None
         self.updated = time.monotonic()
 
@@ -278,31 +306,32 @@ class SubjectRun:
         t = self._thread
         return t is not None and t.is_alive()
 
-    def view(self) -> dict[str, Any]:
+    def view(self) -> RunView:
+        """What the pages show, read at once under the run's lock."""
         with self._lock:
             live = np.array(self.live) if self.live else None
-            return {
-                "study": self.study,
-                "subject": self.subject,
-                "rig": self.rig,
-                "phase": self.phase,
-                "active": self.active,
-                "message": self.message,
-                "error": self.error,
-                "snapshot": dict(self.snapshot),
-                "block": None if self.block is None else dict(self.block),
-                "awaiting": None if self.awaiting is None else dict(self.awaiting),
-                "history": list(self.history),
-                "live": live,
-                "last_samples": self.last_samples,
-                "episode_wall_s": (None if self.episode_started is None else time.monotonic() - self.episode_started),
-                "auto_label": self.auto_label,
-                "pace": self.pace,
-                "driver": self.driver,
-                "driver_age_s": time.monotonic() - self._driver_seen,
-                "torch_threads": self.torch_threads,
-                "backup": None if self.backup is None else dict(self.backup),
-            }
+            return RunView(
+                study=self.study,
+                subject=self.subject,
+                rig=self.rig,
+                phase=self.phase,
+                active=self.active,
+                message=self.message,
+                error=self.error,
+                snapshot=self.snapshot,
+                block=self.block,
+                awaiting=self.awaiting,
+                history=tuple(self.history),
+                live=live,
+                last_samples=self.last_samples,
+                episode_wall_s=(None if self.episode_started is None else time.monotonic() - self.episode_started),
+                auto_label=self.auto_label,
+                pace=self.pace,
+                driver=self.driver,
+                driver_age_s=time.monotonic() - self._driver_seen,
+                torch_threads=self.torch_threads,
+                backup=self.backup,
+            )
 
     # ---- operator actions --------------------------------------------------------------------
     def set_options(self, *, auto_label: bool | None = None, pace: bool | None = None) -> None:
@@ -322,20 +351,20 @@ class SubjectRun:
         with self._lock:
             if self.active:
                 raise RunnerError(f"{self.subject}'s session is already {self.phase}")
-            if self.phase in ("finished", "aborted"):
+            if self.phase in (RunPhase.FINISHED, RunPhase.ABORTED):
                 raise RunnerError(f"{self.subject}'s session is {self.phase}")
             self._stop.clear()
             self._stop_reason = self._abort_reason = None
             self._label = None
             self.error, self.message = None, ""
-            self.phase = "opening"
+            self.phase = RunPhase.OPENING
             self._thread = threading.Thread(target=self._work, name=f"run-{self.subject}", daemon=True)
             self._thread.start()
 
     def _check_ready_for_a_block(self) -> None:
         """The services' refusal of a block (`study.services.block_refusal`: a NASA-TLX still
         owed, no consent recorded at the real rig), as the runner's error."""
-        refusal = block_refusal(self.store, self.study, self.subject, self.rig)
+        refusal = block_refusal(self.store, self.study, self.subject, self.kind)
         if refusal is not None:
             raise RunnerError(refusal)
 
@@ -346,7 +375,7 @@ class SubjectRun:
         if outcome not in OUTCOMES:
             raise RunnerError(f"outcome must be one of {', '.join(OUTCOMES)}, got {outcome!r}")
         with self._cv:
-            if self.awaiting is None or self.awaiting["token"] != token:
+            if self.awaiting is None or self.awaiting.token != token:
                 raise RunnerError(
                     "that episode is no longer waiting for its outcome (it was labelled already, or stopped)"
                 )
@@ -401,8 +430,8 @@ class SubjectRun:
     def _request_stop(self, reason: str) -> None:
         self._stop_reason = self._stop_reason or reason
         self._stop.set()
-        if self.phase in ("running", "awaiting_label", "opening"):
-            self.phase = "stopping"
+        if self.phase in (RunPhase.RUNNING, RunPhase.AWAITING_LABEL, RunPhase.OPENING):
+            self.phase = RunPhase.STOPPING
         self._cv.notify_all()
 
     def join(self, timeout: float | None = None) -> None:
@@ -413,16 +442,15 @@ class SubjectRun:
             self._backup_thread.join(timeout)
 
     # ---- the worker ---------------------------------------------------------------------------
-    def _engine_for_run(self) -> Any:
-
+    def _engine_for_run(self) -> SubjectEngine:
         engine = self._engine
-        if engine is None or engine.status == "aborted":
+        if engine is None or engine.status == EngineStatus.ABORTED:
             participant = make_participant_for(self.rig, self.store, self.study, self.subject)
             # the familiarization recording: the live view, pause, e-stop (a no-op on the simulator)
             participant.observe(should_stop=self._stop.is_set, on_step=self._on_step)
             engine = SubjectEngine(self.store, self.study, self.subject, participant)
             self._engine = engine
-        if engine.status in ("idle", "paused"):
+        if engine.status in (EngineStatus.IDLE, EngineStatus.PAUSED):
             active = self.store.active_session(self.subject, study=self.study)
             if active is not None and active["rig"] != engine.participant.rig_name:
                 raise RunnerError(
@@ -433,34 +461,36 @@ class SubjectRun:
             # this process drives the subject's session: if the store says this process runs
             # it, an engine of ours died, and this one takes it over (the engine decides who
             # owns it: `SubjectEngine.start`; another live owner is refused there).
-            engine.start(takeover=engine.status == "idle")
+            engine.start(takeover=engine.status == EngineStatus.IDLE)
         return engine
 
-    def _publish(self, engine: Any) -> None:
+    def _publish(self, engine: SubjectEngine) -> None:
         with self._lock:
-            self.snapshot = engine.snapshot()
+            self.snapshot = EngineSnapshot.of(engine)
             self.updated = time.monotonic()
 
-    def _block_info(self, engine: Any) -> dict[str, Any] | None:
+    def _block_info(self, engine: SubjectEngine) -> BlockInfo | None:
         slot = engine.position
         if slot is None:
             return None
+        assert engine.state is not None  # a slot to run: the engine has started its session
         blocks = engine.state.plan[slot.stage_index]["blocks"]
         block, n_blocks = blocks[slot.block], len(blocks)
-        return {
-            "stage": slot.stage,
-            "stage_index": slot.stage_index,
-            "block": slot.block,
-            "n_blocks": n_blocks,
-            "condition": slot.condition,
-            "epochs": block["epochs"],
-            "train": bool(block["train"]),
-        }
+        return BlockInfo(
+            stage=slot.stage,
+            stage_index=slot.stage_index,
+            block=slot.block,
+            n_blocks=n_blocks,
+            condition=slot.condition,
+            epochs=block["epochs"],
+            train=bool(block["train"]),
+        )
 
     def _should_stop(self) -> bool | str:
         if self._stop.is_set():  # the episode in flight records why: "pause", "e-stop", "abort"
             return STOP_REASONS.get(self._stop_reason or "", "operator")
         engine = self._engine
+        assert engine is not None  # the engine's own stop test: called only while it runs
         key = _block_key(engine.position)
         if self._block is None:
             self._block = key
@@ -471,37 +501,38 @@ class SubjectRun:
             if step == 0:
                 self.live = []
                 self.episode_started = time.monotonic()
-                if self.phase != "stopping":
-                    self.phase = "running"
+                if self.phase != RunPhase.STOPPING:
+                    self.phase = RunPhase.RUNNING
             if len(self.live) < MAX_LIVE_ROWS:
                 self.live.append(row)
             pace, started = self.pace, self.episode_started
         # the simulator at the speed of a person (a real-time rig keeps its own pace: never wait)
-        if pace and started is not None and self.rig == "simulated":
+        if pace and started is not None and self.kind == RigKind.SIMULATOR:
             delay = started + float(row[0]) - time.monotonic()
             if delay > 0:
                 self._stop.wait(min(delay, 0.1))
 
-    def _labeller(self, result: Any) -> str:
-
+    def _labeller(self, result: EpisodeResult) -> str:
+        engine = self._engine
+        assert engine is not None  # the engine's labeller: called only while it runs
         token = uuid.uuid4().hex[:12]
         with self._cv:
             self.last_samples = result.samples.copy()
-            self.awaiting = {
-                "token": token,
-                "rig_outcome": result.outcome,
-                "timeout": bool(result.timeout),
-                "duration_s": float(result.duration_s),
-                "steps": int(result.steps),
-                "reward": float(result.episode_return),
-                "mean_speed_mm_s": float(result.mean_speed_mm_s),
-                "mean_force_n": float(result.mean_force_n),
-                "slot": self._engine.position.describe() if self._engine.position else None,
-            }
+            self.awaiting = AwaitingLabel(
+                token=token,
+                rig_outcome=Outcome(result.outcome),
+                timeout=bool(result.timeout),
+                duration_s=float(result.duration_s),
+                steps=int(result.steps),
+                reward=float(result.episode_return),
+                mean_speed_mm_s=float(result.mean_speed_mm_s),
+                mean_force_n=float(result.mean_force_n),
+                slot=engine.position,
+            )
             self.episode_started = None
-            if self.phase != "stopping":
-                self.phase = "awaiting_label"
-            self.snapshot = self._engine.snapshot()
+            if self.phase != RunPhase.STOPPING:
+                self.phase = RunPhase.AWAITING_LABEL
+            self.snapshot = EngineSnapshot.of(engine)
             self._label = None
             beat = time.monotonic()
             try:
@@ -514,39 +545,41 @@ class SubjectRun:
                         return simulator_label(result)
                     self._cv.wait(0.2)
                     if time.monotonic() - beat > 30.0:  # a long wait is not a dead owner
-                        self.store.heartbeat(self._engine.session_id)
+                        assert engine.session_id is not None  # an episode ran: the session is open
+                        self.store.heartbeat(engine.session_id)
                         beat = time.monotonic()
             finally:
                 self.awaiting = None
                 # the labelled episode's trace is `last_samples`; the live view starts empty for
                 # the next episode (the arm's move to its start takes seconds on the real rig)
                 self.live = []
-                if self.phase == "awaiting_label":
-                    self.phase = "running"
+                if self.phase == RunPhase.AWAITING_LABEL:
+                    self.phase = RunPhase.RUNNING
 
-    def _on_episode(self, record: Any) -> None:
+    def _on_episode(self, record: EpisodeRecord) -> None:
         with self._lock:
             s = record.slot
             self.history.append(
-                {
-                    "episode_id": record.episode_id,
-                    "stage": s.stage,
-                    "block": s.block + 1,
-                    "condition": s.condition,
-                    "epoch": s.epoch,
-                    "phase": s.phase,
-                    "episode": s.episode + 1,
-                    "outcome": record.outcome,
-                    "duration_s": round(record.duration_s, 3),
-                    "reward": round(record.reward, 2),
-                    "repeated": record.repeated,
-                }
+                EpisodeSummary(
+                    episode_id=record.episode_id,
+                    stage=s.stage,
+                    block=s.block + 1,
+                    condition=s.condition,
+                    epoch=s.epoch,
+                    phase=s.phase,
+                    episode=s.episode + 1,
+                    outcome=Outcome(record.outcome),
+                    duration_s=round(record.duration_s, 3),
+                    reward=round(record.reward, 2),
+                    repeated=record.repeated,
+                )
             )
             del self.history[:-HISTORY]
+        assert self._engine is not None  # the engine's episode hook: called only while it runs
         self._publish(self._engine)
 
     def _work(self) -> None:
-        engine = None
+        engine: SubjectEngine | None = None
         try:
             # one torch thread, as the CLI: DDPG updates and the camera's VGG16 on two threads
             # stall at random on 2-core lab PCs, and the control loop's latency must not depend on
@@ -558,13 +591,15 @@ class SubjectRun:
             with self._lock:
                 self.block = self._block_info(engine)
                 self._block = None
-            if engine.status == "ready" and not self._stop.is_set():
+            if engine.status == EngineStatus.READY and not self._stop.is_set():
                 with self._lock:
-                    if self.phase == "opening":
-                        self.phase = "running"
-                engine.run(
-                    self._labeller, should_stop=self._should_stop, on_episode=self._on_episode, on_step=self._on_step
-                )
+                    if self.phase == RunPhase.OPENING:
+                        self.phase = RunPhase.RUNNING
+                # the stop test returns why it stops ("pause", "e-stop", ...), which the engine
+                # tests for truth and hands on to `controller.episode.run_episode` (its
+                # should_stop returns bool | str: the reason the stopped episode records)
+                should_stop = cast(Callable[[], bool], self._should_stop)
+                engine.run(self._labeller, should_stop=should_stop, on_episode=self._on_episode, on_step=self._on_step)
             self._after_run(engine)
         except Exception as e:
             stopped = isinstance(e, RecordingStopped)
@@ -575,56 +610,65 @@ class SubjectRun:
             with self._lock:
                 if not stopped:
                     self.error = operator_message(e)
-                self.phase = "error"
-            if engine is not None and engine.status in ("ready", "awaiting_label"):
+                self.phase = RunPhase.ERROR
+            if engine is not None and engine.status in (EngineStatus.READY, EngineStatus.AWAITING_LABEL):
                 try:
                     engine.pause()
                 except Exception:
                     log.exception("could not pause %s after the error", self.subject)
-            elif engine is not None and engine.status == "idle" and engine.session_id is not None:
+            elif engine is not None and engine.status == EngineStatus.IDLE and engine.session_id is not None:
                 self._pause_unstarted(engine)
             if engine is not None:
                 self._publish(engine)
             with self._lock:
-                paused = engine is not None and (engine.status == "paused" or self._session_status(engine) == "paused")
+                paused = engine is not None and (
+                    engine.status == EngineStatus.PAUSED or self._session_status(engine) == "paused"
+                )
                 if stopped and paused:
-                    self.phase = "paused"
+                    self.phase = RunPhase.PAUSED
                     self.message = f"{e}: nothing of it was kept; it starts over when the session continues"
-                elif paused and self.phase == "error":
+                elif paused and self.phase == RunPhase.ERROR:
                     self.message = "the session is paused; fix the problem, then continue it"
         finally:
             with self._lock:
                 self.live, self.episode_started = [], None
                 self.awaiting = None
 
-    def _pause_unstarted(self, engine: Any) -> None:
+    def _pause_unstarted(self, engine: SubjectEngine) -> None:
         """`engine.start()` opened the session, then failed (the familiarization recording was
         stopped, a device did not open, x could not be calibrated): mark it paused, so it
         continues from the store, not as a session of a dead engine."""
         try:
-            if self._session_status(engine) == "running":
+            if engine.session_id is not None and self._session_status(engine) == "running":
                 self.store.pause_session(engine.session_id)
         except Exception:
             log.exception("could not pause the session of %s", self.subject)
 
-    def _session_status(self, engine: Any) -> str | None:
+    def _session_status(self, engine: SubjectEngine) -> str | None:
+        """The status the store holds for the engine's session (None: no session, or the store
+        cannot say)."""
+        if engine.session_id is None:
+            return None
         try:
-            return self.store.get_session(engine.session_id)["status"]
+            status: str = self.store.get_session(engine.session_id)["status"]
+            return status
         except Exception:
             return None
 
-    def _after_run(self, engine: Any) -> None:
+    def _after_run(self, engine: SubjectEngine) -> None:
         reason = self._stop_reason
-        if engine.status in ("ready", "awaiting_label"):
+        if engine.status in (EngineStatus.READY, EngineStatus.AWAITING_LABEL):
             engine.pause()
         if reason == "abort":
             engine.abort(self._abort_reason)
-        if engine.status in ("finished", "aborted"):
+        if engine.status in (EngineStatus.FINISHED, EngineStatus.ABORTED):
             _close_rig(engine)  # the session is over: the rig is closed, arm stopped
         self._publish(engine)
         now = datetime.now().strftime("%H:%M:%S")
         with self._lock:
-            self.phase = {"finished": "finished", "aborted": "aborted"}.get(engine.status, "paused")
+            self.phase = {EngineStatus.FINISHED: RunPhase.FINISHED, EngineStatus.ABORTED: RunPhase.ABORTED}.get(
+                engine.status, RunPhase.PAUSED
+            )
             if reason == "estop":
                 self.message = (
                     f"Emergency stop at {now}: the episode in progress was stopped and "
@@ -637,25 +681,29 @@ class SubjectRun:
                 )
             elif reason == "abort":
                 self.message = f"Session aborted at {now}: {self._abort_reason}"
-            elif engine.status == "finished":
+            elif engine.status == EngineStatus.FINISHED:
                 self.message = "The subject has finished the protocol"
             else:
                 done = self.block
-                self.message = "Block done" if done is None else f"Block done: {done['stage']} · {done['condition']}"
-            self.block = self._block_info(engine) if engine.status == "paused" else None
+                self.message = "Block done" if done is None else f"Block done: {done.stage} · {done.condition}"
+            self.block = self._block_info(engine) if engine.status == EngineStatus.PAUSED else None
         if reason is None:  # the block (or the protocol) ended: the store is backed up
             self._backup_thread = back_up_in_background(self.store, self._backed_up)
 
-    def _backed_up(self, info: Any, error: str | None) -> None:
+    def _backed_up(self, info: BackupInfo | None, error: str | None) -> None:
         with self._lock:
-            self.backup = {"path": None if info is None else str(info.path), "at": datetime.now(UTC), "error": error}
+            self.backup = BlockBackup(path=None if info is None else str(info.path), at=datetime.now(UTC), error=error)
 
     def _abort_now(self) -> None:
         """Abort without a worker: the engine if this process has one, else the store's
         paused (or dead-owner) session."""
         engine = self._engine
         reason = self._abort_reason
-        if engine is not None and engine.status in ("ready", "awaiting_label", "paused"):
+        if engine is not None and engine.status in (
+            EngineStatus.READY,
+            EngineStatus.AWAITING_LABEL,
+            EngineStatus.PAUSED,
+        ):
             engine.abort(reason)
             _close_rig(engine)
             self._publish(engine)
@@ -666,7 +714,7 @@ class SubjectRun:
                 raise RunnerError(f"{self.subject} has no running or paused session to abort")
             self.store.abort_session(active["id"], reason)
         with self._lock:
-            self.phase = "aborted"
+            self.phase = RunPhase.ABORTED
             self.message = f"Session aborted: {reason}"
             self._engine = None
 
@@ -675,7 +723,7 @@ class SubjectRun:
 _BACKUP_LOCK = threading.Lock()
 
 
-def back_up_in_background(store: Any, done: Callable[[Any, str | None], None]) -> threading.Thread:
+def back_up_in_background(store: Store, done: Callable[[BackupInfo | None, str | None], None]) -> threading.Thread:
     """An automatic backup of `store` (`subjects.backup.backup_store(automatic=True)`: rotated,
     read through the store's own connection) on a thread of its own, so the next block is not
     held up; one at a time per process. `done(info, error)` is called when it ends (error: the
@@ -731,7 +779,7 @@ class Runner:
         self.store = open_store(self.data_dir, db_url, read_only=db_url is None and medium_read_only(self.data_dir))
         self._lock = threading.Lock()
         self._runs: dict[tuple[str, str], SubjectRun] = {}
-        self._jobs: dict[str, Job] = {}
+        self._jobs: dict[str, Job[Any]] = {}
         self.estop_at: datetime | None = None
         _warm_up_torch()
 
@@ -753,7 +801,7 @@ class Runner:
                     raise RunnerError(f"{subject}'s session is running on the {run.rig} rig")
                 run.close_rig()
                 run = None
-            if run is None or (run.phase == "aborted" and not run.active):
+            if run is None or (run.phase == RunPhase.ABORTED and not run.active):
                 self.store.get_subject(subject, study=study)  # NotFoundError names it
                 if check_rig:
                     make_participant_for(rig, self.store, study, subject)  # refuse early
@@ -782,7 +830,7 @@ class Runner:
                 log.exception("releasing the rig's e-stop of %s failed", run.subject)
 
     # ---- jobs ----------------------------------------------------------------------------------
-    def submit(self, name: str, fn: Callable[[], Any]) -> Job:
+    def submit(self, name: str, fn: Callable[[], T]) -> Job[T]:
         with self._lock:
             job = self._jobs.get(name)
             if job is not None and job.running:
@@ -791,7 +839,9 @@ class Runner:
             self._jobs[name] = job
             return job
 
-    def job(self, name: str) -> Job | None:
+    def job(self, name: str) -> Job[object] | None:
+        """The last job of that name (its result is what that name's `fn` returns: a page that
+        reads it checks its type)."""
         with self._lock:
             return self._jobs.get(name)
 
@@ -857,6 +907,7 @@ __all__ = [
     "STORE_RIGS",
     "AppContext",
     "Job",
+    "JobStatus",
     "NotDriverError",
     "RigOption",
     "Runner",

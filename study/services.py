@@ -28,6 +28,7 @@ import pandas as pd
 
 from tahsc.analysis.bids import write_bids
 from tahsc.files import atomic_write
+from tahsc.protocol.commits import EpisodeRecord
 from tahsc.protocol.engine_state import EngineState
 from tahsc.protocol.plan import ROLE_POLICY_ZERO, TEST_STAGES, Slot, block_progress, plan_for, plan_slots, role_of
 from tahsc.protocol.schema import Protocol, parse_protocol
@@ -172,7 +173,7 @@ def run_studies(
         return run_simulated_study(store.data_dir, study=study, store=store)  # refuses, says what to do
     backups = BlockBackups(store.data_dir, store=store, warn=warn) if store.db_file is not None else None
 
-    def each(code: str, record: Any, done: int, total: int) -> None:
+    def each(code: str, record: EpisodeRecord | None, done: int, total: int) -> None:
         if progress is not None:
             progress(code, record, done, total)
         if record is not None and backups is not None:
@@ -238,7 +239,7 @@ def write_study_report(
     *,
     subject: str | None = None,
     require_episodes: bool = False,
-) -> dict[str, Any]:
+) -> dict[str, Path]:
     """Build `out/report.html`, `report.pdf`, `figures/*.png`, `stats.csv` for one study of the
     store (`analysis.report.build_report`), or for one subject's rows (`subject`: an error when
     they have no episode yet; `require_episodes`: the same for the whole study)."""
@@ -248,16 +249,16 @@ def write_study_report(
     episodes = episodes_table(store, study)
     tlx = questionnaires_table(store, study)
     title = f"TAHSC study {study!r}"
-    withdrawn: int | None = len(store.list_withdrawals(study))
+    withdrawn = len(store.list_withdrawals(study))
     if subject is not None:
         episodes = episodes[episodes["subject"] == subject].reset_index(drop=True)
     if (subject is not None or require_episodes) and episodes.empty:
         raise ValueError(f"no episodes{' of ' + subject if subject else ''} in study {study!r} yet: run a block first")
     if subject is not None:
         tlx = tlx[tlx["subject"] == subject].reset_index(drop=True)
-        title, withdrawn = f"{title}, subject {subject}", None
+        title = f"{title}, subject {subject}"
+        withdrawn = 0  # a subject's report says nothing of withdrawals (build_report's default)
     samples = samples_table(store, episodes["episode_id"].tolist())
-    extra = {} if withdrawn is None else {"withdrawn": withdrawn}
     return build_report(
         episodes,
         samples,
@@ -266,7 +267,7 @@ def write_study_report(
         policies=_policies_frame(store, study),
         questionnaires=tlx if len(tlx) else None,
         title=title,
-        **extra,
+        withdrawn=withdrawn,
     )
 
 

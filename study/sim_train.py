@@ -16,10 +16,11 @@ from tahsc.vocabulary import TaskSource
 TASK_SOURCES: tuple[str, ...] = tuple(s.value for s in TaskSource)
 
 
-def reproduction_figures(curves: pd.DataFrame, unassisted_time_s: float) -> dict:
-    """The figures the issue's targets are stated in."""
+def reproduction_figures(curves: pd.DataFrame, unassisted_time_s: float) -> dict[str, float | dict[str, float]]:
+    """The figures the reproduction's targets are stated in (docs/simulation.md): the unassisted
+    epoch time, and per testing epoch its mean time, reduction, reward and time-outs."""
     test = curves[curves.phase == "test"]
-    out = {"unassisted_epoch_time_s": unassisted_time_s}
+    out: dict[str, float | dict[str, float]] = {"unassisted_epoch_time_s": unassisted_time_s}
     for epoch in sorted(test.epoch.unique()):
         g = test[test.epoch == epoch]
         t = float(g.time_s.mean())

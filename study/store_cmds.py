@@ -113,9 +113,11 @@ def _cmd_restore(args: argparse.Namespace) -> int:
     from tahsc.subjects.backup import restore_backup  # deferred: the store's stack (--help)
 
     done = restore_backup(args.source, args.data)
+    written = done["files_written"]
+    assert isinstance(written, list)  # restore_backup's "files_written": the files it put back
     if done["moved_aside"] is not None:
         print(f"the store that was in {args.data} is kept in {done['moved_aside']}")
-    print(f"restored {args.source} into {done['db']} ({len(done['files_written'])} files put back)")
+    print(f"restored {args.source} into {done['db']} ({len(written)} files put back)")
     return 0
 
 

@@ -17,7 +17,9 @@ from tahsc.study.cli_groups import db_option, protocol_path
 from tahsc.vocabulary import RigKind
 
 if TYPE_CHECKING:
+    from tahsc.protocol.commits import EpisodeRecord
     from tahsc.protocol.study import StudySummary
+    from tahsc.subjects import Store
 
 DEMO_SUBJECTS = 2
 
@@ -146,9 +148,10 @@ class _Bar:
     """A tqdm bar over episode slots (nothing when quiet)."""
 
     def __init__(self, quiet: bool):
-        self.quiet, self.bar = quiet, None
+        self.quiet = quiet
+        self.bar: tqdm | None = None
 
-    def __call__(self, code: str, record: Any, done: int, total: int) -> None:
+    def __call__(self, code: str, record: EpisodeRecord | None, done: int, total: int) -> None:
         if self.quiet:
             return
         if self.bar is None:
@@ -168,7 +171,7 @@ class Interrupted(Exception):
     """Ctrl-C during a run: the episode in flight was discarded, the session paused."""
 
 
-def _run(store: Any, study: str | None, quiet: bool) -> list[StudySummary]:
+def _run(store: Store, study: str | None, quiet: bool) -> list[StudySummary]:
     """`services.run_studies` with the progress bar; a failed automatic backup is a warning.
     Ctrl-C raises Interrupted once the engine has paused the session (the episode in flight is
     not recorded)."""

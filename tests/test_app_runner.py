@@ -72,21 +72,21 @@ def test_one_tab_drives_and_the_estop(tmp_path, monkeypatch):
         run.pause("tab-b")
     with pytest.raises(RunnerError, match="already"):
         run.start_block("tab-a")
-    _wait(lambda: run.view()["phase"] == "awaiting_label", what="the first episode")
-    token = run.view()["awaiting"]["token"]
+    _wait(lambda: run.view().phase == "awaiting_label", what="the first episode")
+    token = run.view().awaiting.token
     with pytest.raises(NotDriverError):
         run.label("tab-b", "successful", token)
     with pytest.raises(RunnerError, match="no longer waiting"):
         run.label("tab-a", "successful", "stale-token")
-    first_steps = len(run.view()["last_samples"])
+    first_steps = len(run.view().last_samples)
     run.label("tab-a", "successful", token)
-    _wait(lambda: run.view()["awaiting"] is None, what="the label taken")
+    _wait(lambda: run.view().awaiting is None, what="the label taken")
     # the live view starts empty for the next episode: not the labelled one's trace (paced, the
     # next episode has at most a few steps by now)
-    live = run.view()["live"]
+    live = run.view().live
     assert first_steps > 50 and (live is None or len(live) < first_steps // 2), (first_steps, live)
     _wait(
-        lambda: run.view()["phase"] == "running" and run.view()["live"] is not None and len(run.view()["live"]) > 5,
+        lambda: run.view().phase == "running" and run.view().live is not None and len(run.view().live) > 5,
         what="the second episode running",
     )
 
@@ -94,7 +94,7 @@ def test_one_tab_drives_and_the_estop(tmp_path, monkeypatch):
     assert runner.emergency_stop() == 1
     run.join(10)
     view = run.view()
-    assert view["phase"] == "paused" and "Emergency stop" in view["message"]
+    assert view.phase == "paused" and "Emergency stop" in view.message
     e = _episodes(data)
     assert list(e.outcome) == ["successful", "failed"]
     with Store.open(data) as store:
@@ -110,13 +110,13 @@ def test_one_tab_drives_and_the_estop(tmp_path, monkeypatch):
     run.set_options(auto_label=True, pace=False)
     run.start_block("tab-b")
     run.join(30)
-    assert run.view()["phase"] == "paused" and run.driver == "tab-b"
+    assert run.view().phase == "paused" and run.driver == "tab-b"
     assert list(_episodes(data).stage) == ["familiarization"] * 3
     # the block's end (not the e-stop before it) backed the store up, rotated as automatic
     from tahsc.subjects.backup import list_backups, verify
 
     [backup] = list_backups(data)
-    assert backup.name.endswith("-auto.sqlite") and run.view()["backup"]["error"] is None
+    assert backup.name.endswith("-auto.sqlite") and run.view().backup.error is None
     assert verify(backup).ok and verify(backup).counts["episodes"] == 3
     runner.close()
 
@@ -128,13 +128,13 @@ def test_pause_is_stored_as_a_pause(tmp_path):
     run.set_options(pace=True)
     run.start_block("tab")
     _wait(
-        lambda: run.view()["phase"] == "running" and run.view()["live"] is not None and len(run.view()["live"]) > 5,
+        lambda: run.view().phase == "running" and run.view().live is not None and len(run.view().live) > 5,
         what="the first episode running",
     )
     run.pause("tab")
     run.join(10)
     view = run.view()
-    assert view["phase"] == "paused" and "Paused at" in view["message"]
+    assert view.phase == "paused" and "Paused at" in view.message
     with Store.open(data) as store:
         e = episodes_table(store, "apptiny")
         last = store.get_episode(int(e.episode_id.iloc[-1]))
@@ -154,20 +154,20 @@ CRASH = textwrap.dedent("""
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         v = run.view()
-        if v["phase"] == "error":
-            print("ERROR " + str(v.get("error")), flush=True)
+        if v.phase == "error":
+            print("ERROR " + str(v.error), flush=True)
             sys.exit(1)
         # a new episode is waiting when its token changes: an unpaced episode can run and wait
         # again between two polls, so the phase alone may never be seen to leave awaiting_label
-        if v["phase"] == "awaiting_label" and v["awaiting"]["token"] != seen:
+        if v.phase == "awaiting_label" and v.awaiting.token != seen:
             if labelled == 1:
                 print("WAITING", flush=True)   # the second episode waits: kill me now
                 time.sleep(600)
-            seen = v["awaiting"]["token"]
-            run.label("tab", v["awaiting"]["rig_outcome"], seen)
+            seen = v.awaiting.token
+            run.label("tab", v.awaiting.rig_outcome, seen)
             labelled += 1
         time.sleep(0.005)
-    print("TIMEOUT in phase " + str(run.view()["phase"]), flush=True)
+    print("TIMEOUT in phase " + str(run.view().phase), flush=True)
 """)
 
 
@@ -183,7 +183,7 @@ def test_killed_mid_episode_resumes_exactly(s00_done, tmp_path):
         run = other.ensure_run("apptiny", "S00", "simulated")
         run.start_block("tab")
         run.join(30)
-        assert run.view()["phase"] == "error" and "its owner is alive" in run.view()["error"]
+        assert run.view().phase == "error" and "its owner is alive" in run.view().error
         other.close()
     finally:
         proc.send_signal(signal.SIGKILL)
@@ -198,8 +198,8 @@ def test_killed_mid_episode_resumes_exactly(s00_done, tmp_path):
     for _ in range(2):  # the rest of familiarization, then training
         run.start_block("tab")
         run.join(60)
-        assert run.view()["phase"] in ("paused", "finished"), run.view()["error"]
-    assert run.view()["phase"] == "finished"
+        assert run.view().phase in ("paused", "finished"), run.view().error
+    assert run.view().phase == "finished"
     runner.close()
     # the same episodes as the uninterrupted run of the fixture (the CLI's loop)
     expected = _episodes(s00_done)
@@ -227,7 +227,7 @@ def test_takes_over_a_session_its_process_left_running(s00_done, tmp_path):
     run.set_options(auto_label=True, pace=False)
     run.start_block("tab")
     run.join(60)
-    assert run.view()["phase"] == "paused", run.view()["error"]
+    assert run.view().phase == "paused", run.view().error
     assert list(_episodes(data).query("subject == 'S01'").stage) == ["familiarization"] * 2
     runner.close()
 
@@ -245,7 +245,7 @@ def test_refusals_and_jobs(tmp_path):
     run = runner.ensure_run("apptiny", "S01", "simulated")
     run.start_block("tab")
     run.join(30)
-    assert run.view()["phase"] == "error" and "no policy-zero yet" in run.view()["error"]
+    assert run.view().phase == "error" and "no policy-zero yet" in run.view().error
     job = runner.submit("boom", lambda: 1 / 0).wait(10)
     # an error nobody expected: in the operator's words, no class name (the log has the rest)
     assert job.status == "failed" and job.error == "An unexpected problem: division by zero"
@@ -267,7 +267,7 @@ def test_a_run_works_on_one_torch_thread(tmp_path):
         run.set_options(auto_label=True, pace=False)
         run.start_block("tab")
         _wait(lambda: len(_episodes(data)) >= 1, what="the first episode")
-        assert run.view()["torch_threads"] == 1  # OpenMP's setting is per thread: the worker's
+        assert run.view().torch_threads == 1  # OpenMP's setting is per thread: the worker's
         try:
             run.pause("tab")
         except RunnerError as e:  # the tiny block may have ended already

@@ -1,6 +1,8 @@
 """Analysis: the report's figures and tables for the study or one subject (analysis.report, built
 in the runner), and the downloads: report HTML/PDF, the tidy tables as CSV, a BIDS dataset."""
 
+from functools import partial
+
 import pandas as pd
 import streamlit as st
 
@@ -37,7 +39,7 @@ job = runner.job(job_name)
 building = job is not None and job.running
 c = st.columns([1, 3])
 if c[0].button("Build the report", key="build-report", type="primary", disabled=building):
-    runner.submit(job_name, lambda: build_study_report(runner.store, study, subject))
+    runner.submit(job_name, partial(build_study_report, runner.store, study, subject))
     st.rerun()
 
 with c[1]:
@@ -47,34 +49,34 @@ paths = existing_report(ctx.data_dir, study, subject)
 if paths is None:
     st.caption("No report for this scope yet.")
 else:
-    st.caption(f"Report built {file_age(paths['html'])} (rebuild it after new episodes).")
+    st.caption(f"Report built {file_age(paths.html)} (rebuild it after new episodes).")
     d = st.columns(4)
     d[0].download_button(
         "Report (HTML)",
-        paths["html"].read_bytes(),
+        paths.html.read_bytes(),
         file_name=(f"report-{study}-{subject or 'all'}.html"),
         mime="text/html",
         key="dl-html",
     )
-    if "pdf" in paths:
+    if paths.pdf is not None:
         d[1].download_button(
             "Report (PDF)",
-            paths["pdf"].read_bytes(),
+            paths.pdf.read_bytes(),
             file_name=(f"report-{study}-{subject or 'all'}.pdf"),
             mime="application/pdf",
             key="dl-pdf",
         )
-    if "stats" in paths:
+    if paths.stats is not None:
         d[2].download_button(
             "Statistics (CSV)",
-            paths["stats"].read_bytes(),
+            paths.stats.read_bytes(),
             file_name=f"stats-{study}-{subject or 'all'}.csv",
             mime="text/csv",
             key="dl-stats",
         )
     tabs = st.tabs(["Figures", "Statistics", "Subjects", "Epochs"])
     with tabs[0]:
-        figures = [(k.removeprefix("figure_"), v) for k, v in paths.items() if k.startswith("figure_")]
+        figures = list(paths.figures)
         order = ["subject_results", "learning_curves"]
         figures.sort(key=lambda kv: (order.index(kv[0]) if kv[0] in order else 9, kv[0]))
         if figures:  # the paper's figure wide, the others two by two
@@ -83,19 +85,19 @@ else:
             for k, (name, png) in enumerate(figures[1:]):
                 grid[k % 2].image(str(png), caption=name.replace("_", " "))
     with tabs[1]:
-        if "stats" in paths:
-            stats = pd.read_csv(paths["stats"])
+        if paths.stats is not None:
+            stats = pd.read_csv(paths.stats)
             group = stats[stats["level"] == "group"] if "level" in stats else stats
             st.markdown("**Across subjects**")
             st.dataframe(group, hide_index=True)
             with st.expander(f"All tests ({len(stats)} rows)"):
                 st.dataframe(stats, hide_index=True)
     with tabs[2]:
-        if "summary" in paths:
-            st.dataframe(pd.read_csv(paths["summary"]), hide_index=True)
+        if paths.summary is not None:
+            st.dataframe(pd.read_csv(paths.summary), hide_index=True)
     with tabs[3]:
-        if "epochs" in paths:
-            st.dataframe(pd.read_csv(paths["epochs"]), hide_index=True)
+        if paths.epochs is not None:
+            st.dataframe(pd.read_csv(paths.epochs), hide_index=True)
 
 # ---- one episode -------------------------------------------------------------------------------
 with st.expander("One episode's trajectory"):
@@ -128,7 +130,7 @@ with st.container(border=True):
             if st.button(
                 f"Prepare the {fmt.upper()} export", key=f"prep-{fmt}", disabled=job is not None and job.running
             ):
-                runner.submit(name, lambda fmt=fmt: build_export_zip(runner.store, study, fmt))
+                runner.submit(name, partial(build_export_zip, runner.store, study, fmt))
                 st.rerun()
             job_status(runner, name, f"Preparing the {fmt.upper()} export")
             if target.is_file() and (job is None or not job.running):

@@ -109,9 +109,9 @@ else:
     if len(ids) >= 2:
         with st.container(border=True):
             st.subheader("Compare two policies")
-            c = st.columns(2)
-            a = c[0].selectbox("Policy A", ids, format_func=label, key="cmp-a")
-            b = c[1].selectbox("Policy B", ids, format_func=label, key="cmp-b", index=1)
+            pair = st.columns(2)
+            a = pair[0].selectbox("Policy A", ids, format_func=label, key="cmp-a")
+            b = pair[1].selectbox("Policy B", ids, format_func=label, key="cmp-b", index=1)
             if a == b:
                 st.caption("Pick two different policies.")
             else:
@@ -140,7 +140,8 @@ with st.container(border=True):
     subjects = [s["code"] for s in store.list_subjects(study)]
     up = st.file_uploader("Policy export (.zip)", type=["zip"], key="import-file")
     owner = st.selectbox("Policy of subject", subjects, key="import-subject") if subjects else None
-    if st.button("Import", key="import", disabled=up is None or owner is None):
+    clicked = st.button("Import", key="import", disabled=up is None or owner is None)
+    if clicked and up is not None and owner is not None:  # disabled until both are there
         try:
             new = import_policy_bytes(store, up.getvalue(), up.name, owner, study)
         except Exception as e:

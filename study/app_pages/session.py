@@ -10,7 +10,8 @@ import streamlit as st
 
 from tahsc.study.app_data import TLX_SCALES, describe_slot, plan_table, questionnaires, role_label
 from tahsc.study.app_state import describe_error, flash, frame, pin_field, pin_ok, show_error, tab_id
-from tahsc.study.runner import STORE_RIGS, rig_options
+from tahsc.study.run_view import RunPhase, RunView
+from tahsc.study.runner import STORE_RIGS, RunnerError, SubjectRun, rig_options
 from tahsc.study.services import Position, subject_position, tlx_due
 from tahsc.subjects import SAMPLE_VALUE_COLUMNS
 from tahsc.subjects.tables import episodes_table
@@ -62,6 +63,14 @@ def _note(e: Exception) -> None:
     st.session_state[MSG] = {"text": describe_error(e), "shown": False}
 
 
+def _run() -> SubjectRun:
+    """The subject's run in this process (the buttons that need one are shown with it)."""
+    run = runner.get_run(study, subject)
+    if run is None:
+        raise RunnerError(f"{subject}'s session is not open in this app: start or continue the block first")
+    return run
+
+
 def _start() -> None:
     try:
         run = runner.ensure_run(study, subject, rig)
@@ -77,7 +86,7 @@ def _start() -> None:
 
 def _label(outcome: str, token: str) -> None:
     try:
-        runner.get_run(study, subject).label(tab, outcome, token)
+        _run().label(tab, outcome, token)
         st.session_state.pop(MSG, None)
     except Exception as e:
         _note(e)
@@ -85,14 +94,16 @@ def _label(outcome: str, token: str) -> None:
 
 def _pause() -> None:
     try:
-        runner.get_run(study, subject).pause(tab)
+        _run().pause(tab)
         st.session_state.pop(MSG, None)
     except Exception as e:
         _note(e)
 
 
 def _take_over() -> None:
-    runner.get_run(study, subject).claim(tab, force=True)
+    run = runner.get_run(study, subject)
+    if run is not None:  # the button is shown with the run another tab drives
+        run.claim(tab, force=True)
     st.session_state.pop(MSG, None)
 
 
@@ -166,9 +177,9 @@ def panel() -> None:
     viewer = run is not None and not run.claim(tab)  # claim: this tab drives if nobody else
     view = run.view() if run is not None else None
     pos = subject_position(store, study, subject)
-    phase = view["phase"] if view else "idle"
+    phase = view.phase if view else RunPhase.IDLE
 
-    signature = (phase, pos.done, pos.status, len(view["history"]) if view else 0, viewer)
+    signature = (phase, pos.done, pos.status, len(view.history) if view else 0, viewer)
     key = f"session-sig-{subject}"
     changed = st.session_state.get(key) not in (None, signature)
     st.session_state[key] = signature
@@ -178,10 +189,9 @@ def panel() -> None:
     if changed:
         st.rerun(scope="app")  # the rest of the page (TLX, episodes table) follows
 
-    if viewer:
+    if viewer and view is not None:
         st.warning(
-            f"Another tab drives {subject}'s session (it polled "
-            f"{view['driver_age_s']:.0f} s ago). This tab only watches."
+            f"Another tab drives {subject}'s session (it polled {view.driver_age_s:.0f} s ago). This tab only watches."
         )
         st.button("Take over here", key="take-over", on_click=_take_over)
     note = st.session_state.get(MSG)
@@ -201,16 +211,16 @@ def panel() -> None:
     _where(pos)
     st.caption("Next: " + describe_slot(pos.next, pos.plan))
 
-    if view and view["error"]:
-        st.error(view["error"])
-    if view and view["message"] and phase in ("paused", "error", "finished", "aborted"):
-        (st.warning if "stop" in view["message"].lower() else st.info)(view["message"])
+    if view and view.error:
+        st.error(view.error)
+    if view and view.message and phase in ("paused", "error", "finished", "aborted"):
+        (st.warning if "stop" in view.message.lower() else st.info)(view.message)
 
     disabled = viewer
     if rig_verdict and pos.status != "finished":  # reachable during a block too
-        _label_options(run, view, disabled)
-    if phase in ("running", "stopping", "opening"):
-        live = view["live"]
+        _label_options(view, disabled)
+    if view is not None and phase in ("running", "stopping", "opening"):
+        live = view.live
         t = 0.0 if live is None or len(live) == 0 else float(live[-1][0])
         m = st.columns(4)
         m[0].metric("Episode timer", f"{t:.1f} s")
@@ -233,19 +243,19 @@ def panel() -> None:
             on_click=_pause,
             disabled=disabled or phase != "running",
         )
-    elif phase == "awaiting_label":
-        aw = view["awaiting"]
+    elif view is not None and view.awaiting is not None and phase == "awaiting_label":
+        aw = view.awaiting
         verdict = (
             "reached the goal"
-            if aw["rig_outcome"] == "successful"
+            if aw.rig_outcome == "successful"
             else "hit the time limit"
-            if aw["timeout"]
-            else aw["rig_outcome"]
+            if aw.timeout
+            else aw.rig_outcome
         )
         st.subheader("How did the episode go?")
         st.caption(
-            f"{aw['duration_s']:.2f} s, mean speed {aw['mean_speed_mm_s']:.0f} mm/s, "
-            f"mean force {aw['mean_force_n']:.2f} N; the {'simulator' if simulated else 'rig'}"
+            f"{aw.duration_s:.2f} s, mean speed {aw.mean_speed_mm_s:.0f} mm/s, "
+            f"mean force {aw.mean_force_n:.2f} N; the {'simulator' if simulated else 'rig'}"
             f" says: {verdict}. Training waits for your verdict."
         )
         b = st.columns(3)
@@ -255,7 +265,7 @@ def panel() -> None:
             type="primary",
             shortcut="1",
             on_click=_label,
-            args=("successful", aw["token"]),
+            args=("successful", aw.token),
             disabled=disabled,
             width="stretch",
             help="The ball reached the goal (+10, absorbing).",
@@ -265,7 +275,7 @@ def panel() -> None:
             key="label-unsuccessful",
             shortcut="2",
             on_click=_label,
-            args=("unsuccessful", aw["token"]),
+            args=("unsuccessful", aw.token),
             disabled=disabled,
             width="stretch",
             help="The episode ended without reaching the goal (-10, absorbing).",
@@ -275,13 +285,13 @@ def panel() -> None:
             key="label-failed",
             shortcut="3",
             on_click=_label,
-            args=("failed", aw["token"]),
+            args=("failed", aw.token),
             disabled=disabled,
             width="stretch",
             help="Ball dropped, device problem, subject distracted: kept, flagged, not "
             "learned from, and the episode is repeated.",
         )
-        _episode_view(view["last_samples"], "The episode just run")
+        _episode_view(view.last_samples, "The episode just run")
     elif pos.status == "finished" or phase == "finished":
         st.success(f"{subject} has finished the protocol.")
     else:
@@ -310,20 +320,21 @@ def panel() -> None:
                 "The NASA-TLX of the last test block comes first: fill it in below (or "
                 "mark it declined), then the next block can start."
             )
-        backup = view["backup"] if view else None
+        backup = view.backup if view else None
         if backup is not None:
-            if backup["error"]:
-                st.warning(f"The automatic backup after the block failed: {backup['error']}")
+            if backup.error:
+                st.warning(f"The automatic backup after the block failed: {backup.error}")
             else:
-                st.caption(f"The study store was backed up at {backup['at'].astimezone():%H:%M:%S} after the block.")
+                st.caption(f"The study store was backed up at {backup.at.astimezone():%H:%M:%S} after the block.")
 
 
-def _label_options(run, view, disabled: bool) -> None:
+def _label_options(view: RunView | None, disabled: bool) -> None:
     """Auto-label (and, on the simulator, the pace): shown before, during and after a block,
-    so switching it never needs a pause; the runner reads it before each verdict."""
-    if run is not None:  # the run's settings are the truth (another tab may set them)
-        st.session_state[f"auto-{subject}"] = view["auto_label"]
-        st.session_state[f"pace-{subject}"] = view["pace"]
+    so switching it never needs a pause; the runner reads it before each verdict. `view`: the
+    subject's run in this process, if any."""
+    if view is not None:  # the run's settings are the truth (another tab may set them)
+        st.session_state[f"auto-{subject}"] = view.auto_label
+        st.session_state[f"pace-{subject}"] = view.pace
     st.session_state.setdefault(f"auto-{subject}", False)
     st.session_state.setdefault(f"pace-{subject}", True)
     o = st.columns(2)
@@ -464,8 +475,9 @@ with st.expander("Abort the session (PIN)"):
                 st.error("Give a reason: it is stored with the session.")
             elif pin_ok(ctx, pin):
                 try:
+                    stored_rig = rig if pos.rig is None else STORE_RIGS.get(pos.rig, rig)
                     run = runner.get_run(study, subject) or runner.ensure_run(
-                        study, subject, STORE_RIGS.get(pos.rig, rig), check_rig=False
+                        study, subject, stored_rig, check_rig=False
                     )
                     run.abort(tab, reason.strip())
                     run.join(10.0)

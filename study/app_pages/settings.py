@@ -3,6 +3,7 @@ rig's device checks (`tahsc rig check`)."""
 
 import json
 import os
+from functools import partial
 from pathlib import Path
 
 import pandas as pd
@@ -10,13 +11,13 @@ import streamlit as st
 
 from tahsc.protocol.schema import ProtocolError, load_protocol, shipped_protocol
 from tahsc.protocol.study import plan_file
-from tahsc.study.app_data import protocol_blocks, rig_check, rig_check_available
-from tahsc.study.app_state import describe_error, flash, frame, pin_ok
+from tahsc.study.app_data import RigCheckRun, protocol_blocks, rig_check, rig_check_available
+from tahsc.study.app_state import describe_error, flash, pin_ok, unchecked_frame
 from tahsc.study.pin import PinError, pin_is_set, set_pin
-from tahsc.study.runner import rig_options
+from tahsc.study.runner import JobStatus, rig_options
 from tahsc.study.services import create_study, store_label, study_protocol
 
-f = frame(needs_store=False)
+f = unchecked_frame()
 ctx = f.ctx
 st.title("Settings")
 
@@ -65,7 +66,8 @@ if f.runner is None:
         except Exception as e:
             st.error(f"Cannot open the study store in `{ctx.data_dir}`: {describe_error(e)}")
     st.stop()
-store = f.runner.store
+runner = f.runner
+store = runner.store
 st.caption(f"The study's rows: {store_label(store)}" + ("" if store.db_file is not None else " (from $TAHSC_DB_URL)"))
 
 # ---- study and protocol ------------------------------------------------------------------------
@@ -83,7 +85,7 @@ with st.container(border=True):
             ctx.study = pick
             st.rerun()
         try:
-            protocol, seed = study_protocol(store, ctx.study)
+            protocol, seed = study_protocol(store, pick)
         except ProtocolError as e:
             st.error(str(e))
         else:
@@ -94,7 +96,7 @@ with st.container(border=True):
             )
             st.dataframe(protocol_blocks(protocol), hide_index=True)
             with st.expander("Protocol file (as stored with the study)"):
-                st.code(store.get_study(ctx.study)["protocol_toml"], language="toml")
+                st.code(store.get_study(pick)["protocol_toml"], language="toml")
     else:
         st.info("No study yet: create one from a protocol file below.")
 
@@ -124,35 +126,37 @@ with st.container(border=True):
             path = ctx.data_dir / "protocols" / Path(up.name).name
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(up.getvalue())
-    protocol = None
+    new_protocol = None
     if path is not None:
         try:
-            protocol = load_protocol(path)
+            new_protocol = load_protocol(path)
         except ProtocolError as e:
             st.error(
                 "The protocol file has errors; nothing was created:\n\n"
                 + "\n".join(f"- `{line}`" for line in str(e).splitlines())
             )
         else:
-            st.caption(f"`{path}` is valid: {protocol.description or protocol.name}")
+            st.caption(f"`{path}` is valid: {new_protocol.description or new_protocol.name}")
     c = st.columns(2)
     study_name = c[0].text_input(
-        "Study name", key="new-study-name", placeholder=protocol.name if protocol else "the protocol's name"
+        "Study name", key="new-study-name", placeholder=new_protocol.name if new_protocol else "the protocol's name"
     )
     seed_text = c[1].text_input(
-        "Seed", key="new-study-seed", placeholder=str(protocol.seed) if protocol else "the protocol's"
+        "Seed", key="new-study-seed", placeholder=str(new_protocol.seed) if new_protocol else "the protocol's"
     )
-    if st.button("Create the study", key="create-study", type="primary", disabled=protocol is None):
-        wanted = study_name.strip() or (protocol.name if protocol else "")
+    # the button is disabled without a valid protocol file (a protocol was loaded from `path`)
+    created = st.button("Create the study", key="create-study", type="primary", disabled=new_protocol is None)
+    if created and new_protocol is not None and path is not None:
+        wanted = study_name.strip() or new_protocol.name
         try:
-            seed = int(seed_text) if seed_text.strip() else None
+            new_seed = int(seed_text) if seed_text.strip() else None
             if wanted and plan_file(ctx.data_dir, wanted).exists():
                 raise ValueError(
                     f"This data directory already holds the study {wanted!r}: pick "
                     "it above as the current study, or give the new one another "
                     "name."
                 )
-            plan = create_study(store, path, 0, seed=seed, study=study_name.strip() or None)
+            plan = create_study(store, path, 0, seed=new_seed, study=study_name.strip() or None)
         except ValueError as e:
             st.error(
                 describe_error(e)
@@ -215,32 +219,33 @@ with st.container(border=True):
             "Runs `tahsc rig check` in a child process: finds the Touch, the Dobot and "
             "the webcam, reports their limits, times a short loop (moves nothing)."
         )
-        c = st.columns(3)
-        kind = c[0].radio("Rig", ["emulated", "real"], key="check-kind", horizontal=True)
-        port = c[1].text_input("Dobot port", "/dev/ttyUSB0", key="check-port", disabled=kind != "real")
-        camera = c[2].text_input("Camera (index or /dev/videoN; empty: none)", "", key="check-camera")
+        dc = st.columns(3)
+        kind = dc[0].radio("Rig", ["emulated", "real"], key="check-kind", horizontal=True)
+        port = dc[1].text_input("Dobot port", "/dev/ttyUSB0", key="check-port", disabled=kind != "real")
+        camera = dc[2].text_input("Camera (index or /dev/videoN; empty: none)", "", key="check-camera")
         job_name = f"rig-check-{kind}"
-        job = f.runner.job(job_name)
+        job = runner.job(job_name)
         if st.button("Check the devices", key="check-run", disabled=job is not None and job.running):
-            f.runner.submit(job_name, lambda: rig_check(kind, port=port, camera=camera or None))
+            runner.submit(job_name, partial(rig_check, kind, port=port, camera=camera or None))
             st.rerun()
 
         @st.fragment(run_every=1.0 if job is not None and job.running else None)
         def _check_result() -> None:
-            job = f.runner.job(job_name)
+            job = runner.job(job_name)
             if job is None:
                 return
             if job.running:
                 st.info("Checking the devices…")
                 return
-            if job.status == "failed":
+            if job.status == JobStatus.FAILED:
                 st.error(job.error)
                 return
             result = job.result
-            report = result["report"]
+            assert isinstance(result, RigCheckRun)  # what a rig-check job returns (submitted above)
+            report = result.report
             if report is None:
-                st.error(f"`{result['command']}` exited with {result['returncode']}:")
-                st.code(result["output"] or "(no output)")
+                st.error(f"`{result.command}` exited with {result.returncode}:")
+                st.code(result.output or "(no output)")
                 return
             (st.success if report.get("ok") else st.error)(f"{kind} rig: {'OK' if report.get('ok') else 'NOT READY'}")
             rows = [

@@ -160,7 +160,8 @@ with st.container(border=True):
         reason = st.text_input("Reason (optional; never a name)", key="wd-reason", max_chars=200)
         sure = st.checkbox("Delete all of this subject's data for good", key="wd-confirm")
         pin = pin_field("withdraw")
-        if st.button("Withdraw consent", key="wd-submit", type="primary", disabled=who is None):
+        withdraw = st.button("Withdraw consent", key="wd-submit", type="primary", disabled=who is None)
+        if withdraw and who is not None:  # the button is disabled until a subject is picked
             if not sure:
                 st.error("Tick the confirmation first: nothing was deleted.")
             elif pin_ok(ctx, pin):
