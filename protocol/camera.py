@@ -31,6 +31,7 @@ from tahsc.controller.task_detector import (
 )
 from tahsc.controller.task_head import feature_statistics
 from tahsc.controller.training import RLController
+from tahsc.controller.vgg16 import ConvBackend
 from tahsc.files import sha256_hex
 from tahsc.protocol.context import EngineError, SessionContext
 from tahsc.protocol.engine_state import CameraRecord, TaskExample
@@ -81,7 +82,20 @@ def describe_identity(identity: dict[str, Any] | None) -> str:
 
 def same_features(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:
     keys = ("mode", "feature_dim", "input_px", "weights")
-    return bool(a) and bool(b) and all(a.get(k) == b.get(k) for k in keys)  # type: ignore[union-attr]
+    if not a or not b:
+        return False
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+_CONV_BACKENDS: dict[str, ConvBackend] = {b: b for b in ("auto", "nnpack", "mkldnn", "winograd")}
+
+
+def _conv_backend(name: str) -> ConvBackend:
+    """A convolution backend's name (a session's recorded one) as `controller.vgg16.ConvBackend`."""
+    try:
+        return _CONV_BACKENDS[name]
+    except KeyError:
+        raise ValueError(f"conv_backend must be 'auto', 'nnpack', 'mkldnn' or 'winograd', got {name!r}") from None
 
 
 class CameraSource:
@@ -92,7 +106,7 @@ class CameraSource:
     conv_backend: the detector's convolution backend (a resumed session passes the one it started
         with, so its features are computed by the same kernels)."""
 
-    def __init__(self, detector_seed: int, conv_backend: str | None = None):
+    def __init__(self, detector_seed: int, conv_backend: str | None = None) -> None:
         env = os.environ.get(WEIGHTS_ENV_VAR, "").strip()
         key = (int(detector_seed), env, conv_backend or "auto")
         detector = _DETECTORS.get(key)
@@ -103,7 +117,7 @@ class CameraSource:
                 warnings.simplefilter("ignore", RandomFeaturesWarning)
                 detector = TaskDetector(
                     seed=int(detector_seed),
-                    conv_backend=conv_backend or "auto",  # type: ignore[arg-type]
+                    conv_backend=_conv_backend(conv_backend or "auto"),
                     num_threads=None,
                 )
             if detector.mode != "first":
@@ -160,7 +174,7 @@ class EngineCamera:
     started with, when resuming), each episode's task image and features, the stored task images,
     and the camera side of the RL-controller (feature statistics, the task head's examples)."""
 
-    def __init__(self, ctx: SessionContext):
+    def __init__(self, ctx: SessionContext) -> None:
         self.ctx = ctx
         self.source: CameraSource | None = None
         self.task_frame: tuple[np.ndarray, np.ndarray] | None = None

@@ -67,7 +67,7 @@ class RepeatLimitReached(EngineError):
 class Commits:
     """Commits the session's episodes and recovers the one a dead session left in its checkpoint."""
 
-    def __init__(self, ctx: SessionContext, camera: EngineCamera, policies: Policies):
+    def __init__(self, ctx: SessionContext, camera: EngineCamera, policies: Policies) -> None:
         self.ctx = ctx
         self.camera = camera
         self.policies = policies

@@ -95,7 +95,7 @@ class SubjectEngine:
     episode ran; `submit_label` commits it), `paused`, `finished`, `aborted`.
     """
 
-    def __init__(self, store: Store, study: str, subject: str, participant: Participant):
+    def __init__(self, store: Store, study: str, subject: str, participant: Participant) -> None:
         validate_subject_code(subject)  # before anything touches the store
         row = store.get_study(study)
         protocol_text: str = row["protocol_toml"]

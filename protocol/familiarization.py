@@ -20,7 +20,7 @@ from tahsc.rig.interface import FaultLog, RecordingStopped
 class Familiarization:
     """Builds the session's rig on the subject's demonstrations and calibrates x."""
 
-    def __init__(self, ctx: SessionContext, camera: EngineCamera):
+    def __init__(self, ctx: SessionContext, camera: EngineCamera) -> None:
         self.ctx = ctx
         self.camera = camera
 

@@ -22,7 +22,7 @@ from tahsc.vocabulary import Outcome, TaskSource
 class PolicyStorer:
     """Stores the policies a session's training stage produced, when their run is over."""
 
-    def __init__(self, ctx: SessionContext, camera: EngineCamera, policies: Policies):
+    def __init__(self, ctx: SessionContext, camera: EngineCamera, policies: Policies) -> None:
         self.ctx = ctx
         self.camera = camera
         self.policies = policies

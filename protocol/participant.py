@@ -94,7 +94,7 @@ class SimulatedParticipant:
 
     rig_name: str = RigKind.SIMULATOR.value
 
-    def __init__(self, subject: SimulatedSubject, rig_seed: int, camera_seed: int | None = None):
+    def __init__(self, subject: SimulatedSubject, rig_seed: int, camera_seed: int | None = None) -> None:
         """camera_seed: the simulator gets a `SyntheticCamera(camera_seed)` (the camera task
         source); None: no camera."""
         self.subject = subject
@@ -116,7 +116,11 @@ class SimulatedParticipant:
         return self.subject.make_rig(demos, seed=self.rig_seed, camera=camera)
 
     def before_episode(self, rig: Rig, episodes_done: int) -> dict[str, Any]:
-        return {"k_u": self.subject.practise(rig, episodes_done)}  # type: ignore[arg-type]
+        if not isinstance(rig, PracticedSimRig):
+            raise TypeError(
+                f"a simulated participant drives the simulator its make_rig built, not a {type(rig).__name__}"
+            )
+        return {"k_u": self.subject.practise(rig, episodes_done)}
 
     def rng_state(self, rig: Rig) -> dict[str, Any] | None:
         return rig_rng_state(rig)

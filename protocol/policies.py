@@ -29,7 +29,7 @@ NumpyPolicy = Callable[[np.ndarray], np.ndarray]
 class Policies:
     """The session's policies: the stored ones it loaded (cached) and its training controller."""
 
-    def __init__(self, ctx: SessionContext, camera: EngineCamera):
+    def __init__(self, ctx: SessionContext, camera: EngineCamera) -> None:
         self.ctx = ctx
         self.camera = camera
         self.ctrl: RLController | None = None

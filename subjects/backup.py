@@ -27,9 +27,8 @@ from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
-from .base import DB_FILENAME
+from .base import DB_FILENAME, StoreBase
 from .check import BACKUP_DIR, check_sqlite_file, damaged_message, list_backups, sqlite_uri, wal_file
 from .errors import StoreDamagedError, StoreError, StoreMissingError
 from .schema import SCHEMA_VERSION
@@ -141,7 +140,7 @@ def backup_store(
     automatic: bool = False,
     keep: int = AUTO_KEEP,
     now: datetime | None = None,
-    store: Any = None,
+    store: StoreBase | None = None,
 ) -> BackupInfo:
     """Back up the store in `data_dir` to `to` (default `<data_dir>/backups/study-<UTC
     time>-manual.sqlite`, or `-auto` with `automatic`, after which only the newest `keep`
@@ -203,11 +202,20 @@ def backup_store(
     )
 
 
-def _snapshot(db: Path, data_dir: Path, part: Path, store: Any = None) -> tuple[int, int, list[str]]:
+def _snapshot(db: Path, data_dir: Path, part: Path, store: StoreBase | None = None) -> tuple[int, int, list[str]]:
     """Write the backup to `part`: the snapshot, then the files it names. Returns (episodes,
     files copied, files missing or changed since the snapshot)."""
     pooled = None if store is None else store.engine.raw_connection()
-    src = sqlite3.connect(sqlite_uri(db), uri=True, timeout=30.0) if pooled is None else pooled.driver_connection
+    if pooled is None:
+        src = sqlite3.connect(sqlite_uri(db), uri=True, timeout=30.0)
+    elif isinstance(pooled.driver_connection, sqlite3.Connection):
+        src = pooled.driver_connection
+    else:  # a store on another database (PostgreSQL has its own tools: docs/store.md)
+        pooled.close()
+        raise StoreError(
+            f"the store open on {data_dir} is not a SQLite file; a backup copies a SQLite store "
+            "(for PostgreSQL use pg_dump, docs/store.md)"
+        )
     try:
         if pooled is not None:  # the check on open, on the store's own connection
             result = [r[0] for r in src.execute("PRAGMA quick_check(5)").fetchall()]
@@ -291,7 +299,7 @@ class BlockBackups:
         *,
         keep: int = AUTO_KEEP,
         warn: Callable[[str], None] | None = None,
-        store: Any = None,
+        store: StoreBase | None = None,
     ) -> None:
         """store: the store of `data_dir` this process writes through (`backup_store(store=)`):
         the snapshots are read on its own connection, not on a second, read-only one."""

@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Connection, func, insert, select, update
+from sqlalchemy import Connection, Select, func, insert, select, update
 
 from tahsc.files import atomic_write, sha256_hex
 
@@ -39,7 +39,7 @@ _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _MAX_EXPORT_BYTES = 2**31  # refuse absurd members before reading them into memory
 
 
-def _policy_query() -> Any:
+def _policy_query() -> Select[*tuple[Any, ...]]:
     return (
         select(*t.policies.c, t.subjects.c.code.label("subject"), t.studies.c.name.label("study"))
         .join(t.subjects, t.policies.c.subject_id == t.subjects.c.id)

@@ -9,7 +9,7 @@ import re
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsFloat, SupportsIndex
 
 import numpy as np
 
@@ -91,7 +91,9 @@ def integer(value: object, what: str, *, minimum: int | None = None) -> int:
     if isinstance(value, bool):
         raise ValueError(f"{what} must be an integer, got the bool {value!r}")
     try:
-        out = operator.index(value)  # type: ignore[arg-type]
+        if not isinstance(value, SupportsIndex):
+            raise TypeError
+        out = operator.index(value)
     except TypeError:
         raise ValueError(f"{what} must be an integer, got {value!r}") from None
     if minimum is not None and out < minimum:
@@ -103,7 +105,9 @@ def finite(value: object, what: str, *, minimum: float | None = None, maximum: f
     if isinstance(value, bool):
         raise ValueError(f"{what} must be a number, got the bool {value!r}")
     try:
-        out = float(value)  # type: ignore[arg-type]
+        if not isinstance(value, (str, bytes, bytearray, memoryview, SupportsFloat, SupportsIndex)):
+            raise TypeError  # what float() takes (or raises TypeError for)
+        out = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{what} must be a number, got {value!r}") from None
     if not math.isfinite(out):

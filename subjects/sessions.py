@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from sqlalchemy import Connection, delete, func, insert, select, update
+from sqlalchemy import Connection, Select, delete, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from tahsc.files import atomic_write, sha256_hex
@@ -33,7 +33,7 @@ STALE_AFTER_S = 300.0
 """Default heartbeat age after which a session owned from another host may be resumed."""
 
 
-def _session_query() -> Any:
+def _session_query() -> Select[*tuple[Any, ...]]:
     return (
         select(*t.sessions.c, t.subjects.c.code.label("subject"), t.studies.c.name.label("study"))
         .join(t.subjects, t.sessions.c.subject_id == t.subjects.c.id)

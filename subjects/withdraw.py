@@ -37,6 +37,7 @@ from sqlalchemy import Connection, delete, insert, select, update
 from . import schema as t
 from .base import StoreBase
 from .codes import validate_subject_code
+from .db import AnyRow
 from .errors import NotFoundError, SessionConflictError, StoreError
 from .records import utc_now
 
@@ -116,7 +117,7 @@ class WithdrawMethods(StoreBase):
         return report
 
     # ---- the checks --------------------------------------------------------------------------
-    def _refuse_if_needed(self, conn: Connection, study_row: Any, subj: Any) -> None:
+    def _refuse_if_needed(self, conn: Connection, study_row: AnyRow, subj: AnyRow) -> None:
         s, p, e = t.sessions, t.policies, t.episodes
         code = subj.code
         running = conn.execute(
@@ -209,7 +210,7 @@ class WithdrawMethods(StoreBase):
 
     # ---- the rows ----------------------------------------------------------------------------
     def _delete_rows(
-        self, conn: Connection, study_row: Any, subj: Any, reason: str | None, report: dict[str, Any]
+        self, conn: Connection, study_row: AnyRow, subj: AnyRow, reason: str | None, report: dict[str, Any]
     ) -> None:
         s, e, p, c, q = t.sessions, t.episodes, t.policies, t.checkpoints, t.questionnaires
         sessions = conn.execute(select(s.c.id, s.c.engine_state).where(s.c.subject_id == subj.id)).all()

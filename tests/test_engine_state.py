@@ -84,6 +84,17 @@ def test_what_cannot_be_read_is_refused_in_words() -> None:
         EngineState.from_dict({**v1, "demos": {"path": "x.npz"}})
 
 
+def test_a_stored_state_is_read_as_the_engine_wrote_it_or_none_for_another_session() -> None:
+    """`read_stored`, what protocol/ reads a session row's state with: this engine's state (either
+    version), None for a session it did not start (the store's empty state), a damaged one refused."""
+    v1 = V1["given_subject_finished"]
+    assert EngineState.read_stored(v1) == EngineState.from_dict(v1)
+    assert EngineState.read_stored(EngineState.from_dict(v1).to_dict()) == EngineState.from_dict(v1)
+    assert EngineState.read_stored({}) is None and EngineState.read_stored({"cursor": 4}) is None
+    with pytest.raises(EngineStateError, match=r"session 3 of S01: the engine state is damaged"):
+        EngineState.read_stored({**v1, "cursor": "x"}, "session 3 of S01")
+
+
 def test_changes_make_new_states() -> None:
     s = EngineState.from_dict(V1["given_policy_zero_pending"])
     t = s.with_changes(cursor=s.cursor + 1, pending_commit=None)
