@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -135,7 +136,7 @@ def policy_task_source(metadata: dict) -> TaskSource:
     return TaskSource.CAMERA if int(arch.get("feature_dim", 0) or 0) > 0 else TaskSource.GIVEN
 
 
-def to_numpy_policy(loaded: LoadedPolicy):
+def to_numpy_policy(loaded: LoadedPolicy) -> Callable[[np.ndarray], np.ndarray]:
     """A fast single-observation callable for the episode loop."""
     snap = loaded.snapshot()
     return lambda obs: snap(np.asarray(obs, dtype=np.float64))

@@ -53,6 +53,7 @@ class TrainConfig:
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
 
     def to_dict(self) -> dict[str, Any]:
+        """The settings as a nested dict (the episode and DDPG settings as dicts of their own)."""
         return asdict(self)
 
 
@@ -61,7 +62,7 @@ class RLController:
 
     feature_dim > 0 (camera task source): observations end with that many camera features."""
 
-    def __init__(self, config: TrainConfig, seed: int = 0, obs_dim: int = 7, feature_dim: int = 0):
+    def __init__(self, config: TrainConfig, seed: int = 0, obs_dim: int = 7, feature_dim: int = 0) -> None:
         self.config = config
         self.seed = seed
         self.agent = DDPG(obs_dim, 3, config.ddpg, seed=seed, feature_dim=feature_dim, task_dim=config.task_dim)
@@ -75,6 +76,7 @@ class RLController:
             self.agent.add_task_example(result.obs[0, 6:], (p_h[-1] - p_h[0]) / self.config.episode.omega_mm)
 
     def policy(self, obs: np.ndarray) -> np.ndarray:
+        """mu(s), the agent's action for one observation (no exploration noise)."""
         return self.agent.act(obs)
 
     def learn(self, result: EpisodeResult) -> int:
