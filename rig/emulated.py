@@ -36,6 +36,7 @@ from tahsc.rig.interface import Camera, Closeable, EpisodeSetup, ForceLimits, Ma
 from tahsc.rig.real import ARM_OFFSET_MM, ARM_XI, RealRig, RigGeometry, task_workspace
 from tahsc.rig.realtime import RealTimeClock, TimedClock, WatchdogMaster
 from tahsc.rig.sim import SimConfig, SimulatedUser
+from tahsc.vocabulary import RigKind
 
 if TYPE_CHECKING:  # the Touch driver and its stub are loaded only for master="touch-stub"
     from tahsc.rig.touch import TouchConfig
@@ -155,7 +156,7 @@ class EmulatedRig(RealRig):
         move_speed_mm_s: speed of the move to the start pose, mm/s.
     """
 
-    kind = "emulated"
+    kind = RigKind.EMULATED.value
 
     def __init__(
         self,

@@ -127,7 +127,7 @@ class _Entry:
     end: np.ndarray | None = None
     speed: float = 0.0
     length: float = 0.0
-    apply: Any = None  # callable for "apply" entries
+    apply: Callable[[], object] | None = None  # "apply": the action
     path: Callable[[float], np.ndarray] | None = None  # "path": tip position at u in [0, 1]
     u_speed: float = 0.0  # "path": the largest du/dt
     u_accel: float = 0.0  # "path": the largest d2u/dt2
@@ -645,7 +645,7 @@ class DobotEmulator:
         self._queue.append(entry)
         return cmd.encode_index(entry.index) if queued else b""
 
-    def _apply(self, action: Any, queued: bool) -> bytes | None:
+    def _apply(self, action: Callable[[], object], queued: bool) -> bytes | None:
         if queued:
             return self._enqueue(_Entry(0, "apply", apply=action), queued=True)
         action()
@@ -719,6 +719,7 @@ class DobotEmulator:
         while self._current is None and self._exec_running and self._queue:
             e = self._queue.popleft()
             if e.kind == "apply":
+                assert e.apply is not None  # an "apply" entry is made with its action (_apply)
                 e.apply()
                 self._current_index = e.index
             elif e.kind == "noop":

@@ -12,7 +12,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import serial
 
@@ -35,7 +35,32 @@ class DobotProtocolError(RigFault):
     """The arm answered, but not with what the protocol says it should (wrong size, bad field)."""
 
 
-def _default_open(port: str, baudrate: int, write_timeout_s: float) -> serial.SerialBase:
+class SerialPort(Protocol):
+    """What the link uses of a serial port: pyserial's (`serial.serial_for_url`), or the
+    in-process emulator's `rig.dobot.inprocess.EmulatorPort`."""
+
+    @property
+    def is_open(self) -> bool: ...
+
+    @property
+    def in_waiting(self) -> int:
+        """Bytes received and not read yet."""
+        ...
+
+    def read(self, size: int = 1) -> bytes: ...
+
+    def write(self, data: bytes) -> int | None: ...
+
+    def reset_input_buffer(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+OpenPort = Callable[[str, int, float], SerialPort]
+"""Opens a port: (path or pyserial URL, baud rate, write timeout in s) -> the port."""
+
+
+def _default_open(port: str, baudrate: int, write_timeout_s: float) -> SerialPort:
     return serial.serial_for_url(
         port,
         baudrate=baudrate,
@@ -71,7 +96,7 @@ class DobotLink:
         reply_timeout_s: float = 0.25,
         frame_gap_s: float = 0.02,
         clock: Callable[[], float] = time.perf_counter,
-        open_port: Callable[[str, int, float], serial.SerialBase] = _default_open,
+        open_port: OpenPort = _default_open,
     ) -> None:
         if reply_timeout_s <= 0:
             raise ValueError(f"reply_timeout_s must be > 0 s, got {reply_timeout_s}")

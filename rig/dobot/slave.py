@@ -48,7 +48,7 @@ import numpy as np
 from tahsc.rig.dobot import commands as cmd
 from tahsc.rig.dobot.alarms import describe_alarms
 from tahsc.rig.dobot.commands import CPMode, CPParams, Pose
-from tahsc.rig.dobot.link import BAUDRATE, DobotLink, DobotProtocolError, DobotTimeout
+from tahsc.rig.dobot.link import BAUDRATE, DobotLink, DobotProtocolError, DobotTimeout, OpenPort
 from tahsc.rig.interface import RigFault, SlaveReading
 
 
@@ -197,7 +197,7 @@ class DobotSlave:
         config: DobotConfig | None = None,
         *,
         clock: Callable[[], float] = time.perf_counter,
-        open_port: Callable[[str, int, float], Any] | None = None,
+        open_port: OpenPort | None = None,
         threaded: bool = True,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
