@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from tahsc.controller.networks import Actor, Critic, TaskInput
+from tahsc.controller.networks import Actor, Critic, Squash, TaskInput
 from tahsc.controller.replay import ReplayBuffer
+
+ActorUpdate = Literal["simultaneous", "sequential"]
+"""`DDPGConfig.actor_update`: when the actor's loss is taken (see there)."""
+
+TaskHeadOwner = Literal["critic", "separate"]
+"""`DDPGConfig.task_head_owner`: which loss trains the task head (see there)."""
 
 
 @dataclass(frozen=True)
@@ -33,7 +39,7 @@ class DDPGConfig:
     """Adam learning rate of the critic (see actor_lr)."""
     hidden: tuple[int, int] = (400, 300)
     """Hidden layer sizes of both networks."""
-    squash: str = "radial"
+    squash: Squash = "radial"
     """Actor output: 'radial' (unit ball, default) or 'tanh' (the paper's per-axis tanh)."""
     buffer_size: int = 200_000
     """Replay buffer capacity in transitions."""
@@ -43,7 +49,7 @@ class DDPGConfig:
     squash has a vanishing gradient in every direction and the actor stops learning (docs/decisions.md, "Further decisions": pre-activation penalty)."""
     preactivation_penalty: float = 1.0
     """Weight of that penalty in the actor loss."""
-    actor_update: str = "simultaneous"
+    actor_update: ActorUpdate = "simultaneous"
     """'sequential': the actor follows the critic after its step (the paper's Train-minibatch
     order); 'simultaneous': both losses are taken from the same critic, before its step (as in
     OpenAI baselines' DDPG), which lets the actor loss reuse the critic's state pathway and saves
@@ -60,7 +66,7 @@ class DDPGConfig:
     paper). Deviation, see README "Camera and task detector"."""
     task_aux_batch: int = 16
     """Episodes per minibatch of that auxiliary loss."""
-    task_head_owner: str = "critic"
+    task_head_owner: TaskHeadOwner = "critic"
     """Camera task source only. 'critic': the dense task head is trained by the critic's loss and
     the actor uses a copy of it (as encoders are shared in pixel-based actor-critic methods);
     'separate': actor and critic each train their own head with their own loss."""

@@ -7,10 +7,16 @@ The action is the force divided by f_max, so |a| <= 1 <=> |f_H| <= f_max.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 from torch import nn
 
 from tahsc.controller.task_head import TaskHead
+
+Squash = Literal["radial", "tanh"]
+"""The actor's output squash: 'radial' (into the unit ball, default) or 'tanh' (per axis, into the
+unit cube: the paper's)."""
 
 
 def radial_squash(u: torch.Tensor) -> torch.Tensor:
@@ -70,7 +76,7 @@ class Actor(nn.Module):
         obs_dim: int,
         act_dim: int = 3,
         hidden: tuple[int, int] = (400, 300),
-        squash: str = "radial",
+        squash: Squash = "radial",
         feature_dim: int = 0,
         task_dim: int = 1,
     ) -> None:
