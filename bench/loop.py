@@ -55,8 +55,7 @@ def bench_loop_jitter(
         demos = default_demos()
         user = RealTimeUser(SimulatedUser(SimConfig(dt_s=period_s)))
         d = demos.of_direction(1)[0]
-        # the ignore: RealTimeUser.limits is a read-only property where rig.interface.MasterSide declares a settable attribute
-        watchdog = WatchdogMaster(user)  # type: ignore[arg-type]
+        watchdog = WatchdogMaster(user)
         paced = UserPacedClock(RealTimeClock(period_s, spin_s=spin_s), user)
         try:
             user.begin(d.haptic_mm, d.haptic_mm[0], np.random.default_rng(0))
