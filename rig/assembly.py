@@ -267,7 +267,7 @@ class RigParticipant:
         self.rig_name: str = config.kind.value
         self._rig: RealRig | None = None
         self._user: RealTimeUser | None = None
-        self._finalizer: weakref.finalize | None = None
+        self._finalizer: weakref.finalize[[Callable[[], object]], RigParticipant] | None = None
         self._lock = threading.Lock()
         self.should_stop: Callable[[], bool] | None = None
         self.on_step: Callable[[int, np.ndarray], None] | None = None

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +40,7 @@ class DemoSet:
 
     demos: list[Demo]
     dt_s: float = 0.01
-    meta: dict = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
 
     def of_direction(self, direction: int) -> list[Demo]:
         return [d for d in self.demos if d.direction == direction]

@@ -236,7 +236,10 @@ def _raw_draw(index: int, population_seed: int) -> tuple[dict[str, float], dict[
         "variability_mm": float(rng.uniform(1.5, 4.5)),
         "tremor_mm": float(rng.uniform(0.1, 0.5)),
     }
-    gain = lambda: float(np.clip(5.0 * np.exp(rng.normal(0.0, 0.15)), 3.5, 7.0))  # noqa: E731
+
+    def gain() -> float:
+        return float(np.clip(5.0 * np.exp(rng.normal(0.0, 0.15)), 3.5, 7.0))
+
     traits = {
         "k_u": gain(),
         "k_s": gain(),

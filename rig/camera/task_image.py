@@ -12,7 +12,7 @@ import numpy as np
 from tahsc.files import atomic_write
 
 
-def save_task_image(frame: np.ndarray, path: str | os.PathLike) -> Path:
+def save_task_image(frame: np.ndarray, path: str | os.PathLike[str]) -> Path:
     """Write `frame` (HxWx3 uint8 BGR) as a lossless PNG at `path` (parents created). The file
     appears whole or not at all (`tahsc.files.atomic_write`), so a crash leaves no half image."""
     image = np.asarray(frame)
@@ -28,7 +28,7 @@ def save_task_image(frame: np.ndarray, path: str | os.PathLike) -> Path:
     return path
 
 
-def load_task_image(path: str | os.PathLike) -> np.ndarray:
+def load_task_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a task image written by `save_task_image`: HxWx3 uint8 BGR."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:

@@ -398,7 +398,7 @@ class DobotSlave:
         self._raise_if_faulted_locked()
         self._link.set_gripper(closed)
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
         """Diagnostics for the episode record: cycle and round-trip times, counters."""
         cycles = np.asarray(self.cycle_times_s[-5000:]) if self.cycle_times_s else np.zeros(1)
         rtt = np.asarray(self._link.round_trips_s) if self._link.round_trips_s else np.zeros(1)
