@@ -16,7 +16,7 @@ from __future__ import annotations
 import itertools
 import os
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from pathlib import Path
 from typing import Any
 
@@ -136,7 +136,7 @@ class CameraSource:
     def random_weights(self) -> bool:
         return self.identity["weights"]["source"] == "random"
 
-    def episode_features(self, key: Any, frame: np.ndarray) -> np.ndarray:
+    def episode_features(self, key: Hashable, frame: np.ndarray) -> np.ndarray:
         """The episode's task features (float32, computed once per `key`)."""
         return self.detector.episode_features(key, frame)
 
