@@ -262,8 +262,9 @@ class ForceWatchdog:
 
 
 class WatchdogMaster:
-    """A master side with the loop-level force watchdog: forwards every call to `master` and zeroes
-    its force when `command_force` has not been called for `timeout_s`.
+    """A master side with the loop-level force watchdog: forwards the MasterSide calls to `master`
+    (the wrapped one is `inner`; nothing else is forwarded) and zeroes its force when
+    `command_force` has not been called for `timeout_s`.
 
     latch: after a trip, `read` and `command_force` raise `LoopWatchdogTripped` until `rearm()`,
         as the Touch does (`rig.touch.WatchdogTripped`), so a stalled episode ends as failed-repeat
