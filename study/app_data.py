@@ -73,17 +73,16 @@ def protocol_blocks(protocol: Protocol) -> pd.DataFrame:
 
 
 # ---- where a subject is (study.services.subject_position) -------------------------------------
-def describe_slot(slot: Slot | dict[str, Any] | None, plan: list[dict[str, Any]]) -> str:
+def describe_slot(slot: Slot | None, plan: list[dict[str, Any]]) -> str:
     """ "pre · block 2 of 2 (policy-zero) · epoch 1 of 3 · train · episode 1 of 2 (to the goal)"."""
     if slot is None:
         return "the plan is done"
-    s = slot if isinstance(slot, dict) else slot.describe()
-    blocks = plan[s["stage_index"]]["blocks"]
-    epochs = blocks[s["block"]]["epochs"]
-    way = "to the goal" if s["episode"] == 0 else "back"
+    blocks = plan[slot.stage_index]["blocks"]
+    epochs = blocks[slot.block]["epochs"]
+    way = "to the goal" if slot.episode == 0 else "back"
     return (
-        f"{s['stage']} · block {s['block'] + 1} of {len(blocks)} ({s['condition']}) · "
-        f"epoch {s['epoch']} of {epochs} · {s['phase']} · episode {s['episode'] + 1} of 2 "
+        f"{slot.stage} · block {slot.block + 1} of {len(blocks)} ({slot.condition}) · "
+        f"epoch {slot.epoch} of {epochs} · {slot.phase} · episode {slot.episode + 1} of 2 "
         f"({way})"
     )
 
@@ -396,7 +395,8 @@ class ReportFiles:
 
 def build_study_report(store: Store, study: str, subject: str | None = None) -> ReportFiles | None:
     """The study's report (or one subject's: `study.services.write_study_report`, as `tahsc
-    report`) into `report_dir(...)` of the store's data directory, replaced whole when done."""
+    report`) into `report_dir(...)` of the store's data directory, replaced whole when done;
+    its files (`existing_report`)."""
     out = report_dir(store.data_dir, study, subject)
     tmp = out.with_name(out.name + ".building")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, Generic, TypeVar, cast
+from typing import Generic, TypeVar, cast
 
 import numpy as np
 import torch
@@ -186,6 +186,7 @@ def _close_rig(engine: SubjectEngine | None) -> None:
 
 # ---- background jobs ---------------------------------------------------------------------------
 T = TypeVar("T")
+T_co = TypeVar("T_co", covariant=True)
 
 
 class JobStatus(StrEnum):
@@ -194,35 +195,42 @@ class JobStatus(StrEnum):
     FAILED = "failed"
 
 
-class Job(Generic[T]):
+class Job(Generic[T_co]):
     """One background call (a report, an export, a device check): its status and result
-    (`fn`'s return; None until it is done)."""
+    (`fn`'s return; None until it is done). Read-only outside its thread, so a `Job[ReportFiles]`
+    is a `Job[object]` (the runner keeps jobs of every kind by name)."""
 
-    def __init__(self, name: str, fn: Callable[[], T]):
+    def __init__(self, name: str, fn: Callable[[], T_co]):
         self.name = name
         self.status = JobStatus.RUNNING
-        self.result: T | None = None
+        self._result: T_co | None = None
         self.error: str | None = None
         self.started_at = datetime.now(UTC)
         self.finished_at: datetime | None = None
-        self._thread = threading.Thread(target=self._main, args=(fn,), name=f"job-{name}", daemon=True)
+
+        def main() -> None:
+            try:
+                self._result = fn()
+                self.status = JobStatus.DONE
+            except Exception as e:  # shown on the page; the traceback goes to the log
+                log.exception("job %s failed", self.name)
+                self.error = operator_message(e)
+                self.status = JobStatus.FAILED
+            self.finished_at = datetime.now(UTC)
+
+        self._thread = threading.Thread(target=main, name=f"job-{name}", daemon=True)
         self._thread.start()
 
-    def _main(self, fn: Callable[[], T]) -> None:
-        try:
-            self.result = fn()
-            self.status = JobStatus.DONE
-        except Exception as e:  # shown on the page; the traceback goes to the log
-            log.exception("job %s failed", self.name)
-            self.error = operator_message(e)
-            self.status = JobStatus.FAILED
-        self.finished_at = datetime.now(UTC)
+    @property
+    def result(self) -> T_co | None:
+        """What `fn` returned (None while it runs, or when it failed)."""
+        return self._result
 
     @property
     def running(self) -> bool:
         return self.status == JobStatus.RUNNING
 
-    def wait(self, timeout: float | None = None) -> Job[T]:
+    def wait(self, timeout: float | None = None) -> Job[T_co]:
         self._thread.join(timeout)
         return self
 
@@ -779,7 +787,7 @@ class Runner:
         self.store = open_store(self.data_dir, db_url, read_only=db_url is None and medium_read_only(self.data_dir))
         self._lock = threading.Lock()
         self._runs: dict[tuple[str, str], SubjectRun] = {}
-        self._jobs: dict[str, Job[Any]] = {}
+        self._jobs: dict[str, Job[object]] = {}
         self.estop_at: datetime | None = None
         _warm_up_torch()
 
