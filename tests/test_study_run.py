@@ -20,6 +20,7 @@ from tahsc.protocol.plan import ROLE_POLICY_ZERO, ROLE_SUBJECT, plan_slots, subj
 from tahsc.protocol.schema import parse_protocol
 from tahsc.protocol.study import plan_file
 from tahsc.subjects import Store
+from tahsc.subjects.errors import StoreMissingError
 from tahsc.subjects.tables import episodes_table, samples_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,6 +45,20 @@ def expected_slots(codes: list[str]) -> dict[tuple, str]:
     return out
 
 
+def run_args(data: Path, proto: Path) -> list[str]:
+    """`tahsc study run` of the tiny protocol's simulated study: Subject 0 and 2 subjects."""
+    return ["study", "run", "--simulated", "--subjects", "2", "--data", str(data), "--protocol", str(proto), "--quiet"]
+
+
+def episodes_so_far(data: Path) -> int:
+    """Completed episodes of a study being run beside this reader: 0 while its store is not
+    there yet (or is the empty file the run is just creating)."""
+    try:
+        return len(completed(data))
+    except StoreMissingError:
+        return 0
+
+
 def completed(data: Path) -> pd.DataFrame:
     with Store.open(data, read_only=True) as store:  # a reader only: a run may be writing beside it
         e = episodes_table(store)
@@ -57,18 +72,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, flo
     proto = tmp / "tiny.toml"
     proto.write_text(TINY)
     t0 = time.perf_counter()
-    r = tahsc(
-        "study",
-        "run",
-        "--simulated",
-        "--subjects",
-        "2",
-        "--data",
-        str(tmp / "ref"),
-        "--protocol",
-        str(proto),
-        "--quiet",
-    )
+    r = tahsc(*run_args(tmp / "ref", proto))
     wall = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-3000:]
     assert "complete" in r.stdout
@@ -152,42 +156,34 @@ def test_export_writes_the_tidy_tables(reference: tuple[Path, Path, float], tmp_
 def test_sigkill_at_random_moments_then_resume_loses_and_duplicates_nothing(
     reference: tuple[Path, Path, float], tmp_path: Path
 ) -> None:
-    ref, proto, ref_wall = reference
+    """Three SIGKILLs, each at a random moment after a random number of completed episodes (a
+    moment set by the study's progress, read from the store, not by the wall clock: on a loaded
+    machine a delay scaled from the reference run's wall time missed the study), each followed
+    by resume; then the study must be the uninterrupted one."""
+    ref, proto, _ = reference
     data = tmp_path / "killed"
     total = len(expected_slots(["S00", "S01", "S02"]))
     rng = random.Random(20240611)
-    mid_study_kills = 0
-    for _attempt in range(5):
-        if plan_file(data, "tiny").exists():
-            cmd = [TAHSC, "study", "resume", "--data", str(data), "--quiet"]
-        else:
-            cmd = [
-                TAHSC,
-                "study",
-                "run",
-                "--simulated",
-                "--subjects",
-                "2",
-                "--data",
-                str(data),
-                "--protocol",
-                str(proto),
-                "--quiet",
-            ]
-        p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        delay = rng.uniform(0.25, 0.55) * ref_wall
+    # three distinct targets, the last a few episodes short of the end (the kill comes up to
+    # 0.3 s after the poll sees the target, and a poll takes a while on a loaded machine)
+    for target in sorted(rng.sample(range(1, total - 4), 3)):
+        resume = plan_file(data, "tiny").exists()
+        args = ["study", "resume", "--data", str(data), "--quiet"] if resume else run_args(data, proto)
+        done = len(completed(data)) if resume else 0
+        p = subprocess.Popen([TAHSC, *args], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 600
         try:
-            p.wait(timeout=delay)
-        except subprocess.TimeoutExpired:
+            while p.poll() is None and time.monotonic() < deadline:
+                if episodes_so_far(data) >= target:
+                    break
+                time.sleep(0.05)
+            assert p.poll() is None, (f"the run ended before episode {target} of {total}", p.stderr.read()[-3000:])
+            assert time.monotonic() < deadline, f"episode {target} of {total} not reached in 600 s"
+            time.sleep(rng.uniform(0.0, 0.3))  # into the next episode, or its commit
+        finally:
             p.send_signal(signal.SIGKILL)
             p.wait(30)
-            if data.joinpath("study.sqlite").exists():
-                n = len(completed(data))
-                mid_study_kills += 0 < n < total
-        else:
-            assert p.returncode == 0, p.stderr.read().decode()[-2000:]
-            break
-    assert mid_study_kills >= 2, "the kills all missed the study; adjust the delays"
+        assert done <= len(completed(data)) < total  # killed in the middle of the study
     r = tahsc("study", "resume", "--data", str(data), "--quiet")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "complete" in r.stdout
@@ -243,21 +239,7 @@ def test_ctrl_c_discards_the_episode_in_flight_says_how_to_resume_and_exits_130(
     ref, proto, _ = reference
     data = tmp_path / "interrupted"
     p = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            HELD_RUN,
-            "study",
-            "run",
-            "--simulated",
-            "--subjects",
-            "2",
-            "--data",
-            str(data),
-            "--protocol",
-            str(proto),
-            "--quiet",
-        ],
+        [sys.executable, "-c", HELD_RUN, *run_args(data, proto)],
         cwd=ROOT,
         env=ENV,
         stdout=subprocess.PIPE,
