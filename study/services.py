@@ -69,7 +69,7 @@ def store_label(store: Store) -> str:
 
 def pick_study(store: Store, study: str | None) -> str:
     """The study a command works on: the one named, or the only one in the store."""
-    studies = [s["name"] for s in store.list_studies()]
+    studies: list[str] = [s["name"] for s in store.list_studies()]
     where = store_label(store)
     if not studies:
         raise ValueError(f"{where} holds a study store with no study in it; nothing to read")
