@@ -19,6 +19,7 @@ from app_kit import ROOT, copy_of, new_data_dir, s00_done
 from tahsc.study import runner as runner_mod
 from tahsc.study.pin import PinError, check_pin, pin_path, set_pin
 from tahsc.study.runner import NotDriverError, Runner, RunnerError
+from tahsc.study.services import subject_position
 from tahsc.subjects import Store
 from tahsc.subjects.tables import episodes_table
 
@@ -112,6 +113,20 @@ def test_one_tab_drives_and_the_estop(tmp_path, monkeypatch):
     run.join(30)
     assert run.view().phase == "paused" and run.driver == "tab-b"
     assert list(_episodes(data).stage) == ["familiarization"] * 3
+    # what the pages read of the run: the episodes it committed as the store has them, the
+    # engine's state, and the block it continues with (the subject's next slot in the store)
+    view, table = run.view(), _episodes(data)
+    assert [(h.stage, h.condition, h.phase, h.outcome, h.duration_s) for h in view.history] == [
+        (r.stage, r.condition, r.phase, r.outcome, round(r.duration_s, 3)) for r in table.itertuples()
+    ]
+    assert view.snapshot is not None and view.snapshot.status == "paused" and view.snapshot.session_id is not None
+    with Store.open(data) as store:
+        after = subject_position(store, "apptiny", "S00")
+    assert view.snapshot.done == after.done and view.snapshot.next == after.next
+    assert view.block is not None and (view.block.stage, view.block.condition) == (
+        after.next.stage,
+        after.next.condition,
+    )
     # the block's end (not the e-stop before it) backed the store up, rotated as automatic
     from tahsc.subjects.backup import list_backups, verify
 
