@@ -33,6 +33,24 @@ class CheckpointError(ValueError):
     """A checkpoint that is not an engine checkpoint or does not fit the session."""
 
 
+@dataclass(frozen=True)
+class PendingEpisode:
+    """The training episode a checkpoint carries until it is committed (the session may die
+    between saving the checkpoint and committing the episode)."""
+
+    meta: dict[str, Any]
+    """The episode's meta, as `Store.add_episode` takes it."""
+    engine_state: dict[str, Any]
+    """The engine state after the episode (`EngineState.to_dict()`), committed with it."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"meta": self.meta, "engine_state": self.engine_state}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PendingEpisode:
+        return cls(dict(d["meta"]), dict(d["engine_state"]))
+
+
 @dataclass
 class Checkpoint:
     agent: dict[str, Any]
@@ -44,9 +62,9 @@ class Checkpoint:
     python_rng: list[Any]
     commit: int
     """The session's commit number this checkpoint belongs to (that of `pending`)."""
-    pending: dict[str, Any] | None = None
-    """{"meta": episode meta, "engine_state": the state after it}: the episode to commit if the
-    session died between saving this checkpoint and committing that episode."""
+    pending: PendingEpisode | None = None
+    """The episode to commit if the session died between saving this checkpoint and committing
+    that episode (stored as `{"meta": ..., "engine_state": ...}`)."""
     pending_samples: np.ndarray | None = None
     code_version: str = "unknown"
     """The tahsc version that wrote it (named when a changed controller cannot load it)."""
@@ -86,7 +104,7 @@ def checkpoint_bytes(ck: Checkpoint) -> bytes:
         "numpy_rng": ck.numpy_rng,
         "python_rng": ck.python_rng,
         "commit": ck.commit,
-        "pending": ck.pending,
+        "pending": None if ck.pending is None else ck.pending.to_dict(),
         "code_version": ck.code_version,
         **({} if ck.candidate is None else {"candidate": int(ck.candidate)}),
     }
@@ -118,7 +136,7 @@ def load_checkpoint_bytes(data: bytes, where: str = "checkpoint") -> Checkpoint:
         numpy_rng=state["numpy_rng"],
         python_rng=state["python_rng"],
         commit=int(state["commit"]),
-        pending=state["pending"],
+        pending=None if state["pending"] is None else PendingEpisode.from_dict(state["pending"]),
         pending_samples=samples if state["pending"] is not None else None,
         code_version=str(state.get("code_version", "unknown")),
         candidate=None if state.get("candidate") is None else int(state["candidate"]),

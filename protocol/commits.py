@@ -20,6 +20,7 @@ from tahsc.protocol.camera import EngineCamera, task_example
 from tahsc.protocol.checkpoint import (
     Checkpoint,
     CheckpointError,
+    PendingEpisode,
     checkpoint_bytes,
     global_rng_states,
     load_checkpoint_bytes,
@@ -172,7 +173,7 @@ class Commits:
                 numpy_rng=np_rng,
                 python_rng=py_rng,
                 commit=new.commits,
-                pending={"meta": meta, "engine_state": new.to_dict()},
+                pending=PendingEpisode(meta, new.to_dict()),
                 pending_samples=f.result.samples,
                 candidate=candidate,
             )
@@ -195,8 +196,8 @@ class Commits:
             raise CheckpointError(
                 f"session {ctx.sid}: the engine state waits for commit {pending} but the checkpoint does not carry it"
             )
-        state = ck.pending["engine_state"]
-        ctx.store.add_episode(ck.pending["meta"], ck.pending_samples, engine_state=state)
+        state = ck.pending.engine_state
+        ctx.store.add_episode(ck.pending.meta, ck.pending_samples, engine_state=state)
         ctx.state = EngineState.from_dict(state, f"the checkpoint of session {ctx.sid}")
         ctx.participant.set_rng_state(ctx.rig, ctx.s.rig_rng)
 
