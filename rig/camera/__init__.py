@@ -6,9 +6,12 @@ importing this package for the task images does not import the device module."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tahsc.rig.camera.task_image import load_task_image, save_task_image
+
+if TYPE_CHECKING:  # the webcam names' types for the checker; at run time __getattr__ loads them
+    from tahsc.rig.camera.webcam import CameraResolutionWarning, TimestampedFrame, WebcamCamera, default_backend
 
 _WEBCAM_NAMES = ("CameraResolutionWarning", "TimestampedFrame", "WebcamCamera", "default_backend")
 
@@ -21,4 +24,11 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = [*_WEBCAM_NAMES, "load_task_image", "save_task_image"]
+__all__ = [  # the webcam names spelled out (as in _WEBCAM_NAMES), so the checkers see them exported
+    "CameraResolutionWarning",
+    "TimestampedFrame",
+    "WebcamCamera",
+    "default_backend",
+    "load_task_image",
+    "save_task_image",
+]
