@@ -119,6 +119,11 @@ def limit_action(a: np.ndarray) -> np.ndarray:
     return safe_force(a, 1.0)
 
 
+StopTest = Callable[[], bool | str | None]
+"""A stop test polled every step: falsy to go on, or the reason to stop (a string such as
+"pause" or "e-stop", recorded as `info["stopped"]`; True is recorded as "operator")."""
+
+
 def run_episode(
     rig: Rig,
     direction: int,
@@ -127,7 +132,7 @@ def run_episode(
     *,
     task: np.ndarray | TaskFn | None = None,
     noise: ARProcess | None = None,
-    should_stop: Callable[[], bool | str | None] | None = None,
+    should_stop: StopTest | None = None,
     on_step: Callable[[int, np.ndarray], None] | None = None,
     begin_kwargs: dict[str, Any] | None = None,
 ) -> EpisodeResult:

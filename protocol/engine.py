@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from tahsc.controller.episode import EpisodeResult, run_episode
+from tahsc.controller.episode import EpisodeResult, StopTest, run_episode
 from tahsc.controller.training import TrainConfig
 from tahsc.protocol.camera import EngineCamera
 from tahsc.protocol.commits import Commits, EpisodeRecord, InFlight, RepeatLimitReached
@@ -355,7 +355,7 @@ class SubjectEngine:
     def next_episode(
         self,
         *,
-        should_stop: Callable[[], bool] | None = None,
+        should_stop: StopTest | None = None,
         on_step: Callable[[int, np.ndarray], None] | None = None,
     ) -> EpisodeResult:
         """Run the next episode of the plan. Afterwards the status is `awaiting_label` (call
@@ -419,7 +419,7 @@ class SubjectEngine:
         self,
         labeller: Labeller = simulator_label,
         *,
-        should_stop: Callable[[], bool] | None = None,
+        should_stop: StopTest | None = None,
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         on_step: Callable[[int, np.ndarray], None] | None = None,
     ) -> str:

@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime
 from enum import StrEnum
-from typing import Any
 
 import numpy as np
 
@@ -41,22 +40,8 @@ class RunPhase(StrEnum):
     ERROR = "error"
 
 
-# re-export until tests/test_rig_participant_runner.py reads attributes (lead removes)
-class _ByKey:
-    """`record["name"]` for `record.name`: the old dict reading of `SubjectRun.view()`."""
-
-    def __getitem__(self, key: str) -> Any:
-        try:
-            return getattr(self, key)
-        except AttributeError:
-            raise KeyError(key) from None
-
-    def get(self, key: str, default: Any = None) -> Any:
-        return getattr(self, key, default)
-
-
 @dataclass(frozen=True)
-class EngineSnapshot(_ByKey):
+class EngineSnapshot:
     """The engine's state as the runner last published it (`SubjectEngine`'s typed properties)."""
 
     status: str
@@ -152,7 +137,7 @@ class BlockBackup:
 
 
 @dataclass(frozen=True)
-class RunView(_ByKey):
+class RunView:
     """One consistent reading of a `SubjectRun` (taken under its lock)."""
 
     study: str
@@ -183,11 +168,6 @@ class RunView(_ByKey):
     """Seconds since the driving tab last polled."""
     torch_threads: int | None
     backup: BlockBackup | None
-
-    # re-export until tests/test_rig_participant_runner.py reads attributes (lead removes)
-    def __getitem__(self, key: str) -> Any:
-        """The old dict's empty snapshot before the engine opened (`view["snapshot"].get(...)`)."""
-        return {} if key == "snapshot" and self.snapshot is None else super().__getitem__(key)
 
 
 __all__ = [

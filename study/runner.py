@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
-from typing import Generic, TypeVar, cast
+from typing import Generic, TypeVar
 
 import numpy as np
 import torch
@@ -603,11 +603,11 @@ class SubjectRun:
                 with self._lock:
                     if self.phase == RunPhase.OPENING:
                         self.phase = RunPhase.RUNNING
-                # the stop test returns why it stops ("pause", "e-stop", ...), which the engine
-                # tests for truth and hands on to `controller.episode.run_episode` (its
-                # should_stop returns bool | str: the reason the stopped episode records)
-                should_stop = cast(Callable[[], bool], self._should_stop)
-                engine.run(self._labeller, should_stop=should_stop, on_episode=self._on_episode, on_step=self._on_step)
+                # the stop test returns why it stops ("pause", "e-stop", ...): the stopped
+                # episode records it (controller.episode.StopTest)
+                engine.run(
+                    self._labeller, should_stop=self._should_stop, on_episode=self._on_episode, on_step=self._on_step
+                )
             self._after_run(engine)
         except Exception as e:
             stopped = isinstance(e, RecordingStopped)

@@ -117,7 +117,7 @@ def test_an_app_session_on_the_emulated_rig(tmp_path):
         run.set_options(auto_label=True)
         run.start_block("tab")
         # the first block opens the session: 2 demos recorded (the live view shows them), x
-        wait_for(lambda: run.view()["snapshot"].get("status") == "ready", 60, "the session open")
+        wait_for(lambda: getattr(run.view().snapshot, "status", None) == "ready", 60, "the session open")
         ready = time.monotonic()
         participant = run._engine.participant
         rig = participant.rig
@@ -126,11 +126,11 @@ def test_an_app_session_on_the_emulated_rig(tmp_path):
         def in_first_episode():
             v = run.view()
             return (
-                v["phase"] == "running"
-                and v["episode_wall_s"] is not None
-                and time.monotonic() - v["episode_wall_s"] > ready
-                and v["live"] is not None
-                and len(v["live"]) > 30
+                v.phase == "running"
+                and v.episode_wall_s is not None
+                and time.monotonic() - v.episode_wall_s > ready
+                and v.live is not None
+                and len(v.live) > 30
             )
 
         wait_for(in_first_episode, 30, "30 steps of the first familiarization episode")
@@ -141,7 +141,7 @@ def test_an_app_session_on_the_emulated_rig(tmp_path):
         assert FORCE_STOP in [r.cmd_id for r in rig.emulator.received()[sent:]]
         run.join(30)
         v = run.view()
-        assert v["phase"] == "paused" and v["message"].startswith("Emergency stop"), v
+        assert v.phase == "paused" and v.message.startswith("Emergency stop"), v
         assert arm_is_still(rig.emulator) and rig.emulator.queue_length() == 0
         with Store.open(data) as store:
             eps = episodes_table(store, "rigapp")
@@ -158,7 +158,7 @@ def test_an_app_session_on_the_emulated_rig(tmp_path):
         run.start_block("tab")
         run.join(60)
         v = run.view()
-        assert v["phase"] == "paused" and v["message"].startswith("Block done"), v
+        assert v.phase == "paused" and v.message.startswith("Block done"), v
         assert participant.rig is rig
         with Store.open(data) as store:
             eps = episodes_table(store, "rigapp")
@@ -173,7 +173,7 @@ def test_an_app_session_on_the_emulated_rig(tmp_path):
         run.start_block("tab")
         run.join(60)
         v = run.view()
-        assert v["phase"] == "error" and "consecutive failed episodes" in v["error"], v
+        assert v.phase == "error" and "consecutive failed episodes" in v.error, v
         assert participant.closed and emulator._thread is None
         with Store.open(data) as store:
             eps = episodes_table(store, "rigapp")
@@ -194,7 +194,7 @@ def test_a_pause_during_the_recording_keeps_nothing_and_closes_the_rig(tmp_path)
 
         def recording():  # the live view shows the first demonstration being recorded
             v = run.view()
-            return v["live"] is not None and len(v["live"]) > 30
+            return v.live is not None and len(v.live) > 30
 
         wait_for(recording, 30, "30 steps of the first recorded demonstration")
         participant = run._engine.participant
@@ -202,8 +202,8 @@ def test_a_pause_during_the_recording_keeps_nothing_and_closes_the_rig(tmp_path)
         run.pause("tab")
         run.join(30)
         v = run.view()
-        assert v["phase"] == "paused" and v["error"] is None, v
-        assert "stopped by the operator" in v["message"] and "nothing of it" in v["message"]
+        assert v.phase == "paused" and v.error is None, v
+        assert "stopped by the operator" in v.message and "nothing of it" in v.message
         assert participant.closed
         assert [r["outcome"] for r in participant.recordings] == ["failed"]
         with Store.open(data) as store:
