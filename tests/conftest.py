@@ -18,6 +18,8 @@ from protocol_kit import PG_ADMIN_URL
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
+from tahsc.rig.realtime import hold_realtime_process, release_realtime_process
+
 SERIAL_FILES = frozenset(
     {
         "browser/test_browser.py",
@@ -78,3 +80,20 @@ def pg_url() -> Iterator[str]:
         with admin.connect() as conn:
             conn.execute(text(f'DROP DATABASE "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+@pytest.fixture
+def realtime_process() -> Iterator[None]:
+    """For the device drivers' real-time tests: the process held as an open rig holds it
+    (`rig.realtime.hold_realtime_process`, docs/rig.md: a short GIL switch interval and a frozen
+    heap), the only way the product runs a driver. Without it a full collection of the heap the
+    serial phase's earlier files leave (torch, pandas, streamlit loaded: about 180 ms, measured)
+    stalls a driver's thread past what it tolerates: the Dobot's I/O thread keeps 40 ms of path
+    queued, the Touch's watchdog trips after 50 ms without a setpoint. The likely cause of the
+    one failure seen beside a CPU-bound process (the Dobot's queue drained, the arm at 50 of
+    70 mm/s at the hold timeout)."""
+    hold_realtime_process()
+    try:
+        yield
+    finally:
+        release_realtime_process()

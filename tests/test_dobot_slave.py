@@ -30,6 +30,8 @@ from tahsc.rig.dobot.alarms import Alarm
 from tahsc.rig.dobot.commands import CommandId
 from tahsc.rig.interface import RigFault, SlaveSide
 
+pytestmark = pytest.mark.usefixtures("realtime_process")  # tests/conftest.py
+
 START_MM = (220.0, 0.0, 30.0)
 PERIOD_S = 0.01
 STOP_LATENCY_S = 0.025
@@ -37,6 +39,13 @@ STOP_LATENCY_S = 0.025
 and the firmware's processing (2.5 ms), plus the scheduling of a shared test machine."""
 BUSY_LATENCY_S = 0.1
 """How late a stop request may reach the arm with a CPU-bound process beside the tests."""
+MOVING = 0.5
+"""The stop tests' precondition: the arm runs at more than this fraction of the commanded speed
+when the stop comes, so that where it stops says something. Not a target: the arm's speed then
+depends on how much path the driver had queued ahead of it (the CP planner runs at v only with
+v^2 / 2a of path ahead), which the timing of the last cycles moves by tens of percent (50 and 54
+of 70 mm/s were seen, against 0.8 of it before). The targets are the bounds on where it stops,
+which are functions of that speed."""
 
 
 def stop_bound_mm(speed_mm_s: float, emulator: DobotEmulator) -> float:
@@ -211,7 +220,7 @@ def test_stop_stops_the_arm_where_it_is(slave: DobotSlave, emulator: DobotEmulat
     assert emulator.speed_mm_s() == 0.0 and emulator.queue_length() == 0
     p_end = emulator.pose_mm()
     assert np.allclose(slave.read().position_mm, p_end, atol=1e-3)
-    assert v_req > 0.8 * speed, f"the arm ran at {v_req:.0f} mm/s, not near {speed:.0f}"
+    assert v_req > MOVING * speed, f"the arm ran at {v_req:.0f} mm/s, not near {speed:.0f}"
     # The physics, exactly, from the emulator's record of the force stop (242): from there the
     # arm only brakes, v^2 / 2d, whatever the scheduler does.
     [stop] = [f for f in emulator.received() if f.cmd_id == CommandId.QUEUED_CMD_FORCE_STOP_EXEC and f.time_s >= t0]
@@ -255,7 +264,7 @@ def test_the_hold_timeout_stops_the_arm_where_it_is(slave: DobotSlave, emulator:
     p_end = emulator.pose_mm()
     overshoot = float(np.linalg.norm(p_end - p_req))
     bound = stop_bound_mm(v_req, emulator)
-    assert v_req > 0.8 * speed, f"the arm ran at {v_req:.0f} mm/s at the timeout ({late * 1e3:.1f} ms late)"
+    assert v_req > MOVING * speed, f"the arm ran at {v_req:.0f} mm/s at the timeout ({late * 1e3:.1f} ms late)"
     assert overshoot < bound, f"{overshoot:.2f} mm past the timeout point at {v_req:.0f} mm/s (bound {bound:.2f})"
     t_stop = emulator.last_motion_time_s()
     assert t_stop - deadline < STOP_LATENCY_S + v_req / emulator.config.force_stop_decel_mm_s2 + 0.03

@@ -35,6 +35,9 @@ from tahsc.rig.touch.stub import StubControl, build_stub, find_c_compiler
 LIMIT_N = 0.88  # the stub's nominal continuous force
 
 
+pytestmark = pytest.mark.usefixtures("realtime_process")  # tests/conftest.py: as a rig holds the process
+
+
 @pytest.fixture(scope="session")
 def stub_path(tmp_path_factory) -> str:
     if find_c_compiler() is None:
