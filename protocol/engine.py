@@ -303,15 +303,13 @@ class SubjectEngine:
         return self.status
 
     def _load_state(self, sid: int, stored: dict[str, Any]) -> EngineState:
-        if stored.get("engine") != ENGINE_FORMAT:
+        state = self._stored_state(sid, stored)
+        if state is None:
             raise EngineError(
                 f"session {sid} of {self.subject} has no {ENGINE_FORMAT} engine "
                 "state; it was not started by this engine"
             )
-        try:
-            return EngineState.from_dict(stored, f"session {sid} of {self.subject}")
-        except EngineStateError as e:
-            raise EngineError(str(e)) from e
+        return state
 
     def _stored_state(self, sid: int, stored: dict[str, Any]) -> EngineState | None:
         """A session's stored state, None for a session this engine did not start."""
