@@ -61,7 +61,7 @@ class ARProcess:
         self._hist = self._chol @ self.rng.standard_normal((self.order, self.dim))
 
     def sample(self) -> np.ndarray:
-        x = self.phi @ self._hist + self.sigma_z * self.rng.standard_normal(self.dim)
+        x: np.ndarray = self.phi @ self._hist + self.sigma_z * self.rng.standard_normal(self.dim)
         self._hist[1:] = self._hist[:-1].copy()
         self._hist[0] = x
         return x
