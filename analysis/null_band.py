@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from tahsc.analysis.power import clopper_pearson
 from tahsc.analysis.rules import NEARLY_CONSTANT_RTOL
 
 NULL_BAND_COLUMNS: list[str] = [
@@ -40,10 +41,16 @@ NULL_BAND_COLUMNS: list[str] = [
     "band_low",
     "band_median",
     "band_high",
+    "ci_holds_alpha",
+    "ci_holds_alpha_every_n",
+    "flip_low",
+    "flip_high",
 ]
 """Columns of `null_band`: per study size N, the pool size M, alpha, the R studies drawn per
 pool, the number of simulated pools, and the `level` quantiles (low, median, high) of their
-rates."""
+rates; the share of those pools whose Clopper-Pearson interval of R draws holds alpha, at this N
+and at every N of the call at once; and the `level` band of `sign_flip_rates` on the same pools
+(what random signs give when the pool's sizes of difference are normal)."""
 BAND_LEVEL = 0.95
 """The central share of the simulated pools' rates the band holds."""
 BAND_POOLS = 400
@@ -89,6 +96,13 @@ def sign_flip_rates(
     differences shaped like these."""
     values = np.asarray(differences, dtype=float)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), len(values), int(simulations), 1]))
+    return _flip_rates(values, n_values, simulations, alpha, rng)
+
+
+def _flip_rates(
+    values: np.ndarray, n_values: Sequence[int], simulations: int, alpha: float, rng: np.random.Generator
+) -> np.ndarray:
+    """`sign_flip_rates` on a given random stream."""
     out = np.empty(len(n_values))
     for j, n in enumerate(n_values):
         idx = draw_distinct(rng, len(values), int(n), simulations)
@@ -109,17 +123,28 @@ def null_band(
 ) -> pd.DataFrame:
     """The band of type-I rates an exact paired t shows on pools of `pool` subjects with no
     effect (independent standard normal differences), `simulations` studies of each N drawn per
-    pool. One row per N (`NULL_BAND_COLUMNS`); reproducible from `seed`."""
+    pool. One row per N (`NULL_BAND_COLUMNS`); reproducible from `seed`.
+
+    Beside the band: how often such a pool's own Clopper-Pearson interval holds alpha (the
+    interval a power run prints covers its R draws, not its pool), and the band of the random-sign
+    rate on the same pools, the reference `sign_flip_rates` of a real pool is read against (its M
+    sizes of difference are a sample too). These use their own random stream, so the band's ends
+    are those of a call without them."""
     if pool < max(n_values):
         raise ValueError(f"a pool of {pool} cannot hold a study of {max(n_values)} distinct subjects")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(pool), int(simulations)]))
+    flip_rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(pool), int(simulations), 2]))
     rates = np.empty((pools, len(n_values)))
+    flips = np.empty((pools, len(n_values)))
     for k in range(pools):
         differences = rng.standard_normal(pool)
         for j, n in enumerate(n_values):
             rates[k, j] = drawn_t_rate(differences, int(n), simulations, rng, alpha)
+        flips[k] = _flip_rates(differences, n_values, simulations, alpha, flip_rng)
+    holds = np.array([[_holds(rate, simulations, alpha) for rate in row] for row in rates])
     tail = (1 - level) / 2
     low, median, high = np.quantile(rates, [tail, 0.5, 1 - tail], axis=0)
+    flip_low, flip_high = np.quantile(flips, [tail, 1 - tail], axis=0)
     return pd.DataFrame(
         {
             "n": [int(n) for n in n_values],
@@ -130,9 +155,19 @@ def null_band(
             "band_low": low,
             "band_median": median,
             "band_high": high,
+            "ci_holds_alpha": holds.mean(axis=0),
+            "ci_holds_alpha_every_n": float(holds.all(axis=1).mean()),
+            "flip_low": flip_low,
+            "flip_high": flip_high,
         },
         columns=NULL_BAND_COLUMNS,
     )
+
+
+def _holds(rate: float, simulations: int, alpha: float) -> bool:
+    """Whether the Clopper-Pearson interval of `rate` over `simulations` draws holds alpha."""
+    low, high = clopper_pearson(round(rate * simulations), simulations)
+    return bool(low <= alpha <= high)
 
 
 __all__ = [

@@ -544,11 +544,14 @@ def run_power(
             )
         )
         analytic = analytic_power(float(whole["effect_size"]), list(request.n_values))
-        band_low = band_high = flipped = np.full(len(table), math.nan)
+        nan = np.full(len(table), math.nan)
+        band_low = band_high = holds = holds_every = flipped = flip_low = flip_high = nan
         if spread == 0:  # the null: how to read its rate (docs/power.md, "Reading the rate at spread 0")
             sizes, alpha = [int(n) for n in table["n"]], float(table["alpha"].iloc[0])  # the test's alpha
             band = null_band(len(subjects), sizes, simulations=request.simulations, alpha=alpha, seed=request.seed)
             band_low, band_high = band["band_low"].to_numpy(), band["band_high"].to_numpy()
+            holds, holds_every = band["ci_holds_alpha"].to_numpy(), band["ci_holds_alpha_every_n"].to_numpy()
+            flip_low, flip_high = band["flip_low"].to_numpy(), band["flip_high"].to_numpy()
             differences = (values["value_a"] - values["value_b"]).to_numpy(float)
             flipped = sign_flip_rates(
                 differences, sizes, simulations=request.simulations, alpha=alpha, seed=request.seed
@@ -564,7 +567,11 @@ def run_power(
                     "simulated_power": table["power"],
                     "null_band_low": band_low,
                     "null_band_high": band_high,
+                    "null_ci_holds_alpha": holds,
+                    "null_ci_holds_alpha_every_n": holds_every,
                     "null_sign_flip_rate": flipped,
+                    "null_sign_flip_low": flip_low,
+                    "null_sign_flip_high": flip_high,
                 }
             )
         )

@@ -157,7 +157,9 @@ def describe(result: PowerResult) -> str:
         sens = result.sensitivity[result.sensitivity["spread"] == facts.spread].set_index("n")
         null = facts.spread == 0
         header = "    N   power  95% CI           distinct  analytic at pool d_z  d_z for 80%"
-        lines.append(header + ("  null band (exact test)        random signs" if null else ""))
+        lines.append(
+            header + ("  null band (exact test)  its CI holds alpha  random signs [normal sizes]" if null else "")
+        )
         for _, r in rows.iterrows():
             n = int(r["n"])
             line = (
@@ -168,7 +170,13 @@ def describe(result: PowerResult) -> str:
             if null:
                 low, high = float(sens.loc[n, "null_band_low"]), float(sens.loc[n, "null_band_high"])
                 where = "inside" if low <= r["power"] <= high else ("below" if r["power"] < low else "ABOVE")
-                line += f"  [{low:.3f}, {high:.3f}] {where:6s}  {float(sens.loc[n, 'null_sign_flip_rate']):12.3f}"
+                flip = float(sens.loc[n, "null_sign_flip_rate"])
+                f_low, f_high = float(sens.loc[n, "null_sign_flip_low"]), float(sens.loc[n, "null_sign_flip_high"])
+                f_where = "inside" if f_low <= flip <= f_high else ("below" if flip < f_low else "ABOVE")
+                line += (
+                    f"  [{low:.3f}, {high:.3f}] {where:6s}  {float(sens.loc[n, 'null_ci_holds_alpha']):17.0%}"
+                    f"  {flip:12.3f} [{f_low:.3f}, {f_high:.3f}] {f_where}"
+                )
             lines.append(line)
         best = result.smallest[result.smallest["spread"] == facts.spread].iloc[0]
         if math.isnan(best["n"]):
@@ -180,13 +188,17 @@ def describe(result: PowerResult) -> str:
                 f"95% CI [{best['ci_low']:.3f}, {best['ci_high']:.3f}])"
             )
         if null:
+            every = float(sens["null_ci_holds_alpha_every_n"].iloc[0])
             lines.append(
                 "  spread 0 is the null (own and policy-zero exchangeable): the power above is the type-I error rate\n"
                 f"  of this pool; the null band is where 95% of pools of {facts.subjects} put it for an exact test\n"
                 "  (1 pool in 20 lands outside it by chance; below it: the planned test is conservative on\n"
-                "  these differences, as 'random signs' measures apart from the pool's luck; above it: suspect\n"
-                "  the null, e.g. own and policy-zero trained differently; docs/power.md, 'Reading the rate at\n"
-                "  spread 0')"
+                "  these differences; above it: suspect the null, e.g. own and policy-zero trained differently).\n"
+                "  The 95% CI covers the drawn studies, not the pool: an exact test's CI holds alpha at that N on\n"
+                f"  the share of pools shown, and at every N at once on {every:.0%} of pools of {facts.subjects}.\n"
+                "  Random signs give the pool's own sizes of difference no effect, taking its luck away; below\n"
+                "  the band normal sizes give, the test is conservative on differences shaped like these\n"
+                "  (docs/power.md, 'Reading the rate at spread 0')"
             )
     lines.append(f"wrote {', '.join(str(f) for f in result.files)} ({result.wall_s:.0f} s)")
     return "\n".join(lines)

@@ -8,7 +8,14 @@ import pytest
 
 from tahsc.analysis.design import PERSONALIZATION_CONTRAST
 from tahsc.analysis.group import paired_t_row
-from tahsc.analysis.null_band import NULL_BAND_COLUMNS, draw_distinct, drawn_t_rate, null_band, sign_flip_rates
+from tahsc.analysis.null_band import (
+    NULL_BAND_COLUMNS,
+    _holds,
+    draw_distinct,
+    drawn_t_rate,
+    null_band,
+    sign_flip_rates,
+)
 from tahsc.analysis.primary import PRIMARY_MEASURE
 from tahsc.analysis.rules import StatsRules
 from tahsc.protocol.power import PoolFacts, PowerResult
@@ -99,7 +106,11 @@ def _result(power: list[float], low: list[float], high: list[float]) -> PowerRes
             "simulated_power": power,
             "null_band_low": low,
             "null_band_high": high,
+            "null_ci_holds_alpha": [0.34, 0.23, 0.09],
+            "null_ci_holds_alpha_every_n": 0.01,
             "null_sign_flip_rate": [0.021, 0.015, 0.012],
+            "null_sign_flip_low": [0.021, 0.029, 0.040],
+            "null_sign_flip_high": [0.098, 0.066, 0.061],
         }
     )
     smallest = pd.DataFrame(
@@ -113,9 +124,40 @@ def test_the_printout_reads_the_null_rate_against_the_band():
     text = describe(_result([0.02, 0.006, 0.30], [0.017, 0.017, 0.005], [0.12, 0.18, 0.36]))
     rows = [line.split() for line in text.splitlines()]
     lines = {int(r[0]): line for r, line in zip(rows, text.splitlines()) if r and r[0].isdigit() and "." in r[1]}
-    assert lines[3].split()[-3:] == ["0.120]", "inside", "0.021"] and "[0.017, 0.120]" in lines[3]
-    assert lines[6].split()[-3:] == ["0.180]", "below", "0.015"]
-    assert lines[12].split()[-3:] == ["0.360]", "inside", "0.012"]
+    # band, verdict, an exact test's CI coverage, the random-sign rate, its band for normal sizes, verdict
+    assert "[0.017, 0.120] inside" in lines[3]
+    assert lines[3].split()[-5:] == ["34%", "0.021", "[0.021,", "0.098]", "inside"]
+    assert "[0.017, 0.180] below" in lines[6]
+    assert lines[6].split()[-5:] == ["23%", "0.015", "[0.029,", "0.066]", "below"]
+    assert "[0.005, 0.360] inside" in lines[12]
+    assert lines[12].split()[-5:] == ["9%", "0.012", "[0.040,", "0.061]", "below"]
     assert "null band is where 95% of pools of 24" in text
+    assert "at every N at once on 1% of pools of 24" in text
     above = describe(_result([0.2, 0.05, 0.05], [0.017, 0.017, 0.005], [0.12, 0.18, 0.36]))
     assert "[0.017, 0.120] ABOVE" in above
+
+
+def test_the_band_says_how_often_an_exact_tests_own_ci_holds_alpha():
+    small = null_band(24, [3, 12], simulations=500, pools=200, seed=2).set_index("n")
+    large = null_band(480, [3, 12], simulations=500, pools=200, seed=2).set_index("n")
+    # with N = 12 of 24 the pool's luck swamps the draws' interval; on 480 it is nearly the R draws'
+    assert small.loc[12, "ci_holds_alpha"] < 0.35 < 0.8 < large.loc[3, "ci_holds_alpha"]
+    assert large.loc[12, "ci_holds_alpha"] > small.loc[12, "ci_holds_alpha"] + 0.4
+    for band in (small, large):  # at every N at once is rarer than at any one N
+        every = band["ci_holds_alpha_every_n"]
+        assert every.nunique() == 1 and every.iloc[0] <= band["ci_holds_alpha"].min()
+    # the share is the Clopper-Pearson interval's: a rate at alpha is held, one far off is not
+    assert _holds(0.05, 500, 0.05) and not _holds(0.02, 2000, 0.05) and not _holds(0.08, 2000, 0.05)
+
+
+def test_the_random_sign_band_holds_normal_sizes_and_not_a_scale_mixture():
+    band = null_band(240, [3, 12], simulations=4000, pools=60, seed=1).set_index("n")
+    rng = np.random.default_rng(5)
+    normal = sign_flip_rates(rng.normal(0.0, 1.0, 240), [3, 12], simulations=4000, seed=0)
+    mixture = np.r_[rng.normal(0.0, 0.02, 180), rng.normal(0.0, 0.4, 60)]
+    heavy = sign_flip_rates(mixture, [3, 12], simulations=4000, seed=0)
+    for j, n in enumerate([3, 12]):
+        low, high = band.loc[n, "flip_low"], band.loc[n, "flip_high"]
+        assert low < 0.05 < high and high - low < 0.04
+        assert low <= normal[j] <= high
+        assert heavy[j] < low
