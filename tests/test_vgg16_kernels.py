@@ -73,6 +73,7 @@ def test_auto_plan_per_layer():
     assert plan == (["mkldnn"] * 13 if cpu_capability().startswith("AVX512") else want)
     without = VGG16Base("auto")
     without._nnpack_precomputed = False  # as where only torch's NNPACK call is reachable
+    without._avx512 = False  # the AVX2 plan, whatever this CPU has (AVX-512 takes oneDNN, below)
     if nnpack_works():
         assert without.layer_plan(160) == ["mkldnn"] + ["nnpack"] * 6 + ["winograd"] * 3 + ["mkldnn"] * 3
     base._avx512 = True  # as on a CPU with AVX-512 kernels
