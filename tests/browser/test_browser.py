@@ -18,6 +18,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -104,6 +105,19 @@ def server(tmp_path):
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
+        # shown by pytest only when the test failed (captured output): the app's own log
+        print(
+            "streamlit.log, last 80 lines:\n" + "\n".join((tmp_path / "streamlit.log").read_text().splitlines()[-80:])
+        )
+
+
+def _failure_evidence(page: Any, shots: Path) -> None:
+    """A screenshot and the page's text at the moment a step failed."""
+    try:
+        page.screenshot(path=str(shots / "failure.png"))
+        print("page text at the failure:\n" + page.inner_text("body")[-4000:])
+    except Exception as e:  # the page itself may be gone
+        print(f"no page evidence: {e}")
 
 
 @pytest.fixture
@@ -151,91 +165,95 @@ def test_browser(server, shots):
             box.press("Enter")
             settle()
 
-        page.goto(url)
-        # first start: the PIN
-        text("First start: set the experimenter PIN").wait_for()
-        estop = button("EMERGENCY STOP")
-        estop.wait_for(state="visible")  # the sidebar may render after the page's first text
-        assert estop.is_visible()
-        shot("01-first-start")
-        page.get_by_label("New PIN (at least 4 characters)").fill(PIN)
-        page.get_by_label("The same PIN again").fill(PIN)
-        button("Set the PIN").click()
-        text("holds no study yet").wait_for()
+        try:
+            page.goto(url)
+            # first start: the PIN
+            text("First start: set the experimenter PIN").wait_for()
+            estop = button("EMERGENCY STOP")
+            estop.wait_for(state="visible")  # the sidebar may render after the page's first text
+            assert estop.is_visible()
+            shot("01-first-start")
+            page.get_by_label("New PIN (at least 4 characters)").fill(PIN)
+            page.get_by_label("The same PIN again").fill(PIN)
+            button("Set the PIN").click()
+            text("holds no study yet").wait_for()
 
-        # Settings: a protocol with an error is refused, then the study is created
-        go("Settings")
-        text("A file on this computer").click()
-        settle()
-        bad = server["protocol"].with_name("bad.toml")
-        bad.write_text(APP_TINY.replace('name = "pre"', 'name = "pree"'))
-        fill("Protocol file (.toml)", str(bad))
-        text("The protocol file has errors").wait_for()
-        shot("02-settings-bad-protocol")
-        fill("Protocol file (.toml)", str(server["protocol"]))
-        text("is valid").wait_for()
-        button("Create the study").click()
-        text("Created study 'apptiny'").wait_for()
-        shot("03-settings")
-
-        # Subjects: register S01 (generated code), with consent
-        go("Subjects")
-        fill("Subject code", "not a code!")
-        text("refused").wait_for()
-        fill("Subject code", "")
-        text("Consent form signed").click()
-        settle()
-        button("Register").click()
-        text("Registered subject S01").wait_for()
-        shot("04-subjects")
-
-        # Session: Subject 0's first block; each episode waits for its outcome button
-        go("Session")
-        button("Start the block: familiarization · none").click()
-        text("Episode in progress").wait_for()
-        page.wait_for_timeout(300)
-        page.screenshot(path=str(shots / "05-session-live.png"))
-        for k in range(2):
-            text("How did the episode go?").wait_for()
-            if k == 0:
-                shot("06-session-outcome")
-            button("Successful").click()
-            text("How did the episode go?").wait_for(state="hidden")  # the next one runs
-        text("Block done").wait_for()
-        shot("07-session-block-done")
-        with Store.open(server["data"]) as store:
-            outcomes = [e for e in store.list_sessions("S00", study="apptiny")]
-        assert len(outcomes) == 1 and outcomes[0]["status"] == "paused"
-
-        # the training block with auto-label, so there is a policy to show
-        page.get_by_text("Auto-label (simulator)").click()
-        settle()
-        button("Start the block: training · own").click()
-        text("S00 has finished the protocol.").wait_for()
-        shot("08-session-finished")
-
-        go("Policies")
-        text("This policy is the study's policy-zero.").wait_for()
-        shot("09-policies")
-
-        go("Analysis")
-        button("Build the report").click()
-        page.get_by_role("button", name="Report (HTML)").wait_for(timeout=120_000)
-        shot("10-analysis")
-
-        go("Settings")
-        shot("11-settings-study")
-        estop = button("EMERGENCY STOP")
-        estop.wait_for(state="visible")  # the sidebar may render after the page's first text
-        assert estop.is_visible()
-
-        # an address the app has no page for (the start page's name typed by hand, a typo)
-        # lands on the start page, without Streamlit's "Page not found" dialog
-        for address in ("/session", "/no-such-page"):
-            page.goto(url + address)
-            page.get_by_role("heading", name="Session").first.wait_for()
+            # Settings: a protocol with an error is refused, then the study is created
+            go("Settings")
+            text("A file on this computer").click()
             settle()
-            assert page.get_by_text("Page not found").count() == 0, address
+            bad = server["protocol"].with_name("bad.toml")
+            bad.write_text(APP_TINY.replace('name = "pre"', 'name = "pree"'))
+            fill("Protocol file (.toml)", str(bad))
+            text("The protocol file has errors").wait_for()
+            shot("02-settings-bad-protocol")
+            fill("Protocol file (.toml)", str(server["protocol"]))
+            text("is valid").wait_for()
+            button("Create the study").click()
+            text("Created study 'apptiny'").wait_for()
+            shot("03-settings")
+
+            # Subjects: register S01 (generated code), with consent
+            go("Subjects")
+            fill("Subject code", "not a code!")
+            text("refused").wait_for()
+            fill("Subject code", "")
+            text("Consent form signed").click()
+            settle()
+            button("Register").click()
+            text("Registered subject S01").wait_for()
+            shot("04-subjects")
+
+            # Session: Subject 0's first block; each episode waits for its outcome button
+            go("Session")
+            button("Start the block: familiarization · none").click()
+            text("Episode in progress").wait_for()
+            page.wait_for_timeout(300)
+            page.screenshot(path=str(shots / "05-session-live.png"))
+            for k in range(2):
+                text("How did the episode go?").wait_for()
+                if k == 0:
+                    shot("06-session-outcome")
+                button("Successful").click()
+                text("How did the episode go?").wait_for(state="hidden")  # the next one runs
+            text("Block done").wait_for()
+            shot("07-session-block-done")
+            with Store.open(server["data"]) as store:
+                outcomes = [e for e in store.list_sessions("S00", study="apptiny")]
+            assert len(outcomes) == 1 and outcomes[0]["status"] == "paused"
+
+            # the training block with auto-label, so there is a policy to show
+            page.get_by_text("Auto-label (simulator)").click()
+            settle()
+            button("Start the block: training · own").click()
+            text("S00 has finished the protocol.").wait_for()
+            shot("08-session-finished")
+
+            go("Policies")
+            text("This policy is the study's policy-zero.").wait_for()
+            shot("09-policies")
+
+            go("Analysis")
+            button("Build the report").click()
+            page.get_by_role("button", name="Report (HTML)").wait_for(timeout=120_000)
+            shot("10-analysis")
+
+            go("Settings")
+            shot("11-settings-study")
+            estop = button("EMERGENCY STOP")
+            estop.wait_for(state="visible")  # the sidebar may render after the page's first text
+            assert estop.is_visible()
+
+            # an address the app has no page for (the start page's name typed by hand, a typo)
+            # lands on the start page, without Streamlit's "Page not found" dialog
+            for address in ("/session", "/no-such-page"):
+                page.goto(url + address)
+                page.get_by_role("heading", name="Session").first.wait_for()
+                settle()
+                assert page.get_by_text("Page not found").count() == 0, address
+        except Exception:  # what the page and the app showed, for the failure report
+            _failure_evidence(page, shots)
+            raise
         browser.close()
 
     assert not errors, errors
