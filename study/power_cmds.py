@@ -138,6 +138,11 @@ def _cmd_study_power(args: argparse.Namespace) -> int:
     return 0
 
 
+def _against(rate: float, low: float, high: float) -> str:
+    """Where a rate falls against its band: inside, below or ABOVE (capitals: the null is suspect)."""
+    return "inside" if low <= rate <= high else ("below" if rate < low else "ABOVE")
+
+
 def describe(result: PowerResult) -> str:
     """The printed summary of a `protocol.power.PowerResult`."""
     lines = []
@@ -169,13 +174,12 @@ def describe(result: PowerResult) -> str:
             )
             if null:
                 low, high = float(sens.loc[n, "null_band_low"]), float(sens.loc[n, "null_band_high"])
-                where = "inside" if low <= r["power"] <= high else ("below" if r["power"] < low else "ABOVE")
                 flip = float(sens.loc[n, "null_sign_flip_rate"])
                 f_low, f_high = float(sens.loc[n, "null_sign_flip_low"]), float(sens.loc[n, "null_sign_flip_high"])
-                f_where = "inside" if f_low <= flip <= f_high else ("below" if flip < f_low else "ABOVE")
                 line += (
-                    f"  [{low:.3f}, {high:.3f}] {where:6s}  {float(sens.loc[n, 'null_ci_holds_alpha']):17.0%}"
-                    f"  {flip:12.3f} [{f_low:.3f}, {f_high:.3f}] {f_where}"
+                    f"  [{low:.3f}, {high:.3f}] {_against(float(r['power']), low, high):6s}"
+                    f"  {float(sens.loc[n, 'null_ci_holds_alpha']):17.0%}"
+                    f"  {flip:12.3f} [{f_low:.3f}, {f_high:.3f}] {_against(flip, f_low, f_high)}"
                 )
             lines.append(line)
         best = result.smallest[result.smallest["spread"] == facts.spread].iloc[0]
